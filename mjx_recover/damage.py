@@ -1,0 +1,245 @@
+"""Damage scenarios, applied as per-scenario values of traced ``mjx.Model`` fields.
+
+A scenario is a set of faults, each on one joint (named by paper number, joint name
+or the name of the segment it carries):
+
+* ``lost`` (the paper's, the default): the joint breaks and the body below it is gone.
+  Its bodies get negligible mass and inertia, their geoms a strongly negative
+  ``geom_margin`` (a contact is active only below ``dist < margin``, so they never
+  touch anything), the actuators of the lost joints zero gain and bias, and the
+  foot's touch sensor reads "no touch". :func:`amputated_model` builds the real thing
+  with ``mujoco.MjSpec`` (subtree, actuators and sensor deleted) to validate against.
+* ``limp``: the motor is dead (zero gain and bias); the joint swings freely.
+* ``locked:J:ANGLE``: the joint is stuck at ANGLE degrees (its range shrinks to that
+  angle, the motor is dead, the episode starts there).
+* ``weak:J:FACTOR``: the motor's gains and force limit are scaled by FACTOR.
+
+Text form: comma-separated faults, ``[kind:]joint[:value]``, e.g. ``5``,
+``lower_front_left``, ``limp:3,weak:2:0.5``; ``intact`` means no fault.
+
+Every scenario sets the same fields (:data:`FIELDS`), so a batch of scenarios is one
+more ``jax.vmap`` axis of one compiled program: no recompilation per scenario.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_recover.robot import Robot, RobotError
+
+KINDS = ("lost", "limp", "locked", "weak")
+FIELDS = ("body_mass", "body_inertia", "geom_margin", "actuator_gainprm", "actuator_biasprm",
+          "actuator_forcerange", "jnt_range",
+          # Derived by mj_setConst from the masses; the contact softness depends on them.
+          "body_subtreemass", "body_invweight0", "dof_invweight0")
+LOST_MASS = 1e-6  # kg: negligible against the 3.6 kg robot, yet a valid body
+LOST_INERTIA = 1e-9  # kg m^2
+LOST_MARGIN = -1e3  # m: no contact is ever this deep
+LOCK_WIDTH = 1e-3  # rad: half-width of a locked joint's range
+
+
+class DamageError(ValueError):
+  """A damage text that names no such joint or kind; the message says which."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Fault:
+  kind: str
+  joint: int  # paper number
+  value: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Damage:
+  """What broke. ``faults == ()`` is the intact body."""
+
+  faults: tuple[Fault, ...] = ()
+
+  @property
+  def name(self) -> str:
+    if not self.faults:
+      return "intact"
+    parts = []
+    for f in self.faults:
+      s = f"{f.kind}:{f.joint}"
+      parts.append(s if f.value is None else f"{s}:{f.value:g}")
+    return ",".join(parts)
+
+
+INTACT = Damage()
+
+
+def parse(text: str, robot: Robot) -> Damage:
+  """Parses ``"5"``, ``"knee_front_left"``, ``"limp:3,weak:2:0.5"``, ``"intact"``."""
+  text = text.strip()
+  if text in ("", "intact", "none"):
+    return INTACT
+  faults = []
+  for item in text.split(","):
+    parts = [p.strip() for p in item.strip().split(":")]
+    kind = parts[0] if parts[0] in KINDS else "lost"
+    rest = parts[1:] if parts[0] in KINDS else parts
+    if not rest or not rest[0]:
+      raise DamageError(f"damage {item!r} names no joint")
+    joint = _joint_number(rest[0], robot)
+    need_value = kind in ("locked", "weak")
+    if need_value != (len(rest) == 2) or len(rest) > 2:
+      form = f"{kind}:JOINT:{'ANGLE_DEG' if kind == 'locked' else 'FACTOR'}" if need_value else f"{kind}:JOINT"
+      raise DamageError(f"damage {item!r} must read {form}")
+    value = None
+    if need_value:
+      try:
+        value = float(rest[1])
+      except ValueError:
+        raise DamageError(f"damage {item!r}: {rest[1]!r} is not a number") from None
+      if kind == "weak" and not 0 <= value:
+        raise DamageError(f"damage {item!r}: a weak motor's factor must be >= 0")
+    faults.append(Fault(kind, joint, value))
+  return Damage(tuple(faults))
+
+
+def _joint_number(key: str, robot: Robot) -> int:
+  for j in robot.spec.joints:
+    if key in (str(j.number), j.name, j.body):
+      return j.number
+  known = ", ".join(f"{j.number}={j.name} ({j.body})" for j in robot.spec.joints)
+  raise DamageError(f"unknown joint {key!r} in damage; known joints: {known}")
+
+
+def lost_joints(robot: Robot, joint: int) -> list[int]:
+  """Paper numbers of ``joint`` and every joint below it (they go with the segment)."""
+  bodies = set(robot.subtree_bodies(robot.spec.joints[joint - 1].body).tolist())
+  return [j.number for j in robot.spec.joints
+          if robot.mj_model.jnt_bodyid[robot.mj_model.joint(j.name).id] in bodies]
+
+
+class Scenario(NamedTuple):
+  """Per-scenario values; a stack of scenarios has a leading axis on every leaf.
+
+  Attributes:
+    fields: {name: array} for each of :data:`FIELDS`, full model-sized arrays.
+    data0: initial MJX data at rest in the scenario's initial pose, forward-computed
+      by C MuJoCo on the damaged model (so the compiled program holds no
+      ``mjx.forward``; the two agree to float32 rounding).
+    touch_mask: (F,) 1.0 for a working foot sensor, 0.0 for a lost foot.
+  """
+
+  fields: dict[str, np.ndarray]
+  data0: mjx.Data
+  touch_mask: np.ndarray
+
+
+def damaged_mj_model(robot: Robot, damage: Damage) -> mujoco.MjModel:
+  """A copy of the C model with the damage applied to its fields (lost geoms hidden).
+
+  After the fields are set, ``mj_setConst`` recomputes the quantities the compiler
+  derives from masses (``body_invweight0`` and friends, which scale every contact's
+  softness). Without that step the lost-segment model drifts about 1 cm per second
+  from the genuinely amputated one; with it they agree to about 1e-4 m over 3 s.
+  """
+  m = copy.deepcopy(robot.mj_model)
+
+  def dead(j: int):
+    a = robot.actuator_ids[j - 1]
+    m.actuator_gainprm[a] = 0.0
+    m.actuator_biasprm[a] = 0.0
+
+  for fault in damage.faults:
+    spec = robot.spec.joints[fault.joint - 1]
+    if fault.kind == "lost":
+      bodies = robot.subtree_bodies(spec.body)
+      geoms = np.isin(m.geom_bodyid, bodies)
+      m.body_mass[bodies] = LOST_MASS
+      m.body_inertia[bodies] = LOST_INERTIA
+      m.geom_margin[geoms] = LOST_MARGIN
+      m.geom_rgba[geoms, 3] = 0.0
+      for j in lost_joints(robot, fault.joint):
+        dead(j)
+    elif fault.kind == "limp":
+      dead(fault.joint)
+    elif fault.kind == "locked":
+      angle = math.radians(fault.value)
+      jid = m.joint(spec.name).id
+      lo, hi = robot.mj_model.jnt_range[jid]
+      if not lo <= angle <= hi:
+        raise DamageError(f"locked:{fault.joint}: {fault.value:g} deg is outside the joint's range "
+                          f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
+      m.jnt_range[jid] = (angle - LOCK_WIDTH, angle + LOCK_WIDTH)
+      m.qpos0[robot.joint_qpos[fault.joint - 1]] = angle
+      dead(fault.joint)
+    elif fault.kind == "weak":
+      a = robot.actuator_ids[fault.joint - 1]
+      m.actuator_gainprm[a] *= fault.value
+      m.actuator_biasprm[a] *= fault.value
+      m.actuator_forcerange[a] *= fault.value
+  mujoco.mj_setConst(m, mujoco.MjData(m))
+  return m
+
+
+def touch_mask(robot: Robot, damage: Damage) -> np.ndarray:
+  """(F,) 0.0 for each foot lost with its segment (it reads "no touch"), else 1.0."""
+  mask = np.ones(robot.num_feet, np.float32)
+  m = robot.mj_model
+  for fault in damage.faults:
+    if fault.kind == "lost":
+      bodies = robot.subtree_bodies(robot.spec.joints[fault.joint - 1].body)
+      for i, foot in enumerate(robot.spec.feet):
+        if m.site_bodyid[m.site(foot.site).id] in bodies:
+          mask[i] = 0.0
+  return mask
+
+
+def scenario(robot: Robot, damage: Damage) -> Scenario:
+  """The field values that make the intact model into the damaged one."""
+  m = damaged_mj_model(robot, damage)
+  d = mujoco.MjData(m)
+  mujoco.mj_forward(m, d)
+  fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in FIELDS}
+  return Scenario(fields=fields, data0=mjx.put_data(m, d), touch_mask=touch_mask(robot, damage))
+
+
+def stack(scenarios: list[Scenario]) -> Scenario:
+  """Stacks scenarios along a new leading axis (device arrays)."""
+  return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *scenarios)
+
+
+def apply(model: mjx.Model, fields: dict) -> mjx.Model:
+  """The model with a scenario's field values (inside vmap: one scenario's slice)."""
+  return model.replace(**{k: v.astype(getattr(model, k).dtype) for k, v in fields.items()})
+
+
+def amputated_model(robot: Robot, damage: Damage) -> mujoco.MjModel:
+  """The genuinely damaged model, for validation: lost subtrees, their actuators and
+  sensors deleted with ``mujoco.MjSpec``; limp/locked/weak faults applied to the spec.
+  """
+  spec = mujoco.MjSpec.from_file(str(robot.xml_path))
+  for fault in damage.faults:
+    if fault.kind != "lost":
+      raise NotImplementedError(f"amputated_model only builds 'lost' faults, not {fault.kind!r}")
+    joint = robot.spec.joints[fault.joint - 1]
+    gone = {robot.spec.joints[j - 1] for j in lost_joints(robot, fault.joint)}
+    for a in list(spec.actuators):
+      if a.name in {j.actuator for j in gone}:
+        spec.delete(a)
+    for s in list(spec.sensors):
+      if s.objname in {j.foot for j in gone if j.foot in _sites_below(robot, joint.body)}:
+        spec.delete(s)
+    spec.delete(spec.body(joint.body))
+  try:
+    return spec.compile()
+  except ValueError as e:
+    raise RobotError(f"cannot build the amputated model for {damage.name}: {e}") from None
+
+
+def _sites_below(robot: Robot, body: str) -> set[str]:
+  m = robot.mj_model
+  bodies = set(robot.subtree_bodies(body).tolist())
+  return {m.site(i).name for i in range(m.nsite) if m.site_bodyid[i] in bodies}

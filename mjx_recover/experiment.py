@@ -1,0 +1,347 @@
+"""Experiments as batched, compiled programs: scenarios x runs x population.
+
+Every experiment evolves a stack of independent GA runs. Its arrays have leading axes
+``(S, R)``: S damage scenarios (1 for the intact gait) and R independent runs, each with
+its own PRNG stream. One generation of all of them is one jitted function; a chunk of
+generations is that function under ``jax.lax.scan``. The host loop in :func:`evolve`
+only runs chunks and reports progress through a callback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import pathlib
+import time
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from mjx_recover import controller as ctl
+from mjx_recover import damage as dmg
+from mjx_recover import fitness as fit
+from mjx_recover import ga
+from mjx_recover import rollout as ro
+from mjx_recover.robot import DEFAULT_XML, Robot
+
+RECOVERY_INITS = ("random", "intact")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  """Every setting of an experiment: one source for the CLI, notebooks and tests.
+
+  Defaults are the paper's (Table 1) with this package's robot and episode.
+  """
+
+  xml: str = str(DEFAULT_XML)
+  seed: int = 0
+  population: int = 50
+  generations: int = 300
+  runs: int = 1  # independent intact-gait runs; the best one is kept
+  recovery_runs: int = 5  # independent recovery runs per damage scenario
+  episode_seconds: float = 10.0
+  control_substeps: int = 2
+  crossover_rate: float = 0.9
+  mutation_rate: float = 0.05
+  mutation_sigma: float = 1.0
+  clip: bool = True
+  hidden: int = 0
+  bias: bool = False
+  oscillator_hz: float = 0.0
+  touch_encoding: str = "binary"
+  chunk: int = 10  # generations per compiled chunk (progress and checkpoint granularity)
+  recovery_init: str = "random"  # "random" (the paper) or "intact" (seeded with the intact genome)
+
+  def __post_init__(self):
+    for name in ("population", "generations", "runs", "recovery_runs", "chunk", "control_substeps"):
+      value = getattr(self, name)
+      if not isinstance(value, int) or isinstance(value, bool):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if self.population < 2:
+      raise ValueError(f"population must be at least 2 (the GA needs two parents), got {self.population}")
+    if self.generations < 1:
+      raise ValueError(f"generations must be at least 1, got {self.generations}")
+    for name in ("runs", "recovery_runs", "chunk"):
+      if getattr(self, name) < 1:
+        raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+    if not self.episode_seconds > 0:
+      raise ValueError(f"episode_seconds must be positive, got {self.episode_seconds}")
+    if not 0 <= self.crossover_rate <= 1 or not 0 <= self.mutation_rate <= 1:
+      raise ValueError("crossover_rate and mutation_rate must lie in [0, 1]")
+    if self.recovery_init not in RECOVERY_INITS:
+      raise ValueError(f"recovery_init must be one of {RECOVERY_INITS}, got {self.recovery_init!r}")
+    self.controller  # validates the architecture
+
+  @property
+  def controller(self) -> ctl.ControllerConfig:
+    return ctl.ControllerConfig(hidden=self.hidden, bias=self.bias, oscillator_hz=self.oscillator_hz,
+                                touch_encoding=self.touch_encoding)
+
+  @property
+  def episode(self) -> ro.EpisodeConfig:
+    return ro.EpisodeConfig(seconds=self.episode_seconds, control_substeps=self.control_substeps)
+
+  @property
+  def ga(self) -> ga.GAConfig:
+    return ga.GAConfig(population=self.population, generations=self.generations,
+                       genome_size=self.controller.genome_size, clip=self.clip)
+
+  @property
+  def ga_params(self) -> ga.GAParams:
+    return ga.GAParams(crossover_rate=self.crossover_rate, mutation_rate=self.mutation_rate,
+                       mutation_sigma=self.mutation_sigma)
+
+  def replace(self, **changes) -> Config:
+    return dataclasses.replace(self, **changes)
+
+  def to_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+  @classmethod
+  def from_dict(cls, raw: dict) -> Config:
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(raw) - known
+    if unknown:
+      raise ValueError(f"unknown config keys: {sorted(unknown)}")
+    return cls(**raw)
+
+  @classmethod
+  def quick(cls, **changes) -> Config:
+    """A small budget that finishes in minutes on a 2-core CPU."""
+    return cls(**{"population": 16, "generations": 10, "recovery_runs": 2, "episode_seconds": 4.0,
+                  "chunk": 5, **changes})
+
+
+class Stats(NamedTuple):
+  """Per-generation statistics, each (S, R)."""
+
+  best: jax.Array
+  mean: jax.Array  # over finite fitnesses
+  diverged: jax.Array  # offspring whose rollout went non-finite
+
+
+class Evaluator:
+  """The compiled programs of one (robot, controller, episode, fitness) combination.
+
+  Attributes:
+    robot, cfg: what it was built from.
+    kind: "distance_x" or "recovery".
+  """
+
+  def __init__(self, robot: Robot, cfg: Config, kind: str):
+    if kind not in fit.KINDS:
+      raise ValueError(f"unknown fitness {kind!r}")
+    self.robot, self.cfg, self.kind = robot, cfg, kind
+    self.timestep = robot.timestep
+    cfg.episode.control_steps(self.timestep)  # validates the episode early
+    self.layout = ro.Layout.of(robot)
+    self.model = mjx.put_model(robot.mj_model)
+    self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,))
+    self._init = jax.jit(self._init_states)
+    self._simulate = jax.jit(functools.partial(self._rollouts, record_touch=True))
+    self._executables = {}
+    self.compile_s = 0.0  # total seconds spent compiling, over this evaluator's life
+
+  def compiled(self, fn, *args, **static):
+    """The ahead-of-time compiled executable of jitted ``fn`` for these argument shapes.
+
+    Compiled once per shape signature and kept, so repeated experiments of one shape
+    (and a resumed run) reuse it; :attr:`compile_s` accumulates the compile time.
+    """
+    leaves, tree = jax.tree.flatten(args)
+    key = (fn, tuple(sorted(static.items())), tree,
+           tuple((tuple(x.shape), str(x.dtype)) for x in leaves))
+    if key not in self._executables:
+      t = time.perf_counter()
+      self._executables[key] = fn.lower(*args, **static).compile()
+      self.compile_s += time.perf_counter() - t
+    return self._executables[key]
+
+  @property
+  def physics_steps(self) -> int:
+    """Physics steps per episode."""
+    return self.cfg.episode.physics_steps(self.timestep)
+
+  def _rollouts(self, scenarios: dmg.Scenario, genomes: jax.Array, record_touch: bool = False
+                ) -> ro.Trajectory:
+    """Trajectories of genomes (S, ..., G) on scenarios (S leading): (S, ...) batched."""
+    run = functools.partial(ro.rollout, layout=self.layout, controller=self.cfg.controller,
+                            episode=self.cfg.episode, timestep=self.timestep,
+                            record_touch=record_touch)
+
+    def one_scenario(sc: dmg.Scenario, g: jax.Array) -> ro.Trajectory:
+      m = dmg.apply(self.model, sc.fields)
+      d0 = sc.data0
+      flat = g.reshape(-1, g.shape[-1])
+      traj = jax.vmap(lambda x: run(m, d0, x, touch_mask=sc.touch_mask))(flat)
+      return jax.tree.map(lambda a: a.reshape(g.shape[:-1] + a.shape[1:]), traj)
+
+    return jax.vmap(one_scenario)(scenarios, genomes)
+
+  def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array
+               ) -> jax.Array:
+    """Fitness (S, ...) of genomes (S, ..., G); baseline (S, samples, 2) for recovery."""
+    traj = self._rollouts(scenarios, genomes)
+    if baseline is None:
+      return fit.fitness(self.kind, traj)
+    return jax.vmap(functools.partial(fit.fitness, self.kind))(traj, baseline)
+
+  def _init_states(self, keys: jax.Array, scenarios: dmg.Scenario, baseline: Optional[jax.Array],
+                   seed_genome: Optional[jax.Array]) -> tuple[ga.GAState, jax.Array]:
+    """Random initial populations (S, R, P, G), evaluated; optional seed in slot 0."""
+    gcfg = self.cfg.ga
+    k_pop, k_next = jnp.moveaxis(jax.vmap(jax.vmap(jax.random.split))(keys), 2, 0)
+    pop = jax.vmap(jax.vmap(lambda k: ga.init_population(k, gcfg)))(k_pop)
+    if seed_genome is not None:
+      pop = pop.at[:, :, 0].set(seed_genome)
+    f = ga.sanitize(self._fitness(scenarios, baseline, pop))
+    return ga.GAState(population=pop, fitness=f, key=k_next), f
+
+  def _evolve_chunk(self, states: ga.GAState, scenarios: dmg.Scenario, baseline, params: ga.GAParams,
+                    length: int) -> tuple[ga.GAState, Stats]:
+    gcfg = self.cfg.ga
+    ask = jax.vmap(jax.vmap(ga.ask, in_axes=(0, None, None)), in_axes=(0, None, None))
+    tell = jax.vmap(jax.vmap(ga.tell))
+
+    def generation(states, _):
+      offspring, states = ask(states, params, gcfg)
+      f = self._fitness(scenarios, baseline, offspring)
+      states = tell(states, offspring, f)
+      finite = jnp.isfinite(states.fitness)
+      mean = jnp.sum(jnp.where(finite, states.fitness, 0), -1) / jnp.maximum(jnp.sum(finite, -1), 1)
+      return states, Stats(best=jnp.max(states.fitness, -1), mean=mean,
+                           diverged=jnp.sum(~jnp.isfinite(f), -1))
+
+    return jax.lax.scan(generation, states, None, length=length)
+
+  def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
+    """Trajectories with touch recorded, as numpy arrays; genomes (S, ..., G)."""
+    genomes = jnp.asarray(genomes, jnp.float32)
+    traj = self.compiled(self._simulate, scenarios, genomes)(scenarios, genomes)
+    return jax.tree.map(np.asarray, traj)
+
+
+def run_keys(seed: int, scenarios: int, runs: int, stream: int) -> jax.Array:
+  """(S, R) independent keys: run r of scenario s of stream ``stream`` (0 intact, 1 recovery)."""
+  base = jax.random.fold_in(jax.random.key(seed), stream)
+  return jax.vmap(lambda s: jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(base, s), r))(
+      jnp.arange(runs)))(jnp.arange(scenarios))
+
+
+def chunk_length(generations: int, chunk: int) -> int:
+  """The largest divisor of ``generations`` not above ``chunk``: one compiled chunk shape."""
+  return max(d for d in range(1, min(chunk, generations) + 1) if generations % d == 0)
+
+
+class Progress(NamedTuple):
+  generation: int
+  generations: int
+  best: float
+  mean: float
+  steps_per_s: float
+  diverged: int
+
+
+class EvolveResult(NamedTuple):
+  """Host-side (numpy) result of :func:`evolve`; axes (S, R, ...)."""
+
+  states: ga.GAState  # device arrays (the key cannot be a numpy array)
+  initial_fitness: np.ndarray  # (S, R, P)
+  history: Stats  # each (generations, S, R)
+  compile_s: float
+  run_s: float
+  env_steps: int
+
+
+def evolve(ev: Evaluator, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
+           progress: Optional[Callable[[Progress], None]] = None) -> EvolveResult:
+  """Evolves every (scenario, run) for ``cfg.generations``; host-side driver.
+
+  Impure: it times, calls ``progress`` after every chunk, and blocks on the device.
+
+  Args:
+    ev: the evaluator (its fitness kind decides what is maximised).
+    scenarios: stacked scenarios, leading axis S.
+    keys: (S, R) PRNG keys, one per run.
+    baseline: (S, samples, 2) baseline per scenario, for recovery fitness.
+    seed_genome: (G,) genome placed in every initial population (recovery_init "intact").
+    progress: called with a :class:`Progress` after each chunk.
+  """
+  cfg = ev.cfg
+  sc = jax.tree.map(jnp.asarray, scenarios)
+  base = None if baseline is None else jnp.asarray(baseline)
+  seed = None if seed_genome is None else jnp.asarray(seed_genome)
+  params = jax.tree.map(jnp.float32, cfg.ga_params)
+  length = chunk_length(cfg.generations, cfg.chunk)
+  s, r = keys.shape
+
+  compile_before = ev.compile_s
+  init = ev.compiled(ev._init, keys, sc, base, seed)
+  abstract_states = jax.eval_shape(ev._init, keys, sc, base, seed)[0]
+  chunk = ev.compiled(ev._evolve, abstract_states, sc, base, params, length=length)
+  compile_s = ev.compile_s - compile_before
+  t_run = time.perf_counter()
+  states, f0 = init(keys, sc, base, seed)
+  history = []
+  per_gen_steps = s * r * cfg.ga.offspring * ev.physics_steps
+  env_steps = s * r * cfg.population * ev.physics_steps
+  for done in range(length, cfg.generations + 1, length):
+    t = time.perf_counter()
+    states, stats = chunk(states, sc, base, params)
+    stats = jax.tree.map(np.asarray, stats)
+    history.append(stats)
+    env_steps += per_gen_steps * length
+    if progress is not None:
+      dt = time.perf_counter() - t
+      progress(Progress(generation=done, generations=cfg.generations,
+                        best=float(np.max(stats.best[-1])), mean=float(np.mean(stats.mean[-1])),
+                        steps_per_s=per_gen_steps * length / dt, diverged=int(stats.diverged.sum())))
+  run_s = time.perf_counter() - t_run
+  hist = Stats(*(np.concatenate([getattr(h, name) for h in history]) for name in Stats._fields))
+  return EvolveResult(states=states, initial_fitness=np.asarray(f0),
+                      history=hist, compile_s=compile_s, run_s=run_s, env_steps=env_steps)
+
+
+def best_of(states: ga.GAState) -> tuple[np.ndarray, np.ndarray]:
+  """Best genome (S, R, G) and fitness (S, R) of every run."""
+  population, fitness = np.asarray(states.population), np.asarray(states.fitness)
+  i = np.argmax(fitness, axis=-1)
+  genomes = np.take_along_axis(population, i[..., None, None], axis=-2)[..., 0, :]
+  return genomes, np.take_along_axis(fitness, i[..., None], axis=-1)[..., 0]
+
+
+class IntactResult(NamedTuple):
+  genome: np.ndarray  # (G,) best controller
+  distance_x: float
+  initial_best_distance_x: float
+  trajectory: ro.Trajectory  # of the best genome, touch recorded, host arrays
+  baseline_xy: np.ndarray  # (samples, 2) relative to the start: the "intention"
+  run_distances: np.ndarray  # (R,) best distance of every run
+  evolve: EvolveResult
+  compile_s: float  # all compilation of this experiment, the final re-simulation's included
+
+
+def evolve_intact(robot: Robot, cfg: Config, progress=None) -> IntactResult:
+  """Evolves the intact gait (fitness: distance along +X) over ``cfg.runs`` runs."""
+  ev = Evaluator(robot, cfg, "distance_x")
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  res = evolve(ev, sc, run_keys(cfg.seed, 1, cfg.runs, stream=0), progress=progress)
+  genomes, fitness = best_of(res.states)
+  r = int(np.argmax(fitness[0]))
+  genome = genomes[0, r]
+  traj = jax.tree.map(lambda a: a[0], ev.simulate(sc, genome[None]))
+  return IntactResult(
+      genome=genome,
+      distance_x=float(fitness[0, r]),
+      initial_best_distance_x=float(np.max(res.initial_fitness[0, r])),
+      trajectory=traj,
+      baseline_xy=traj.xy - traj.start_xy,
+      run_distances=fitness[0],
+      evolve=res,
+      compile_s=ev.compile_s,
+  )

@@ -1,0 +1,46 @@
+"""Fitness functions of the paper, on trajectories. All are maximised by the GA.
+
+* Intact gait (2.2): distance travelled along +X, ``x_end - x_start``.
+* Recovery (3.3): ``sum_i |ct_i - bt_i|``, the summed Euclidean distance between the
+  100 sampled torso positions of the current trajectory and of the intact baseline,
+  both taken relative to their start. The GA maximises its negative.
+
+A trajectory whose state went non-finite scores NaN here; the GA maps that to -inf.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mjx_recover.rollout import Trajectory
+
+KINDS = ("distance_x", "recovery")
+
+
+def distance_x(traj: Trajectory) -> jax.Array:
+  """Distance along +X; batch axes of ``traj`` are kept."""
+  return jnp.where(traj.finite, traj.displacement[..., 0], jnp.nan)
+
+
+def trajectory_error(traj: Trajectory, baseline_xy: jax.Array) -> jax.Array:
+  """The paper's summed 100-point distance to the baseline (m); lower is closer.
+
+  Args:
+    traj: trajectory with ``xy`` of shape (..., samples, 2).
+    baseline_xy: (samples, 2) baseline, relative to its own start.
+  """
+  rel = traj.xy - traj.start_xy[..., None, :]
+  err = jnp.sum(jnp.linalg.norm(rel - baseline_xy, axis=-1), axis=-1)
+  return jnp.where(traj.finite, err, jnp.nan)
+
+
+def fitness(kind: str, traj: Trajectory, baseline_xy: jax.Array | None = None) -> jax.Array:
+  """The GA's fitness (maximised) of kind "distance_x" or "recovery"."""
+  if kind == "distance_x":
+    return distance_x(traj)
+  if kind == "recovery":
+    if baseline_xy is None:
+      raise ValueError("recovery fitness needs the intact baseline trajectory")
+    return -trajectory_error(traj, baseline_xy)
+  raise ValueError(f"unknown fitness {kind!r}; known: {KINDS}")

@@ -1,0 +1,153 @@
+"""The paper's real-valued genetic algorithm (section 3), as pure jit-able functions.
+
+Fitness is **maximised** throughout this package; a NaN or infinite fitness counts as
+the worst (``-inf``) and never survives selection while a finite one is left.
+
+One generation, on a population whose every member has a fitness:
+
+1. **Selection** (3.4): sort by fitness and keep the best ``P // 2`` (truncation; the
+   survivors keep their fitness: the simulation is deterministic, so re-simulating
+   them would return the same number).
+2. **Crossover** (3.2): for each of the ``P - P // 2`` offspring, draw two parents
+   uniformly (independently, so a pair can repeat a parent) from the survivors; with
+   probability ``crossover_rate`` (0.9) cut both at one index ``c`` uniform in
+   ``[0, G - 1]`` and join the first parent's genes ``[0, c)`` to the second parent's
+   ``[c, G)``; otherwise the child copies the first parent.
+3. **Mutation** (3.2): each gene of each *offspring* (survivors are not mutated) gets
+   ``N(0, mutation_sigma**2)`` added with probability ``mutation_rate`` (0.05), then is
+   clipped to ``[init_low, init_high]`` if ``clip`` (the paper's genome is "32 real
+   values in [-1, 1]"; set ``clip=False`` to let weights leave that range).
+4. The offspring are evaluated and join the survivors: population size stays ``P``.
+
+Odd ``P`` works: ``P // 2`` survive and ``P - P // 2`` offspring are made.
+
+Static sizes live in :class:`GAConfig`; the traced rates live in :class:`GAParams`, so
+they can be vmapped or swept without recompiling. Operators act on one genome and are
+batched with ``jax.vmap``; every call site gets its own PRNG key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class GAParams(NamedTuple):
+  """Traced hyper-parameters (Table 1)."""
+
+  crossover_rate: float = 0.9
+  mutation_rate: float = 0.05
+  mutation_sigma: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class GAConfig:
+  """Static sizes and choices (changing them recompiles)."""
+
+  population: int = 50
+  generations: int = 300
+  genome_size: int = 32
+  init_low: float = -1.0
+  init_high: float = 1.0
+  clip: bool = True
+
+  def __post_init__(self):
+    if self.population < 2:
+      raise ValueError(f"population must be at least 2 (two parents), got {self.population}")
+    if self.generations < 1:
+      raise ValueError(f"generations must be at least 1, got {self.generations}")
+    if self.genome_size < 1:
+      raise ValueError(f"genome_size must be at least 1, got {self.genome_size}")
+
+  @property
+  def survivors(self) -> int:
+    return self.population // 2
+
+  @property
+  def offspring(self) -> int:
+    return self.population - self.survivors
+
+
+class GAState(NamedTuple):
+  """One run's population; leading axes (scenarios, runs) are added by vmap.
+
+  Attributes:
+    population: (P, G) genomes.
+    fitness: (P,) fitness of each genome (sanitised: non-finite -> -inf).
+    key: PRNG key for the next generation.
+  """
+
+  population: jax.Array
+  fitness: jax.Array
+  key: jax.Array
+
+
+def sanitize(fitness: jax.Array) -> jax.Array:
+  """Non-finite fitness becomes the worst possible, ``-inf``."""
+  return jnp.where(jnp.isfinite(fitness), fitness, -jnp.inf)
+
+
+def init_population(key: jax.Array, cfg: GAConfig) -> jax.Array:
+  """(P, G) genes uniform in [init_low, init_high] (section 3.1)."""
+  return jax.random.uniform(key, (cfg.population, cfg.genome_size),
+                            minval=cfg.init_low, maxval=cfg.init_high)
+
+
+def select(population: jax.Array, fitness: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+  """Truncation selection: the ``n`` fittest genomes (P, G) -> (n, G), best first."""
+  order = jnp.argsort(-sanitize(fitness), stable=True)[:n]
+  return population[order], fitness[order]
+
+
+def crossover(key: jax.Array, first: jax.Array, second: jax.Array, rate: jax.Array) -> jax.Array:
+  """Single-point crossover of two genomes (G,): ``first[:c] ++ second[c:]``."""
+  k_do, k_cut = jax.random.split(key)
+  g = first.shape[-1]
+  cut = jax.random.randint(k_cut, (), 0, g)
+  child = jnp.where(jnp.arange(g) < cut, first, second)
+  return jnp.where(jax.random.uniform(k_do) < rate, child, first)
+
+
+def mutate(key: jax.Array, genome: jax.Array, params: GAParams, cfg: GAConfig) -> jax.Array:
+  """Adds N(0, sigma^2) to each gene with probability ``mutation_rate``."""
+  k_mask, k_noise = jax.random.split(key)
+  hit = jax.random.uniform(k_mask, genome.shape) < params.mutation_rate
+  out = genome + jnp.where(hit, params.mutation_sigma * jax.random.normal(k_noise, genome.shape), 0.0)
+  return jnp.clip(out, cfg.init_low, cfg.init_high) if cfg.clip else out
+
+
+def ask(state: GAState, params: GAParams, cfg: GAConfig) -> tuple[jax.Array, GAState]:
+  """Makes the offspring of one generation.
+
+  Returns:
+    offspring: (P - P // 2, G) genomes to evaluate.
+    state: with the population reduced to its survivors first (their fitness kept)
+      and the key advanced; pass it to :func:`tell`.
+  """
+  key, k_pairs, k_cross, k_mut = jax.random.split(state.key, 4)
+  parents, parent_fitness = select(state.population, state.fitness, cfg.survivors)
+  pairs = jax.random.randint(k_pairs, (cfg.offspring, 2), 0, cfg.survivors)
+  children = jax.vmap(crossover, in_axes=(0, 0, 0, None))(
+      jax.random.split(k_cross, cfg.offspring), parents[pairs[:, 0]], parents[pairs[:, 1]],
+      params.crossover_rate)
+  children = jax.vmap(mutate, in_axes=(0, 0, None, None))(
+      jax.random.split(k_mut, cfg.offspring), children, params, cfg)
+  return children, GAState(population=parents, fitness=parent_fitness, key=key)
+
+
+def tell(state: GAState, offspring: jax.Array, offspring_fitness: jax.Array) -> GAState:
+  """Joins the evaluated offspring to the survivors that :func:`ask` left in ``state``."""
+  return GAState(
+      population=jnp.concatenate([state.population, offspring]),
+      fitness=jnp.concatenate([state.fitness, sanitize(offspring_fitness)]),
+      key=state.key,
+  )
+
+
+def best(state: GAState) -> tuple[jax.Array, jax.Array]:
+  """The fittest genome (G,) and its fitness."""
+  i = jnp.argmax(state.fitness)
+  return state.population[i], state.fitness[i]

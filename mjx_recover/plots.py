@@ -1,0 +1,123 @@
+"""Matplotlib figures of the paper (Figs. 4, 6, 7) and of evolution. Host-side, impure.
+
+Each function draws into a new figure, saves it as PNG when ``path`` is given, and
+returns the figure (so notebooks can show it).
+"""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Optional, Sequence
+
+import matplotlib.pyplot as plt  # headless machines fall back to Agg by themselves
+import numpy as np
+
+
+def _finish(fig, path: Optional[pathlib.Path]):
+  fig.tight_layout()
+  if path is not None:
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+  return fig
+
+
+def _intention(ax, xy: np.ndarray):
+  span = max(float(np.ptp(xy[:, 0])), 0.2)
+  ax.annotate("", xy=(span * 0.6, 0), xytext=(0, 0),
+              arrowprops=dict(arrowstyle="->", color="red", lw=2))
+  ax.text(span * 0.3, 0, "intention (+X)", color="red", va="bottom", ha="center", fontsize=8)
+
+
+def baseline_trajectory(xy: np.ndarray, distance_x: float, path=None):
+  """Fig. 4a: the intact torso path (dotted) and the intention arrow along +X.
+
+  Args:
+    xy: (samples, 2) torso positions relative to the start.
+    distance_x: distance along +X, for the title.
+  """
+  fig, ax = plt.subplots(figsize=(6, 4.5))
+  pts = np.vstack([[0.0, 0.0], xy])
+  ax.plot(pts[:, 0], pts[:, 1], ":", color="k", lw=1.5, label="intact gait")
+  ax.plot(*pts[-1], "ko", ms=4)
+  _intention(ax, pts)
+  ax.set(xlabel="x (m)", ylabel="y (m)", title=f"Baseline trajectory: {distance_x:.2f} m along +X")
+  ax.set_aspect("equal", adjustable="datalim")
+  ax.legend(loc="best", fontsize=8)
+  ax.grid(alpha=0.3)
+  return _finish(fig, path)
+
+
+def trajectories(baseline_xy: np.ndarray, curves: dict[str, np.ndarray], title: str, path=None):
+  """Fig. 4b style: several torso paths (solid) against the dotted intact baseline."""
+  fig, ax = plt.subplots(figsize=(6.5, 5))
+  ax.plot(*np.vstack([[0, 0], baseline_xy]).T, ":", color="k", lw=2, label="intact")
+  for name, xy in curves.items():
+    ax.plot(*np.vstack([[0, 0], xy]).T, "-", lw=1.2, label=name)
+  ax.set(xlabel="x (m)", ylabel="y (m)", title=title)
+  ax.set_aspect("equal", adjustable="datalim")
+  ax.legend(loc="best", fontsize=7, ncol=2)
+  ax.grid(alpha=0.3)
+  return _finish(fig, path)
+
+
+def trajectory_panels(baseline_xy: np.ndarray, panels: dict[str, np.ndarray], title: str, path=None):
+  """Fig. 6: one panel per scenario, each with its runs (R, samples, 2) against the baseline."""
+  n = len(panels)
+  cols = min(4, n)
+  rows = -(-n // cols)
+  fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.0 * rows), squeeze=False)
+  for ax, (name, runs) in zip(axes.flat, panels.items()):
+    ax.plot(*np.vstack([[0, 0], baseline_xy]).T, ":", color="k", lw=1.5)
+    for xy in runs:
+      ax.plot(*np.vstack([[0, 0], xy]).T, "-", lw=1)
+    ax.set_title(name, fontsize=9)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+  for ax in list(axes.flat)[n:]:
+    ax.axis("off")
+  fig.suptitle(title)
+  return _finish(fig, path)
+
+
+def gait_diagrams(touch: dict[str, np.ndarray], feet: Sequence[str], control_dt: float, path=None,
+                  seconds: float | None = None):
+  """Fig. 7: which feet are down over time; one row of bars per foot, one panel per body.
+
+  Args:
+    touch: {label: (control_steps, feet) bool}.
+    feet: foot names, in sensor order.
+    control_dt: seconds per control step.
+    seconds: show only the first this many seconds (default all).
+  """
+  fig, axes = plt.subplots(len(touch), 1, figsize=(8, 1.0 + 0.45 * len(feet) * len(touch)),
+                           squeeze=False, sharex=True)
+  for ax, (label, t) in zip(axes[:, 0], touch.items()):
+    t = np.asarray(t, bool)
+    if seconds is not None:
+      t = t[: int(round(seconds / control_dt))]
+    for i in range(t.shape[1]):
+      down = np.flatnonzero(t[:, i])
+      ax.broken_barh([(k * control_dt, control_dt) for k in down], (i - 0.4, 0.8), color="k")
+    ax.set_yticks(range(len(feet)), feet, fontsize=7)
+    ax.set_ylim(-0.6, len(feet) - 0.4)
+    ax.set_title(label, fontsize=9)
+  axes[-1, 0].set_xlabel("time (s)")
+  return _finish(fig, path)
+
+
+def fitness_curves(curves: dict[str, np.ndarray], ylabel: str, title: str, path=None):
+  """Best fitness per generation, one line per label (arrays (generations,) or (generations, R))."""
+  fig, ax = plt.subplots(figsize=(6.5, 4))
+  for name, c in curves.items():
+    c = np.asarray(c)
+    gens = np.arange(1, c.shape[0] + 1)
+    if c.ndim == 2:
+      mean = c.mean(axis=1)
+      ax.plot(gens, mean, label=name)
+      ax.fill_between(gens, c.min(axis=1), c.max(axis=1), alpha=0.15)
+    else:
+      ax.plot(gens, c, label=name)
+  ax.set(xlabel="generation", ylabel=ylabel, title=title)
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=7, ncol=2)
+  return _finish(fig, path)

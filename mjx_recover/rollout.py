@@ -1,0 +1,191 @@
+"""The closed-loop episode: a pure function of (model, initial data, genome).
+
+An episode has a fixed length. Each control step reads the foot touch sensors, runs
+the controller and sets the motor targets, then advances the physics
+``control_substeps`` times. The torso's (x, y) is recorded at ``samples`` evenly
+spaced instants (the paper's 100 points; the last one is the end of the episode),
+not at every step. Time is ``jax.lax.scan`` (outer: samples, inner: control steps of
+one sample interval); there is no Python loop over time or over genomes.
+
+Env-steps, wherever this package counts them, are physics steps (one ``mjx.step``,
+the unit of ``mujoco.mj_step``), so throughput compares directly with C MuJoCo.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjx_recover import controller as ctl
+from mjx_recover.robot import Robot
+
+
+class EpisodeError(ValueError):
+  """Episode settings that cannot be simulated; the message says why."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+  """Episode length and rates.
+
+  Attributes:
+    seconds: simulated duration (default 10 s).
+    control_substeps: physics steps per control step (with the MJCF's 10 ms timestep,
+      2 gives a 50 Hz controller).
+    samples: torso positions recorded per episode (the paper's 100).
+  """
+
+  seconds: float = 10.0
+  control_substeps: int = 2
+  samples: int = 100
+
+  def control_dt(self, timestep: float) -> float:
+    return timestep * self.control_substeps
+
+  def control_steps(self, timestep: float) -> int:
+    """Number of control steps; raises EpisodeError unless they fill the samples evenly."""
+    if self.control_substeps < 1:
+      raise EpisodeError(f"control_substeps must be >= 1, got {self.control_substeps}")
+    if self.samples < 1:
+      raise EpisodeError(f"samples must be >= 1, got {self.samples}")
+    dt = self.control_dt(timestep)
+    steps = round(self.seconds / dt)
+    if not math.isclose(steps * dt, self.seconds, rel_tol=1e-6) or steps < self.samples:
+      raise EpisodeError(
+          f"an episode of {self.seconds} s at a {dt * 1000:g} ms control step gives "
+          f"{self.seconds / dt:g} control steps; it needs a whole number of at least "
+          f"{self.samples} (one per sample)")
+    if steps % self.samples:
+      unit = self.samples * dt
+      raise EpisodeError(
+          f"an episode of {self.seconds} s has {steps} control steps, which do not split into "
+          f"{self.samples} equal sample intervals; use a multiple of {unit:g} s")
+    return steps
+
+  def physics_steps(self, timestep: float) -> int:
+    return self.control_steps(timestep) * self.control_substeps
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+  """Static index arrays the jitted episode gathers with (hashable, so jit-static)."""
+
+  root_xy: tuple[int, ...]
+  actuators: tuple[int, ...]
+  touch_adr: tuple[int, ...]
+  collision_geoms: tuple[int, ...]
+  collision_types: tuple[int, ...]
+
+  @classmethod
+  def of(cls, robot: Robot) -> Layout:
+    return cls(
+        root_xy=tuple(int(i) for i in robot.root_qpos[:2]),
+        actuators=tuple(int(i) for i in robot.actuator_ids),
+        touch_adr=tuple(int(i) for i in robot.touch_adr),
+        collision_geoms=tuple(int(i) for i in robot.collision_geoms),
+        collision_types=tuple(int(robot.mj_model.geom_type[g]) for g in robot.collision_geoms),
+    )
+
+
+class Trajectory(NamedTuple):
+  """What one episode returns; leading batch axes are added by vmap.
+
+  Attributes:
+    xy: (samples, 2) torso (x, y) at the end of each sample interval.
+    start_xy: (2,) torso (x, y) at the start.
+    touch: (control_steps, feet) bool, foot down at each control step; None unless
+      recorded.
+    min_height: scalar, lowest point of any collision geom over the episode (m);
+      clearly negative means a body part sank through the floor.
+    finite: scalar bool, the state stayed finite to the end.
+  """
+
+  xy: jax.Array
+  start_xy: jax.Array
+  touch: Optional[jax.Array]
+  min_height: jax.Array
+  finite: jax.Array
+
+  @property
+  def displacement(self) -> jax.Array:
+    """(2,) final minus initial torso (x, y)."""
+    return self.xy[..., -1, :] - self.start_xy
+
+
+def lowest_point(geom_xpos, geom_xmat, geom_size, geom_rbound, layout: Layout, xp=jnp):
+  """Lowest world z over the collision geoms: exact for spheres, capsules and boxes.
+
+  Works on MJX arrays (``xp=jnp``) and on C MuJoCo's (``xp=np``); ``geom_xmat`` is
+  (ngeom, 3, 3) or (ngeom, 9).
+  """
+  g = np.array(layout.collision_geoms)
+  types = np.array(layout.collision_types)
+  z = geom_xpos[g, 2]
+  zrow = geom_xmat.reshape(-1, 3, 3)[g, 2, :]  # world-z row of each geom frame
+  size = geom_size[g]
+  sphere = z - size[:, 0]
+  capsule = z - xp.abs(zrow[:, 2]) * size[:, 1] - size[:, 0]
+  box = z - xp.sum(xp.abs(zrow) * size, axis=-1)
+  other = z - geom_rbound[g]
+  low = xp.where(types == int(mujoco.mjtGeom.mjGEOM_SPHERE), sphere,
+                 xp.where(types == int(mujoco.mjtGeom.mjGEOM_CAPSULE), capsule,
+                          xp.where(types == int(mujoco.mjtGeom.mjGEOM_BOX), box, other)))
+  return xp.min(low)
+
+
+def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Layout,
+            controller: ctl.ControllerConfig, episode: EpisodeConfig, timestep: float,
+            touch_mask: Optional[jax.Array] = None, record_touch: bool = False) -> Trajectory:
+  """Runs one closed-loop episode.
+
+  Args:
+    model: the (possibly damaged) MJX model.
+    data0: initial data, forward-computed for ``model`` (see ``damage.scenario``).
+    genome: (G,) controller weights.
+    layout: static indices of the robot.
+    controller: network architecture.
+    episode: episode length and rates.
+    timestep: the model's timestep (static; fixes the number of steps).
+    touch_mask: (F,) 1.0 for a working sensor, 0.0 for one that reads "no touch".
+    record_touch: also return the touch state of every control step.
+
+  Returns:
+    The trajectory.
+  """
+  control_steps = episode.control_steps(timestep)
+  per_sample = control_steps // episode.samples
+  actuators = np.array(layout.actuators)
+  touch_adr = np.array(layout.touch_adr)
+  root_xy = np.array(layout.root_xy)
+  ctrl_range = model.actuator_ctrlrange[actuators]
+  mask = jnp.ones(len(touch_adr)) if touch_mask is None else touch_mask
+
+  def physics_step(d, _):
+    return mjx.step(model, d), None
+
+  def control_step(carry, _):
+    d, low = carry
+    touch = ctl.encode_touch(d.sensordata[touch_adr] * mask, controller)
+    out = ctl.network(genome, touch, d.time, controller)
+    d = d.replace(ctrl=d.ctrl.at[actuators].set(ctl.targets(out, ctrl_range)))
+    d, _ = jax.lax.scan(physics_step, d, None, length=episode.control_substeps)
+    low = jnp.minimum(low, lowest_point(d.geom_xpos, d.geom_xmat, model.geom_size, model.geom_rbound, layout))
+    return (d, low), (touch > 0 if record_touch else None)
+
+  def sample(carry, _):
+    carry, touch = jax.lax.scan(control_step, carry, None, length=per_sample)
+    return carry, (carry[0].qpos[root_xy], touch)
+
+  low0 = lowest_point(data0.geom_xpos, data0.geom_xmat, model.geom_size, model.geom_rbound, layout)
+  (d, low), (xy, touch) = jax.lax.scan(sample, (data0, low0), None, length=episode.samples)
+  if record_touch:
+    touch = touch.reshape(control_steps, len(touch_adr))
+  finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+  return Trajectory(xy=xy, start_xy=data0.qpos[root_xy], touch=touch, min_height=low, finite=finite)

@@ -1,0 +1,61 @@
+"""Shared fixtures: one robot, one tiny configuration and one evaluator per session.
+
+Compiling an MJX program takes 15-25 s on a 2-core CPU, so the suite keeps the number
+of distinct programs small: tests share the session evaluator's compiled programs, and
+JAX's persistent compilation cache (in a session temp folder) lets the CLI's identical
+programs load instead of compiling again.
+"""
+
+import os
+import tempfile
+
+_CACHE = tempfile.mkdtemp(prefix="mjx_recover_test_cache_")
+os.environ.setdefault("MJX_RECOVER_CACHE_DIR", _CACHE)
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["MJX_RECOVER_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+from mjx_recover import experiment as ex  # noqa: E402
+from mjx_recover.robot import load_robot  # noqa: E402
+
+# 2 s episodes (100 control steps, one per sample), 8 genomes, 4 generations in chunks of 2.
+TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2)
+
+
+@pytest.fixture(scope="session")
+def robot():
+  return load_robot()
+
+
+@pytest.fixture(scope="session")
+def tiny_cfg():
+  return ex.Config(**TINY)
+
+
+@pytest.fixture(scope="session")
+def intact_evaluator(robot, tiny_cfg):
+  return ex.Evaluator(robot, tiny_cfg, "distance_x")
+
+
+class CompileCounter:
+  """Records the name of every XLA backend compilation (persistent-cache hits do not count)."""
+
+  def __init__(self):
+    self.names = []
+    jax.monitoring.register_event_duration_secs_listener(self._on_event)
+
+  def _on_event(self, event, duration, **kwargs):
+    if event == "/jax/core/compile/backend_compile_duration":
+      self.names.append(kwargs.get("fun_name", "?"))
+
+  @property
+  def count(self):
+    return len(self.names)
+
+
+@pytest.fixture(scope="session")
+def compile_counter():
+  return CompileCounter()

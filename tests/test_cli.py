@@ -1,0 +1,66 @@
+"""``python -m mjx_recover.run``: the results folder, and clear errors for bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mjx_recover import cli
+from mjx_recover import damage as dmg
+
+TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2"]
+
+
+@pytest.fixture(scope="module")
+def intact_run(tmp_path_factory):
+  out = tmp_path_factory.mktemp("run") / "intact"
+  assert cli.main(["--experiment", "intact", "--out", str(out), *TINY_ARGS]) == 0
+  return out
+
+
+def test_intact_run_writes_its_results(intact_run, robot, intact_evaluator):
+  summary = json.loads((intact_run / "summary.json").read_text())
+  assert summary["device"]["platform"] == "cpu"
+  assert summary["config"]["population"] == 8 and summary["config"]["generations"] == 4
+  assert summary["timing"]["wall_s"] >= summary["timing"]["compile_s"] > 0
+  assert summary["timing"]["env_steps_per_s"] > 0
+  # 8 initial genomes, then 4 offspring in each of 4 generations, 200 physics steps each.
+  assert summary["timing"]["env_steps"] == (8 + 4 * 4) * 200
+  intact = summary["intact"]
+  assert intact["distance_x"] >= intact["initial_best_distance_x"]
+  saved = np.load(intact_run / "intact.npz")
+  assert saved["genome"].shape == (32,) and saved["baseline_xy"].shape == (100, 2)
+  assert saved["touch"].shape == (100, 4)
+  # The reported distance is the saved genome's, re-simulated.
+  traj = intact_evaluator.simulate(dmg.stack([dmg.scenario(robot, dmg.INTACT)]), saved["genome"][None, None])
+  np.testing.assert_allclose(traj.xy[0, 0, -1, 0] - traj.start_xy[0, 0, 0], intact["distance_x"], rtol=1e-5)
+  np.testing.assert_allclose(saved["baseline_xy"][-1], intact["final_xy"], rtol=1e-6)
+  for png in ("baseline_trajectory.png", "intact_fitness.png"):
+    assert (intact_run / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_existing_results_are_refused_and_kept(intact_run, capsys):
+  before = {p.name: p.read_bytes() for p in intact_run.iterdir()}
+  assert cli.main(["--out", str(intact_run), *TINY_ARGS]) == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and "already holds results" in err[0]
+  assert {p.name: p.read_bytes() for p in intact_run.iterdir()} == before
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--population", "0"], "population must be at least 2"),
+    (["--generations", "0"], "generations must be at least 1"),
+    (["--episode-seconds", "0.5"], "needs a whole number of at least 100"),
+    (["--xml", "/nonexistent/robot.xml"], "robot MJCF not found"),
+])
+def test_bad_input_is_one_clear_line(args, message, tmp_path):
+  out = tmp_path / "out"
+  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *args],
+                        capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 2
+  lines = proc.stderr.strip().splitlines()
+  assert len(lines) == 1 and message in lines[0], proc.stderr
+  assert "Traceback" not in proc.stderr
+  assert not out.exists()

@@ -1,0 +1,75 @@
+"""Evolution of the intact gait as one batched program: reproducible, improving, compiled once."""
+
+import jax
+import numpy as np
+import pytest
+
+from mjx_recover import damage as dmg
+from mjx_recover import experiment as ex
+
+
+@pytest.fixture(scope="module")
+def evolved(robot, tiny_cfg, intact_evaluator, compile_counter):
+  """Three independent runs of the tiny configuration, with the compilations recorded."""
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  before = len(compile_counter.names)
+  jax.config.update("jax_enable_compilation_cache", False)  # count real compilations
+  try:
+    res = ex.evolve(intact_evaluator, sc, ex.run_keys(0, 1, 3, stream=0))
+    again = ex.evolve(intact_evaluator, sc, ex.run_keys(0, 1, 3, stream=0))
+  finally:
+    jax.config.update("jax_enable_compilation_cache", True)
+  return sc, res, again, compile_counter.names[before:]
+
+
+def test_generations_run_as_one_compiled_chunk(evolved, tiny_cfg):
+  sc, res, again, compiled = evolved
+  # 4 generations in chunks of 2, two experiments: the chunk ran four times, but was
+  # compiled once; the initial evaluation is the only other program with physics.
+  assert ex.chunk_length(tiny_cfg.generations, tiny_cfg.chunk) == 2
+  assert res.history.best.shape == (4, 1, 3)
+  assert compiled.count("jit(_evolve_chunk)") == 1, compiled
+  assert compiled.count("jit(_init_states)") == 1, compiled
+
+
+def test_best_never_gets_worse_and_beats_the_initial_best(evolved):
+  sc, res, _, _ = evolved
+  initial_best = res.initial_fitness.max(axis=-1)  # (1, 3)
+  best = res.history.best  # (4, 1, 3)
+  assert np.all(np.diff(best, axis=0) >= 0)
+  assert np.all(best[0] >= initial_best)
+  assert np.all(best[-1] > initial_best), (initial_best, best[-1])
+
+
+def test_runs_are_independent(evolved):
+  sc, res, _, _ = evolved
+  pop = np.asarray(res.states.population)[0]
+  assert not np.array_equal(pop[0], pop[1]) and not np.array_equal(pop[1], pop[2])
+
+
+def test_same_seed_is_bit_identical(evolved, intact_evaluator):
+  sc, res, again, _ = evolved
+  np.testing.assert_array_equal(np.asarray(again.states.population), np.asarray(res.states.population))
+  np.testing.assert_array_equal(np.asarray(again.states.fitness), np.asarray(res.states.fitness))
+  other = ex.evolve(intact_evaluator, sc, ex.run_keys(1, 1, 3, stream=0))
+  assert not np.array_equal(np.asarray(other.states.population), np.asarray(res.states.population))
+
+
+def test_fitness_is_the_simulated_distance(evolved, intact_evaluator):
+  """The GA's stored fitness equals a fresh simulation of the genome it belongs to."""
+  sc, res, _, _ = evolved
+  genomes, fitness = ex.best_of(res.states)
+  traj = intact_evaluator.simulate(sc, genomes)  # (1, 3) runs
+  np.testing.assert_allclose(traj.xy[..., -1, 0] - traj.start_xy[..., 0], fitness, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("population", 0, "population must be at least 2"),
+    ("population", 1, "population must be at least 2"),
+    ("generations", 0, "generations must be at least 1"),
+    ("generations", -3, "generations must be at least 1"),
+    ("episode_seconds", -1.0, "episode_seconds must be positive"),
+])
+def test_bad_config_is_refused(field, value, message):
+  with pytest.raises(ValueError, match=message):
+    ex.Config(**{field: value})

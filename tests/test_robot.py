@@ -1,0 +1,95 @@
+"""The robot model: names resolve, errors are clear, and MJX agrees with C MuJoCo."""
+
+import shutil
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_recover import damage as dmg
+from mjx_recover.robot import DEFAULT_XML, RobotError, description_for, load_robot
+
+# Float32 MJX against float64 C MuJoCo, same model and open-loop controls, 2 s.
+TORSO_TOL_M = 1e-4
+JOINT_TOL_RAD = 1e-3
+
+
+def test_description_resolves_to_the_right_elements(robot):
+  m = robot.mj_model
+  assert [j.number for j in robot.spec.joints] == list(range(1, 9))
+  for j, a, q in zip(robot.spec.joints, robot.actuator_ids, robot.joint_qpos):
+    assert m.actuator(a).name == j.actuator
+    assert m.jnt_qposadr[m.joint(j.name).id] == q
+    assert m.joint(j.name).bodyid[0] == m.body(j.body).id
+  assert [s.split("_", 1)[1] for s in (m.sensor(i).name for i in range(4))] == \
+      [f.site.split("_", 1)[1] for f in robot.spec.feet]
+  # Only robot-floor contacts can exist: every robot geom collides with the floor alone.
+  floor = m.geom("floor").id
+  for g in robot.collision_geoms:
+    assert m.geom_contype[g] & m.geom_conaffinity[floor]
+    assert not (m.geom_contype[g] & m.geom_conaffinity[robot.collision_geoms]).any()
+  assert len(robot.collision_geoms) == 9  # torso + 8 leg segments
+
+
+def test_upper_joints_carry_the_whole_leg(robot):
+  hip = robot.spec.joint(1)
+  knee = robot.spec.joint(5)
+  assert hip.segment == "upper" and knee.segment == "lower"
+  assert dmg.lost_joints(robot, 1) == [1, 5]
+  assert dmg.lost_joints(robot, 5) == [5]
+
+
+def test_mjx_matches_c_mujoco_open_loop(robot):
+  m = robot.mj_model
+  steps = 200  # 2 s at 10 ms
+  rng = np.random.default_rng(3)
+  ctrl = np.repeat(rng.uniform(-0.8, 0.8, (steps // 10, m.nu)), 10, axis=0)
+  d = mujoco.MjData(m)
+  mujoco.mj_forward(m, d)
+  ref = []
+  for c in ctrl:
+    d.ctrl[:] = c
+    mujoco.mj_step(m, d)
+    ref.append(d.qpos.copy())
+  ref = np.array(ref)
+
+  mx = mjx.put_model(m)
+  d0 = dmg.scenario(robot, dmg.INTACT).data0
+
+  def step(dx, c):
+    dx = mjx.step(mx, dx.replace(ctrl=c))
+    return dx, dx.qpos
+
+  _, q = jax.jit(lambda dx, c: jax.lax.scan(step, dx, c))(d0, jnp.asarray(ctrl, jnp.float32))
+  q = np.asarray(q)
+  torso_err = np.abs(q[:, :3] - ref[:, :3]).max()
+  joint_err = np.abs(q[:, robot.joint_qpos] - ref[:, robot.joint_qpos]).max()
+  assert torso_err < TORSO_TOL_M, torso_err
+  assert joint_err < JOINT_TOL_RAD, joint_err
+  # The comparison is not vacuous: the robot moved and its joints swung.
+  assert np.abs(ref[:, robot.joint_qpos]).max() > 0.3
+  assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * TORSO_TOL_M
+
+
+def test_missing_mjcf_is_a_clear_error(tmp_path):
+  with pytest.raises(RobotError, match="not found"):
+    load_robot(tmp_path / "nope.xml")
+
+
+def test_malformed_mjcf_is_a_clear_error(tmp_path):
+  bad = tmp_path / "bad.xml"
+  bad.write_text("<mujoco><worldbody><body></mujoco>")
+  shutil.copy(description_for(DEFAULT_XML), description_for(bad))
+  with pytest.raises(RobotError, match="cannot load MJCF"):
+    load_robot(bad)
+
+
+def test_mjcf_without_a_described_joint_names_it(tmp_path):
+  xml = tmp_path / "robot.xml"
+  xml.write_text(DEFAULT_XML.read_text().replace('"knee_rear_left"', '"knee_rl"'))
+  shutil.copy(description_for(DEFAULT_XML), description_for(xml))
+  with pytest.raises(RobotError, match="names joint 'knee_rear_left', which the MJCF lacks"):
+    load_robot(xml)
