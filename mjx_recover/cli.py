@@ -12,13 +12,15 @@ import pathlib
 import sys
 import time
 
+import numpy as np
+
 from mjx_recover import damage as dmg
 from mjx_recover import experiment as ex
 from mjx_recover import results as rs
 from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
-EXPERIMENTS = ("intact",)
+EXPERIMENTS = ("pipeline", "intact", "table2", "recover")
 USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ValueError, FileNotFoundError)
 
 
@@ -26,8 +28,15 @@ def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(
       prog="python -m mjx_recover.run",
       description="Evolve a quadruped gait, damage the robot, and evolve its recovery (MJX).")
-  p.add_argument("--experiment", choices=EXPERIMENTS, default="intact",
-                 help="what to run (default: %(default)s)")
+  p.add_argument("--experiment", choices=EXPERIMENTS, default="pipeline",
+                 help="pipeline (default): the intact gait, then Table 2; intact: the gait only; "
+                      "table2: the 8 amputations x --recovery-runs; recover: one --damage scenario")
+  p.add_argument("--intact", metavar="DIR",
+                 help="load the intact gait from an earlier results folder instead of evolving it")
+  p.add_argument("--damage", help="for --experiment recover: e.g. 5, knee_front_left, limp:3,weak:2:0.5")
+  p.add_argument("--recovery-runs", type=int, help="independent recovery runs per scenario (paper: 5)")
+  p.add_argument("--recovery-init", choices=ex.RECOVERY_INITS,
+                 help="recovery starts from a random population (paper) or one seeded with the intact genome")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
   p.add_argument("--overwrite", action="store_true", help="allow --out to hold earlier results")
   p.add_argument("--quick", action="store_true",
@@ -49,7 +58,7 @@ def config_from_args(args: argparse.Namespace) -> ex.Config:
   overrides = {
       "xml": args.xml, "seed": args.seed, "population": args.population,
       "generations": args.generations, "runs": args.runs, "episode_seconds": args.episode_seconds,
-      "chunk": args.chunk,
+      "chunk": args.chunk, "recovery_runs": args.recovery_runs, "recovery_init": args.recovery_init,
   }
   overrides = {k: v for k, v in overrides.items() if v is not None}
   return ex.Config.quick(**overrides) if args.quick else ex.Config(**overrides)
@@ -95,7 +104,8 @@ class ProgressBar:
     self.bar.close()
 
 
-def run_intact(robot, cfg: ex.Config, out: pathlib.Path) -> dict:
+def run_intact(robot, cfg: ex.Config, out: pathlib.Path) -> tuple[ex.Intact, dict]:
+  """Evolves the intact gait and writes its files; returns it and its summary part."""
   from mjx_recover import plots
   bar = ProgressBar("intact gait", cfg.generations)
   try:
@@ -111,7 +121,7 @@ def run_intact(robot, cfg: ex.Config, out: pathlib.Path) -> dict:
                        "distance along +X (m)", "Intact gait: best per generation",
                        path=out / "intact_fitness.png")
   print(f"intact gait: {res.distance_x:.3f} m along +X (initial best {res.initial_best_distance_x:.3f} m)")
-  return {
+  part = {
       "intact": {
           "distance_x": res.distance_x,
           "initial_best_distance_x": res.initial_best_distance_x,
@@ -124,6 +134,104 @@ def run_intact(robot, cfg: ex.Config, out: pathlib.Path) -> dict:
                  "env_steps_per_s": ev.env_steps / ev.run_s},
       "diverged_rollouts": int(ev.history.diverged.sum()),
   }
+  return ex.Intact(res.genome, res.baseline_xy, res.distance_x, res.trajectory.touch), part
+
+
+# Settings an intact gait must share with the recovery that compares against it.
+INTACT_SETTINGS = ("episode_seconds", "control_substeps", "hidden", "bias", "oscillator_hz",
+                   "touch_encoding")
+
+
+def load_intact(folder: str, cfg: ex.Config) -> tuple[ex.Intact, dict]:
+  """Loads the intact gait of an earlier results folder, checking it fits ``cfg``."""
+  path = pathlib.Path(folder)
+  try:
+    summary = rs.read_json(path / rs.SUMMARY)
+    saved = np.load(path / summary["intact"]["file"])
+    intact = ex.Intact(saved["genome"], saved["baseline_xy"], float(summary["intact"]["distance_x"]),
+                       saved["touch"])
+  except (OSError, KeyError, ValueError) as e:
+    raise rs.ResultsError(f"--intact {path}: no readable intact gait there ({e})") from None
+  for key in INTACT_SETTINGS:
+    if summary["config"].get(key) != getattr(cfg, key):
+      raise rs.ResultsError(
+          f"--intact {path} was evolved with {key}={summary['config'].get(key)!r}, but this run "
+          f"uses {getattr(cfg, key)!r}; pass the same setting or evolve a new intact gait")
+  if pathlib.Path(summary["config"]["xml"]).resolve() != pathlib.Path(cfg.xml).resolve():
+    raise rs.ResultsError(f"--intact {path} was evolved for {summary['config']['xml']}, not {cfg.xml}")
+  if intact.genome.shape != (cfg.controller.genome_size,):
+    raise rs.ResultsError(f"--intact {path}: genome of {intact.genome.size} weights, expected "
+                          f"{cfg.controller.genome_size}")
+  print(f"intact gait from {path}: {intact.distance_x:.3f} m along +X")
+  return intact, {"intact": {**summary["intact"], "loaded_from": str(path)}}
+
+
+def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: pathlib.Path,
+                 label: str) -> dict:
+  """Detects, recovers and reports the damages; writes table, arrays and plots."""
+  from mjx_recover import plots, report
+  ev = ex.Evaluator(robot, cfg, "recovery")
+  before = ex.detect(robot, cfg, intact, damages, evaluator=ev)
+  detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,
+               "false_alarm_rate": before.calibration.false_alarm_rate,
+               "detection_rate": float(np.mean([v["detected"] for v in before.scenarios])),
+               "calibration_scores": before.calibration.calibration_scores.tolist(),
+               "holdout_scores": before.calibration.holdout_scores.tolist()}
+  print(report.detection_text(detection))
+  bar = ProgressBar(label, cfg.generations)
+  try:
+    rec = ex.recover(robot, cfg, intact, damages, progress=bar, evaluator=ev,
+                     unadapted=before.trajectories)
+  finally:
+    bar.close()
+  after = ex.detect(robot, cfg, intact, damages, evaluator=ev, genomes=rec.genomes[:, 0])
+  detection["after_recovery"] = after.scenarios
+  rows = ex.table2_rows(robot, rec, intact)
+  table = report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs)
+  print(table)
+  rs.write_text(out / "table2.md", table)
+  rs.write_text(out / "table2.csv", report.table2_csv(rows))
+  rs.write_npz(out / "recovery.npz", genomes=rec.genomes, error=rec.error, distance_x=rec.distance_x,
+               xy=rec.recovered.xy, start_xy=rec.recovered.start_xy, touch=rec.recovered.touch,
+               unadapted_xy=rec.unadapted.xy, unadapted_start_xy=rec.unadapted.start_xy,
+               unadapted_touch=rec.unadapted.touch, best_error=-rec.evolve.history.best,
+               damages=np.array([d.name for d in damages]))
+  _recovery_plots(robot, cfg, intact, rec, rows, out)
+  ev_res = rec.evolve
+  return {
+      "table2": rows,
+      "detection": detection,
+      "recovery": {"runs": cfg.recovery_runs, "init": cfg.recovery_init, "file": "recovery.npz",
+                   "compile_s": ev.compile_s, "run_s": ev_res.run_s, "env_steps": ev_res.env_steps,
+                   "env_steps_per_s": ev_res.env_steps / ev_res.run_s},
+      "diverged_rollouts_recovery": int(ev_res.history.diverged.sum()),
+  }
+
+
+def _recovery_plots(robot, cfg, intact, rec, rows, out):
+  from mjx_recover import plots
+  names = [r["name"] if r["joint"] is None else f"{r['joint']}: {r['name']}" for r in rows]
+  rel = lambda t: t.xy - t.start_xy[..., None, :]  # noqa: E731
+  unadapted = rel(rec.unadapted)
+  recovered = rel(rec.recovered)
+  plots.trajectories(intact.baseline_xy, dict(zip(names, unadapted)),
+                     "Intact controller on the damaged bodies (Fig. 4b)", path=out / "fig4b_unadapted.png")
+  plots.trajectory_panels(intact.baseline_xy, dict(zip(names, recovered)),
+                          "Recovered controllers (solid) against the intact gait (dotted) (Fig. 6)",
+                          path=out / "fig6_recovered.png")
+  feet = [f.site.replace("foot_", "") for f in robot.spec.feet]
+  dt = cfg.episode.control_dt(robot.timestep)
+  for i, name in enumerate(names):
+    runs = rec.error[i]
+    best = int(np.argmin(runs))
+    plots.gait_diagrams({"intact body, intact controller": intact.touch,
+                         f"damaged ({name}), intact controller": rec.unadapted.touch[i],
+                         f"damaged ({name}), recovered controller": rec.recovered.touch[i, best]},
+                        feet, dt, seconds=min(cfg.episode_seconds, 4.0),
+                        path=out / f"fig7_gait_{rec.damages[i].name.replace(':', '_').replace(',', '+')}.png")
+  plots.fitness_curves({n: -rec.evolve.history.best[:, i] for i, n in enumerate(names)},
+                       "trajectory error to the baseline (m)", "Recovery: best per generation",
+                       path=out / "recovery_curves.png")
 
 
 def setup_compilation_cache(enabled: bool) -> str | None:
@@ -157,14 +265,33 @@ def _main(args) -> int:
   cfg = config_from_args(args)
   robot = load_robot(cfg.xml)
   cfg.episode.control_steps(robot.timestep)
+  damages = None
+  if args.experiment == "recover":
+    if not args.damage:
+      raise ValueError("--experiment recover needs --damage (e.g. --damage 5)")
+    damages = [dmg.parse(args.damage, robot)]
+    for d in damages:
+      dmg.scenario(robot, d)  # refuses an out-of-range locked angle before any work
+  elif args.damage:
+    raise ValueError("--damage goes with --experiment recover")
+  if args.intact and args.experiment == "intact":
+    raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")
+  summary = {"experiment": args.experiment, "device": device_info(), "versions": versions(),
+             "config": cfg.to_dict()}
   out = rs.choose_folder(args.out, args.experiment, args.overwrite)
   cache = setup_compilation_cache(not args.no_compile_cache)
   print(device_line())
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
-  summary = {"experiment": args.experiment, "device": device_info(), "versions": versions(),
-             "config": cfg.to_dict()}
-  if args.experiment == "intact":
-    summary.update(run_intact(robot, cfg, out))
+  if args.intact:
+    intact, part = load_intact(args.intact, cfg)
+  else:
+    intact, part = run_intact(robot, cfg, out)
+  summary.update(part)
+  rs.write_json(out / rs.SUMMARY, summary)
+  if args.experiment != "intact":
+    damages = damages or ex.amputations(robot)
+    label = "table 2" if args.experiment in ("pipeline", "table2") else f"recover {damages[0].name}"
+    summary.update(run_recovery(robot, cfg, intact, damages, out, label))
   summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0
   rs.write_json(out / rs.SUMMARY, summary)
   print(f"wrote {out / rs.SUMMARY}")

@@ -197,10 +197,18 @@ def touch_mask(robot: Robot, damage: Damage) -> np.ndarray:
   return mask
 
 
-def scenario(robot: Robot, damage: Damage) -> Scenario:
-  """The field values that make the intact model into the damaged one."""
+def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Scenario:
+  """The field values that make the intact model into the damaged one.
+
+  Args:
+    robot: the robot.
+    damage: what broke.
+    qpos: (nq,) initial pose instead of the model's (for perturbed starts).
+  """
   m = damaged_mj_model(robot, damage)
   d = mujoco.MjData(m)
+  if qpos is not None:
+    d.qpos[:] = qpos
   mujoco.mj_forward(m, d)
   fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in FIELDS}
   return Scenario(fields=fields, data0=mjx.put_data(m, d), touch_mask=touch_mask(robot, damage))

@@ -112,8 +112,13 @@ class Config:
 
   @classmethod
   def quick(cls, **changes) -> Config:
-    """A small budget that finishes in minutes on a 2-core CPU."""
-    return cls(**{"population": 16, "generations": 10, "recovery_runs": 2, "episode_seconds": 4.0,
+    """A small budget that finishes in minutes on a 2-core CPU.
+
+    Population 8: on XLA:CPU (jaxlib 0.10.2) the recovery generation program with 8
+    scenarios x 2 runs x 8 offspring never finishes (all threads idle, see the README's
+    known issues); 8 scenarios x 2 runs x 4 offspring runs.
+    """
+    return cls(**{"population": 8, "generations": 10, "recovery_runs": 2, "episode_seconds": 4.0,
                   "chunk": 5, **changes})
 
 
@@ -345,3 +350,145 @@ def evolve_intact(robot: Robot, cfg: Config, progress=None) -> IntactResult:
       evolve=res,
       compile_s=ev.compile_s,
   )
+
+
+# The paper's Table 2: joint -> (average distance, its std, performance recovery ratio).
+PAPER_TABLE2 = {
+    1: (29.388, 3.272, 0.692), 2: (30.722, 5.425, 0.723), 3: (26.182, 2.088, 0.616),
+    4: (23.477, 4.133, 0.552), 5: (17.724, 2.086, 0.417), 6: (23.805, 4.388, 0.560),
+    7: (24.475, 2.929, 0.576), 8: (17.375, 4.220, 0.409),
+}
+PAPER_INTACT_DISTANCE = 42.441
+
+
+class Intact(NamedTuple):
+  """What recovery needs of the intact gait: its controller and its baseline."""
+
+  genome: np.ndarray  # (G,)
+  baseline_xy: np.ndarray  # (samples, 2), relative to the start
+  distance_x: float
+  touch: Optional[np.ndarray] = None  # (control_steps, feet) of the intact gait, for gait diagrams
+
+
+class RecoveryResult(NamedTuple):
+  """Recovery of S damage scenarios x R runs; host arrays.
+
+  Attributes:
+    damages: the S scenarios.
+    genomes: (S, R, G) best recovered controller of every run.
+    error: (S, R) its trajectory error to the baseline (m; the paper's fitness).
+    recovered: trajectories of those controllers on their damaged bodies, (S, R, ...).
+    unadapted: the intact controller on each damaged body, (S, ...).
+    evolve: the GA's result (history best is -error).
+    compile_s: all compilation of this experiment.
+  """
+
+  damages: list
+  genomes: np.ndarray
+  error: np.ndarray
+  recovered: ro.Trajectory
+  unadapted: ro.Trajectory
+  evolve: EvolveResult
+  compile_s: float
+
+  @property
+  def distance_x(self) -> np.ndarray:
+    """(S, R) distance along +X of each recovered controller on its damaged body."""
+    return self.recovered.xy[..., -1, 0] - self.recovered.start_xy[..., 0]
+
+  @property
+  def unadapted_distance_x(self) -> np.ndarray:
+    """(S,) distance along +X of the intact controller on each damaged body."""
+    return self.unadapted.xy[..., -1, 0] - self.unadapted.start_xy[..., 0]
+
+
+def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=None,
+            evaluator: Optional[Evaluator] = None, unadapted: Optional[ro.Trajectory] = None
+            ) -> RecoveryResult:
+  """Evolves ``cfg.recovery_runs`` recoveries for each damage, all in one program.
+
+  Fitness: minus the paper's summed 100-point distance to the intact baseline.
+
+  Args:
+    unadapted: the intact controller's trajectories on these damages, if already
+      simulated (detection does); simulated here otherwise.
+  """
+  ev = evaluator or Evaluator(robot, cfg, "recovery")
+  compile_before = ev.compile_s
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+  s = len(damages)
+  baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
+  seed = intact.genome if cfg.recovery_init == "intact" else None
+  res = evolve(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
+               seed_genome=seed, progress=progress)
+  genomes, fitness = best_of(res.states)
+  recovered = ev.simulate(sc, genomes)
+  if unadapted is None:
+    unadapted = jax.tree.map(lambda a: a[:, 0], ev.simulate(sc, np.broadcast_to(
+        intact.genome, (s, 1) + intact.genome.shape)))
+  return RecoveryResult(damages=list(damages), genomes=genomes, error=-fitness, recovered=recovered,
+                        unadapted=unadapted, evolve=res, compile_s=ev.compile_s - compile_before)
+
+
+def amputations(robot: Robot) -> list:
+  """The paper's eight scenarios: joint k broken, the body below it lost."""
+  return [dmg.Damage((dmg.Fault("lost", j.number),)) for j in robot.spec.joints]
+
+
+def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]:
+  """One row per scenario, computed from the re-simulated recovered controllers."""
+  rows = []
+  for i, damage in enumerate(rec.damages):
+    joint = robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
+    paper = PAPER_TABLE2.get(joint.number) if joint and damage.faults[0].kind == "lost" else None
+    d = rec.distance_x[i]
+    rows.append({
+        "joint": joint.number if joint else None,
+        "name": joint.name if joint else damage.name,
+        "segment": joint.segment if joint else None,
+        "damage": damage.name,
+        "unadapted_distance_x": float(rec.unadapted_distance_x[i]),
+        "mean_distance_x": float(np.mean(d)),
+        "std_distance_x": float(np.std(d)),
+        "recovery_ratio": float(np.mean(d) / intact.distance_x),
+        "run_distances_x": d.tolist(),
+        "mean_trajectory_error": float(np.mean(rec.error[i])),
+        "paper_mean_distance": paper[0] if paper else None,
+        "paper_std_distance": paper[1] if paper else None,
+        "paper_recovery_ratio": paper[2] if paper else None,
+    })
+  return rows
+
+
+class DetectionResult(NamedTuple):
+  calibration: "object"  # detection.Calibration
+  scenarios: list[dict]  # one verdict per damage
+  trajectories: ro.Trajectory  # intact controller on each damage, (S, ...)
+
+
+def detect(robot: Robot, cfg: Config, intact: Intact, damages: list, det=None,
+           evaluator: Optional[Evaluator] = None, genomes: Optional[np.ndarray] = None
+           ) -> DetectionResult:
+  """Scores a controller on each damaged body against the calibrated threshold.
+
+  One batched simulation covers the damaged bodies and the perturbed intact starts.
+
+  Args:
+    genomes: (S, G) controller per damage; default the intact controller everywhere
+      (detection before recovery). Calibration always uses the intact controller.
+  """
+  from mjx_recover import detection
+  det = det or detection.DetectionConfig()
+  ev = evaluator or Evaluator(robot, cfg, "recovery")
+  pert = detection.intact_perturbations(robot, det)
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages] + pert)
+  g = np.broadcast_to(intact.genome, (len(damages) + len(pert), 1, intact.genome.size)).copy()
+  if genomes is not None:
+    g[:len(damages), 0] = genomes
+  traj = jax.tree.map(lambda a: a[:, 0], ev.simulate(sc, g))
+  scores = np.asarray(fit.trajectory_error(traj, jnp.asarray(intact.baseline_xy)))
+  scores = np.where(np.isfinite(scores), scores, np.inf)
+  cal = detection.calibrate(scores[len(damages):], det)
+  verdicts = [detection.verdict(scores[i], cal, d.name) for i, d in enumerate(damages)]
+  return DetectionResult(calibration=cal, scenarios=verdicts,
+                         trajectories=jax.tree.map(lambda a: a[:len(damages)], traj))

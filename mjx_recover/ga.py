@@ -98,7 +98,7 @@ def init_population(key: jax.Array, cfg: GAConfig) -> jax.Array:
 
 def select(population: jax.Array, fitness: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
   """Truncation selection: the ``n`` fittest genomes (P, G) -> (n, G), best first."""
-  order = jnp.argsort(-sanitize(fitness), stable=True)[:n]
+  _, order = jax.lax.top_k(sanitize(fitness), n)
   return population[order], fitness[order]
 
 

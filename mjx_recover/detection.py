@@ -1,0 +1,76 @@
+"""Fault detection: is the current trajectory too far from the intact baseline?
+
+The robot keeps its intact baseline trajectory (the paper's "intention"). Detection
+runs the current controller on the current body and scores the trajectory with the
+paper's 100-point distance (:func:`mjx_recover.fitness.trajectory_error`). A fault is
+declared when the score exceeds a threshold calibrated from the intact body's own
+variation: the intact controller on the intact body from slightly perturbed initial
+states (every hinge angle offset by up to ``joint_noise_deg``, the torso yawed by up to
+``yaw_noise_deg``), threshold = ``margin`` x the ``quantile`` of the calibration scores
+(the reflex gait is chaotic: a few perturbed starts wander far, and a threshold above
+the worst of them would hide real faults).
+The false-alarm rate is measured on a second, independent set of perturbed starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from mjx_recover import damage as dmg
+from mjx_recover.robot import Robot
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectionConfig:
+  calibration: int = 16  # perturbed intact episodes that set the threshold
+  holdout: int = 16  # independent perturbed intact episodes that measure false alarms
+  joint_noise_deg: float = 1.0
+  yaw_noise_deg: float = 1.0
+  margin: float = 1.5
+  quantile: float = 0.9
+  seed: int = 12345
+
+
+def perturbed_pose(robot: Robot, rng: np.random.Generator, cfg: DetectionConfig) -> np.ndarray:
+  """The model's initial pose with every hinge and the torso yaw slightly perturbed."""
+  q = np.array(robot.mj_model.qpos0, copy=True)
+  q[robot.joint_qpos] += np.radians(rng.uniform(-cfg.joint_noise_deg, cfg.joint_noise_deg,
+                                                robot.num_joints))
+  yaw = math.radians(rng.uniform(-cfg.yaw_noise_deg, cfg.yaw_noise_deg))
+  w, x, y, z = q[robot.root_qpos[3:7]]
+  c, s = math.cos(yaw / 2), math.sin(yaw / 2)  # (c, 0, 0, s) * (w, x, y, z)
+  q[robot.root_qpos[3:7]] = (c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w)
+  return q
+
+
+def intact_perturbations(robot: Robot, cfg: DetectionConfig) -> list[dmg.Scenario]:
+  """Calibration scenarios, then hold-out scenarios: the intact body, perturbed starts."""
+  rng = np.random.default_rng(cfg.seed)
+  return [dmg.scenario(robot, dmg.INTACT, qpos=perturbed_pose(robot, rng, cfg))
+          for _ in range(cfg.calibration + cfg.holdout)]
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+  threshold: float
+  calibration_scores: np.ndarray
+  holdout_scores: np.ndarray
+
+  @property
+  def false_alarm_rate(self) -> float:
+    return float(np.mean(self.holdout_scores > self.threshold))
+
+
+def calibrate(scores: np.ndarray, cfg: DetectionConfig) -> Calibration:
+  """Threshold from the perturbed intact scores (calibration first, then hold-out)."""
+  cal, hold = scores[:cfg.calibration], scores[cfg.calibration:]
+  return Calibration(threshold=float(cfg.margin * np.quantile(cal, cfg.quantile)), calibration_scores=cal,
+                     holdout_scores=hold)
+
+
+def verdict(score: float, calibration: Calibration, damage: str) -> dict:
+  return {"damage": damage, "score": float(score), "threshold": calibration.threshold,
+          "detected": bool(score > calibration.threshold)}

@@ -1,0 +1,121 @@
+"""Damage: parsing, traced-field overrides validated against genuinely amputated models."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_recover import damage as dmg
+
+# Batched MJX "lost segment" (float32) against the MjSpec-amputated model in C MuJoCo,
+# over 1 s. (Typically 1e-6 m at 1 s; once the torso starts hitting the floor edge-first,
+# differences grow chaotically, see benchmarks/validate_damage.py for 1-3 s.)
+AMPUTATION_TOL_M = 1e-3
+STEPS = 100  # 1 s at 10 ms
+
+
+def test_parse_names_numbers_and_kinds(robot):
+  assert dmg.parse("5", robot) == dmg.Damage((dmg.Fault("lost", 5),))
+  assert dmg.parse("knee_front_left", robot) == dmg.parse("lost:5", robot)
+  assert dmg.parse("lower_front_left", robot) == dmg.parse("5", robot)  # by segment name
+  assert dmg.parse("limp:3,weak:2:0.5", robot) == dmg.Damage(
+      (dmg.Fault("limp", 3), dmg.Fault("weak", 2, 0.5)))
+  assert dmg.parse("locked:hip_rear_left:20", robot).faults == (dmg.Fault("locked", 4, 20.0),)
+  assert dmg.parse("intact", robot) == dmg.INTACT
+
+
+@pytest.mark.parametrize("text,message", [
+    ("9", "unknown joint '9'"),
+    ("elbow", "unknown joint 'elbow'"),
+    ("weak:2", "must read weak:JOINT:FACTOR"),
+    ("limp:2:3", "must read limp:JOINT"),
+    ("weak:2:x", "is not a number"),
+])
+def test_bad_damage_is_refused(robot, text, message):
+  with pytest.raises(dmg.DamageError, match=message):
+    dmg.parse(text, robot)
+
+
+def test_locked_angle_outside_range_is_refused(robot):
+  with pytest.raises(dmg.DamageError, match="outside the joint's range"):
+    dmg.scenario(robot, dmg.parse("locked:1:80", robot))
+
+
+def test_lost_segment_fields(robot):
+  m = robot.mj_model
+  sc = dmg.scenario(robot, dmg.parse("1", robot))  # hip: the whole front-left leg
+  lost = robot.subtree_bodies("upper_front_left")
+  assert set(m.body(b).name for b in lost) == {"upper_front_left", "lower_front_left"}
+  assert np.all(sc.fields["body_mass"][lost] < 1e-5)
+  assert np.all(sc.fields["geom_margin"][np.isin(m.geom_bodyid, lost)] < -100)
+  for j in (1, 5):  # hip and the knee below it are both dead
+    assert sc.fields["actuator_gainprm"][robot.actuator_ids[j - 1], 0] == 0
+  assert sc.fields["actuator_gainprm"][robot.actuator_ids[1], 0] == m.actuator_gainprm[robot.actuator_ids[1], 0]
+  np.testing.assert_array_equal(sc.touch_mask, [0, 1, 1, 1])
+  # The derived constants follow the new masses (what makes the lost segment track the real thing).
+  assert sc.fields["body_subtreemass"][0] == pytest.approx(m.body_subtreemass[0] - 0.4, abs=1e-3)
+
+
+def _amputated_rollout(robot, damage, ctrl):
+  am = dmg.amputated_model(robot, damage)
+  keep = [robot.mj_model.actuator(am.actuator(i).name).id for i in range(am.nu)]
+  d = mujoco.MjData(am)
+  mujoco.mj_forward(am, d)
+  out = []
+  for c in ctrl:
+    d.ctrl[:] = c[keep]
+    mujoco.mj_step(am, d)
+    out.append(d.qpos[:7].copy())
+  return np.array(out)
+
+
+def test_batched_lost_segments_track_amputated_models(robot):
+  """Joint 2 (upper) and 7 (lower) in one vmapped MJX program vs MjSpec amputations."""
+  joints = [2, 7]
+  damages = [dmg.parse(str(j), robot) for j in joints] + [dmg.INTACT]
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+  rng = np.random.default_rng(7)
+  ctrl = np.repeat(rng.uniform(-0.8, 0.8, (STEPS // 10, robot.mj_model.nu)), 10, axis=0)
+  base = mjx.put_model(robot.mj_model)
+
+  def episode(s):
+    m = dmg.apply(base, s.fields)
+
+    def step(d, c):
+      d = mjx.step(m, d.replace(ctrl=c))
+      return d, d.qpos[:7]
+
+    return jax.lax.scan(step, s.data0, jnp.asarray(ctrl, jnp.float32))[1]
+
+  q = np.asarray(jax.jit(jax.vmap(episode))(sc))  # (3, STEPS, 7)
+  intact_final = q[2, -1, :3]
+  for i, j in enumerate(joints):
+    ref = _amputated_rollout(robot, damages[i], ctrl)
+    err = np.abs(q[i, :, :3] - ref[:, :3]).max()
+    assert err < AMPUTATION_TOL_M, (j, err)
+    # Not vacuous: the amputated body ends far from where the intact one does.
+    assert np.abs(ref[-1, :3] - intact_final).max() > 20 * AMPUTATION_TOL_M, j
+
+
+def test_amputated_model_deletes_subtree_actuators_and_sensor(robot):
+  am = dmg.amputated_model(robot, dmg.parse("3", robot))
+  assert am.nbody == robot.mj_model.nbody - 2
+  assert am.nu == 6 and am.nsensor == 3
+  am = dmg.amputated_model(robot, dmg.parse("7", robot))
+  assert am.nbody == robot.mj_model.nbody - 1 and am.nu == 7 and am.nsensor == 3
+
+
+def test_weak_limp_locked_fields(robot):
+  m = robot.mj_model
+  sc = dmg.scenario(robot, dmg.parse("weak:2:0.5,limp:3,locked:8:30", robot))
+  a2, a3, a8 = (robot.actuator_ids[j - 1] for j in (2, 3, 8))
+  assert sc.fields["actuator_gainprm"][a2, 0] == pytest.approx(0.5 * m.actuator_gainprm[a2, 0])
+  assert sc.fields["actuator_forcerange"][a2, 1] == pytest.approx(0.5 * m.actuator_forcerange[a2, 1])
+  assert sc.fields["actuator_gainprm"][a3, 0] == 0 and sc.fields["actuator_biasprm"][a3, 1] == 0
+  assert sc.fields["actuator_gainprm"][a8, 0] == 0
+  jid = m.joint("knee_rear_left").id
+  np.testing.assert_allclose(sc.fields["jnt_range"][jid], np.radians(30) + np.array([-1e-3, 1e-3]), atol=1e-6)
+  assert float(sc.data0.qpos[robot.joint_qpos[7]]) == pytest.approx(np.radians(30), abs=1e-6)
+  np.testing.assert_array_equal(sc.touch_mask, [1, 1, 1, 1])
