@@ -10,14 +10,46 @@ import pytest
 from mjx_recover import cli
 from mjx_recover import damage as dmg
 
-TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2"]
+TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2",
+             "--recovery-runs", "2"]
 
 
 @pytest.fixture(scope="module")
 def intact_run(tmp_path_factory):
-  out = tmp_path_factory.mktemp("run") / "intact"
-  assert cli.main(["--experiment", "intact", "--out", str(out), *TINY_ARGS]) == 0
+  """The default pipeline (intact gait, detection, Table 2) at a tiny size."""
+  out = tmp_path_factory.mktemp("run") / "pipeline"
+  assert cli.main(["--out", str(out), *TINY_ARGS]) == 0
   return out
+
+
+def test_table2_is_computed_from_the_saved_controllers(intact_run, robot, intact_evaluator):
+  summary = json.loads((intact_run / "summary.json").read_text())
+  rows = summary["table2"]
+  assert [r["joint"] for r in rows] == list(range(1, 9))
+  assert [r["segment"] for r in rows] == ["upper"] * 4 + ["lower"] * 4
+  assert rows[0]["paper_recovery_ratio"] == pytest.approx(0.692)
+  saved = np.load(intact_run / "recovery.npz")
+  assert saved["genomes"].shape == (8, 2, 32)
+  intact_distance = summary["intact"]["distance_x"]
+  for i, r in enumerate(rows):
+    d = saved["distance_x"][i]
+    assert r["mean_distance_x"] == pytest.approx(d.mean(), rel=1e-6)
+    assert r["recovery_ratio"] == pytest.approx(d.mean() / intact_distance, rel=1e-6)
+  # Re-simulate one recovered controller on its damaged body: the same distance.
+  sc = dmg.stack([dmg.scenario(robot, dmg.parse("7", robot))])
+  traj = intact_evaluator.simulate(sc, saved["genomes"][6:7, :1])
+  np.testing.assert_allclose(traj.xy[0, 0, -1, 0] - traj.start_xy[0, 0, 0], rows[6]["run_distances_x"][0],
+                             rtol=1e-4, atol=1e-5)
+  # Recovery lowered the trajectory error: the best of generation 4 beats generation 1.
+  best_error = saved["best_error"]  # (generations, 8, 2)
+  assert np.all(np.diff(best_error, axis=0) <= 0)
+  assert np.mean(best_error[-1] < best_error[0]) > 0.5
+  det = summary["detection"]
+  assert len(det["scenarios"]) == 8 and 0 <= det["false_alarm_rate"] <= 1
+  assert det["threshold"] > 0
+  for name in ("table2.md", "table2.csv", "fig4b_unadapted.png", "fig6_recovered.png",
+               "recovery_curves.png", "fig7_gait_lost_7.png"):
+    assert (intact_run / name).stat().st_size > 0
 
 
 def test_intact_run_writes_its_results(intact_run, robot, intact_evaluator):

@@ -1,0 +1,139 @@
+"""Throughput of the batched MJX rollout against a C MuJoCo process pool, one process.
+
+    python benchmarks/bench.py [--sizes 50 2000 8192 32768] [--peer-rollouts 64]
+
+Prints a table last, appends a JSON line to benchmarks/results.jsonl (or --jsonl).
+Env-steps are physics steps (one mjx.step = one mujoco.mj_step), 10 s episodes of the
+closed-loop paper controller on the intact robot, random genomes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import multiprocessing as mp
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+# Paper Table 2 workload, in rollouts: intact 50 + 300 x 25, recovery 8 x 5 x that.
+ROLLOUTS_INTACT = 50 + 300 * 25
+ROLLOUTS_TABLE2 = ROLLOUTS_INTACT + 8 * 5 * ROLLOUTS_INTACT
+
+
+def _peer_worker(args):
+  genomes, seconds = args
+  from mjx_recover import experiment as ex
+  from mjx_recover import mujoco_backend as mb
+  from mjx_recover.robot import load_robot
+  robot = load_robot()
+  cfg = ex.Config(episode_seconds=seconds)
+  from mjx_recover.rollout import Layout
+  layout = Layout.of(robot)
+  import mujoco
+  data = mujoco.MjData(robot.mj_model)
+  out = []
+  for g in genomes:
+    t = mb.rollout(robot.mj_model, g, layout=layout, controller=cfg.controller, episode=cfg.episode,
+                   data=data)
+    out.append(float(t.xy[-1, 0] - t.start_xy[0]))
+  return out
+
+
+def peer(n: int, workers: int, seconds: float) -> float:
+  """C MuJoCo env-steps/s over a pool of ``workers`` processes (fork-join, as the paper)."""
+  rng = np.random.default_rng(0)
+  genomes = rng.uniform(-1, 1, (n, 32))
+  chunks = [(genomes[i::workers], seconds) for i in range(workers)]
+  ctx = mp.get_context("spawn")
+  with ctx.Pool(workers) as pool:
+    pool.map(_peer_worker, [(genomes[:1], seconds)] * workers)  # warm up imports
+    t = time.perf_counter()
+    pool.map(_peer_worker, chunks)
+    dt = time.perf_counter() - t
+  steps = n * round(seconds / 0.01)
+  return steps / dt
+
+
+def mjx_throughput(sizes, seconds: float):
+  import jax
+  from mjx_recover import damage as dmg
+  from mjx_recover import experiment as ex
+  from mjx_recover.robot import load_robot
+  robot = load_robot()
+  cfg = ex.Config(episode_seconds=seconds)
+  ev = ex.Evaluator(robot, cfg, "distance_x")
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  run = jax.jit(ev._rollouts)
+  rows = []
+  for n in sizes:
+    g = jax.random.uniform(jax.random.key(n), (1, n, 32), minval=-1, maxval=1)
+    t = time.perf_counter()
+    exe = run.lower(sc, g).compile()
+    compile_s = time.perf_counter() - t
+    jax.block_until_ready(exe(sc, g))  # warm
+    times = []
+    for rep in range(2):
+      t = time.perf_counter()
+      jax.block_until_ready(exe(sc, g))
+      times.append(time.perf_counter() - t)
+    dt = min(times)
+    steps = n * ev.physics_steps
+    stats = jax.devices()[0].memory_stats() or {}
+    rows.append({"batch": n, "compile_s": compile_s, "run_s": dt, "steps_per_s": steps / dt,
+                 "peak_bytes": stats.get("peak_bytes_in_use")})
+    print(f"batch {n:6d}: {steps / dt:14,.0f} env-steps/s  ({dt:.3f} s/episode, compile {compile_s:.1f} s)",
+          flush=True)
+  return rows
+
+
+def main():
+  p = argparse.ArgumentParser()
+  p.add_argument("--sizes", type=int, nargs="+", default=[50, 2000, 8192, 32768])
+  p.add_argument("--seconds", type=float, default=10.0)
+  p.add_argument("--peer-rollouts", type=int, default=64)
+  p.add_argument("--workers", type=int, default=os.cpu_count())
+  p.add_argument("--jsonl", default=str(ROOT / "benchmarks" / "results.jsonl"))
+  args = p.parse_args()
+  import jax
+  import mujoco
+  rows = mjx_throughput(args.sizes, args.seconds)
+  peer_pool = peer(args.peer_rollouts, args.workers, args.seconds)
+  peer_one = peer(max(4, args.peer_rollouts // args.workers), 1, args.seconds)
+  best = max(rows, key=lambda r: r["steps_per_s"])
+  steps_per_rollout = round(args.seconds / 0.01)
+  peer_table2_s = ROLLOUTS_TABLE2 * steps_per_rollout / peer_pool
+  record = {
+      "date": datetime.datetime.now().isoformat(timespec="seconds"),
+      "device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
+      "host_cores": os.cpu_count(), "jax": jax.__version__, "mujoco": mujoco.__version__,
+      "steps_per_s": {str(r["batch"]): r["steps_per_s"] for r in rows},
+      "compile_s": {str(r["batch"]): r["compile_s"] for r in rows},
+      "peak_bytes": {str(r["batch"]): r["peak_bytes"] for r in rows},
+      "peer_steps_per_s": peer_pool, "peer_one_core_steps_per_s": peer_one,
+      "peer_workers": args.workers,
+      "peer_table2_wall_s_extrapolated": peer_table2_s,
+      "command": " ".join(sys.argv),
+  }
+  with open(args.jsonl, "a") as f:
+    f.write(json.dumps(record) + "\n")
+  print()
+  print(f"| what | env-steps/s | ratio to C pool ({args.workers} procs) |")
+  print("| --- | --- | --- |")
+  for r in rows:
+    print(f"| MJX batch {r['batch']} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / peer_pool:.1f}x |")
+  print(f"| C MuJoCo pool, {args.workers} procs | {peer_pool:,.0f} | 1.0x |")
+  print(f"| C MuJoCo, 1 proc | {peer_one:,.0f} | {peer_one / peer_pool:.2f}x (pool speedup {peer_pool / peer_one:.1f}x) |")
+  print(f"peer Table 2 workload ({ROLLOUTS_TABLE2} rollouts), extrapolated: {peer_table2_s:,.0f} s; "
+        f"best MJX batch {best['batch']}")
+
+
+if __name__ == "__main__":
+  main()
