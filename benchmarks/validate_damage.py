@@ -12,7 +12,6 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from mujoco import mjx
 
@@ -48,16 +47,8 @@ def main():
     ctrl = np.repeat(rng.uniform(-0.8, 0.8, (STEPS // 10, robot.mj_model.nu)), 10, axis=0)
     q = np.asarray(run(sc, jnp.asarray(ctrl, jnp.float32)))
     for i, d in enumerate(damages[:-1]):
-      am = dmg.amputated_model(robot, d)
-      keep = [robot.mj_model.actuator(am.actuator(k).name).id for k in range(am.nu)]
-      data = mujoco.MjData(am)
-      mujoco.mj_forward(am, data)
-      ref = []
-      for c in ctrl:
-        data.ctrl[:] = c[keep]
-        mujoco.mj_step(am, data)
-        ref.append(data.qpos[:3].copy())
-      err = np.abs(q[i] - np.array(ref)).max(axis=1)
+      ref = dmg.amputated_open_loop(robot, d, ctrl)[:, :3]
+      err = np.abs(q[i] - ref).max(axis=1)
       gap = np.abs(q[-1, -1] - ref[-1]).max()
       print(f"{d.faults[0].joint:5d} {seed:4d}  {err[99]:.2e}   {err[199]:.2e}   {err[299]:.2e}   {gap:.3f} m")
 

@@ -247,6 +247,25 @@ def amputated_model(robot: Robot, damage: Damage) -> mujoco.MjModel:
     raise RobotError(f"cannot build the amputated model for {damage.name}: {e}") from None
 
 
+def amputated_open_loop(robot: Robot, damage: Damage, ctrl: np.ndarray) -> np.ndarray:
+  """Torso free-joint qpos (T, 7) of the amputated model in C MuJoCo, for validation.
+
+  Args:
+    ctrl: (T, nu) controls of the intact model's actuators; those of deleted
+      actuators are dropped.
+  """
+  am = amputated_model(robot, damage)
+  keep = [robot.mj_model.actuator(am.actuator(i).name).id for i in range(am.nu)]
+  d = mujoco.MjData(am)
+  mujoco.mj_forward(am, d)
+  out = []
+  for c in ctrl:
+    d.ctrl[:] = c[keep]
+    mujoco.mj_step(am, d)
+    out.append(d.qpos[:7].copy())
+  return np.array(out)
+
+
 def _sites_below(robot: Robot, body: str) -> set[str]:
   m = robot.mj_model
   bodies = set(robot.subtree_bodies(body).tolist())

@@ -2,7 +2,6 @@
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
@@ -58,19 +57,6 @@ def test_lost_segment_fields(robot):
   assert sc.fields["body_subtreemass"][0] == pytest.approx(m.body_subtreemass[0] - 0.4, abs=1e-3)
 
 
-def _amputated_rollout(robot, damage, ctrl):
-  am = dmg.amputated_model(robot, damage)
-  keep = [robot.mj_model.actuator(am.actuator(i).name).id for i in range(am.nu)]
-  d = mujoco.MjData(am)
-  mujoco.mj_forward(am, d)
-  out = []
-  for c in ctrl:
-    d.ctrl[:] = c[keep]
-    mujoco.mj_step(am, d)
-    out.append(d.qpos[:7].copy())
-  return np.array(out)
-
-
 def test_batched_lost_segments_track_amputated_models(robot):
   """Joint 2 (upper) and 7 (lower) in one vmapped MJX program vs MjSpec amputations."""
   joints = [2, 7]
@@ -92,7 +78,7 @@ def test_batched_lost_segments_track_amputated_models(robot):
   q = np.asarray(jax.jit(jax.vmap(episode))(sc))  # (3, STEPS, 7)
   intact_final = q[2, -1, :3]
   for i, j in enumerate(joints):
-    ref = _amputated_rollout(robot, damages[i], ctrl)
+    ref = dmg.amputated_open_loop(robot, damages[i], ctrl)
     err = np.abs(q[i, :, :3] - ref[:, :3]).max()
     assert err < AMPUTATION_TOL_M, (j, err)
     # Not vacuous: the amputated body ends far from where the intact one does.
