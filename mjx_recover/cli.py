@@ -169,7 +169,7 @@ def load_intact(folder: str, cfg: ex.Config) -> tuple[ex.Intact, dict]:
 def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: pathlib.Path,
                  label: str) -> dict:
   """Detects, recovers and reports the damages; writes table, arrays and plots."""
-  from mjx_recover import plots, report
+  from mjx_recover import report
   ev = ex.Evaluator(robot, cfg, "recovery")
   before = ex.detect(robot, cfg, intact, damages, evaluator=ev)
   detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,

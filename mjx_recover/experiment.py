@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
-import pathlib
 import time
 from typing import Callable, NamedTuple, Optional
 
