@@ -211,9 +211,8 @@ def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: p
 def _recovery_plots(robot, cfg, intact, rec, rows, out):
   from mjx_recover import plots
   names = [r["name"] if r["joint"] is None else f"{r['joint']}: {r['name']}" for r in rows]
-  rel = lambda t: t.xy - t.start_xy[..., None, :]  # noqa: E731
-  unadapted = rel(rec.unadapted)
-  recovered = rel(rec.recovered)
+  unadapted = rec.unadapted.relative_xy
+  recovered = rec.recovered.relative_xy
   plots.trajectories(intact.baseline_xy, dict(zip(names, unadapted)),
                      "Intact controller on the damaged bodies (Fig. 4b)", path=out / "fig4b_unadapted.png")
   plots.trajectory_panels(intact.baseline_xy, dict(zip(names, recovered)),

@@ -343,7 +343,7 @@ def evolve_intact(robot: Robot, cfg: Config, progress=None) -> IntactResult:
       distance_x=float(fitness[0, r]),
       initial_best_distance_x=float(np.max(res.initial_fitness[0, r])),
       trajectory=traj,
-      baseline_xy=traj.xy - traj.start_xy,
+      baseline_xy=traj.relative_xy,
       run_distances=fitness[0],
       evolve=res,
       compile_s=ev.compile_s,
@@ -392,12 +392,12 @@ class RecoveryResult(NamedTuple):
   @property
   def distance_x(self) -> np.ndarray:
     """(S, R) distance along +X of each recovered controller on its damaged body."""
-    return self.recovered.xy[..., -1, 0] - self.recovered.start_xy[..., 0]
+    return self.recovered.displacement[..., 0]
 
   @property
   def unadapted_distance_x(self) -> np.ndarray:
     """(S,) distance along +X of the intact controller on each damaged body."""
-    return self.unadapted.xy[..., -1, 0] - self.unadapted.start_xy[..., 0]
+    return self.unadapted.displacement[..., 0]
 
 
 def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=None,

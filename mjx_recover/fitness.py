@@ -30,8 +30,7 @@ def trajectory_error(traj: Trajectory, baseline_xy: jax.Array) -> jax.Array:
     traj: trajectory with ``xy`` of shape (..., samples, 2).
     baseline_xy: (samples, 2) baseline, relative to its own start.
   """
-  rel = traj.xy - traj.start_xy[..., None, :]
-  err = jnp.sum(jnp.linalg.norm(rel - baseline_xy, axis=-1), axis=-1)
+  err = jnp.sum(jnp.linalg.norm(traj.relative_xy - baseline_xy, axis=-1), axis=-1)
   return jnp.where(traj.finite, err, jnp.nan)
 
 

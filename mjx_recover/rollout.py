@@ -118,6 +118,11 @@ class Trajectory(NamedTuple):
     """(2,) final minus initial torso (x, y)."""
     return self.xy[..., -1, :] - self.start_xy
 
+  @property
+  def relative_xy(self) -> jax.Array:
+    """(samples, 2) torso (x, y) relative to the start (how baselines are compared)."""
+    return self.xy - self.start_xy[..., None, :]
+
 
 def lowest_point(geom_xpos, geom_xmat, geom_size, geom_rbound, layout: Layout, xp=jnp):
   """Lowest world z over the collision geoms: exact for spheres, capsules and boxes.
