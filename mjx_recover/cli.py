@@ -9,11 +9,13 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import signal
 import sys
 import time
 
 import numpy as np
 
+from mjx_recover import checkpoint as ck
 from mjx_recover import damage as dmg
 from mjx_recover import experiment as ex
 from mjx_recover import results as rs
@@ -21,14 +23,22 @@ from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
 EXPERIMENTS = ("pipeline", "intact", "table2", "recover")
-USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ValueError, FileNotFoundError)
+USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ck.CheckpointError, ValueError,
+               FileNotFoundError)
+RUN_FILE = "run.json"  # what was asked for; --resume reads it
+# Flags that define a run (stored in run.json): name -> Config field, or None for run-level ones.
+RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_every": None, "video": None,
+             "xml": "xml", "seed": "seed", "population": "population", "generations": "generations",
+             "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
+             "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "backend": "backend",
+             "processes": "processes"}
 
 
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(
       prog="python -m mjx_recover.run",
       description="Evolve a quadruped gait, damage the robot, and evolve its recovery (MJX).")
-  p.add_argument("--experiment", choices=EXPERIMENTS, default="pipeline",
+  p.add_argument("--experiment", choices=EXPERIMENTS,
                  help="pipeline (default): the intact gait, then Table 2; intact: the gait only; "
                       "table2: the 8 amputations x --recovery-runs; recover: one --damage scenario")
   p.add_argument("--intact", metavar="DIR",
@@ -48,6 +58,18 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--runs", type=int, help="independent intact-gait runs (the best is kept)")
   p.add_argument("--episode-seconds", type=float)
   p.add_argument("--chunk", type=int, help="generations per compiled chunk (progress granularity)")
+  p.add_argument("--backend", choices=ex.BACKENDS,
+                 help="mjx (batched MJX), mujoco (C MuJoCo over a process pool) or auto (default: "
+                      "MJX on a GPU/TPU, C MuJoCo on a CPU, where it is faster)")
+  p.add_argument("--processes", type=int, help="C MuJoCo pool size (default: one per core)")
+  p.add_argument("--checkpoint-every", type=int, metavar="N",
+                 help=f"save a checkpoint every N generations (default {ck.DEFAULT_EVERY}; "
+                      "the last one is always saved)")
+  p.add_argument("--video", action="store_true", default=None,
+                 help="also render GIFs of the intact, damaged and recovered gaits and Fig. 8 frame "
+                      "strips (needs off-screen OpenGL: EGL or OSMesa; skipped with a warning without)")
+  p.add_argument("--resume", metavar="DIR",
+                 help="continue the interrupted run in DIR from its latest checkpoint, with its settings")
   p.add_argument("--no-compile-cache", action="store_true",
                  help="do not use JAX's persistent compilation cache (also MJX_RECOVER_NO_CACHE=1)")
   p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -55,13 +77,68 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> ex.Config:
-  overrides = {
-      "xml": args.xml, "seed": args.seed, "population": args.population,
-      "generations": args.generations, "runs": args.runs, "episode_seconds": args.episode_seconds,
-      "chunk": args.chunk, "recovery_runs": args.recovery_runs, "recovery_init": args.recovery_init,
-  }
-  overrides = {k: v for k, v in overrides.items() if v is not None}
+  overrides = {field: getattr(args, flag) for flag, field in RUN_FLAGS.items()
+               if field is not None and getattr(args, flag) is not None}
   return ex.Config.quick(**overrides) if args.quick else ex.Config(**overrides)
+
+
+def resume_args(args: argparse.Namespace) -> tuple[argparse.Namespace, ex.Config]:
+  """The stored run of ``--resume DIR``, refusing flags that conflict with it."""
+  folder = pathlib.Path(args.resume)
+  if not folder.is_dir():
+    raise rs.ResultsError(f"--resume {folder}: no such folder")
+  try:
+    stored = rs.read_json(folder / RUN_FILE)
+    cfg = ex.Config.from_dict(stored["config"])
+  except (OSError, KeyError, ValueError, TypeError) as e:
+    raise rs.ResultsError(f"--resume {folder}: not a readable mjx_recover run ({RUN_FILE}: {e})") from None
+  if args.quick:
+    raise ValueError("--resume takes its settings from the run; drop --quick")
+  if args.out is not None and pathlib.Path(args.out).resolve() != folder.resolve():
+    raise ValueError(f"--resume writes into {folder}; drop --out")
+  conflicts = []
+  for flag, field in RUN_FLAGS.items():
+    given = getattr(args, flag)
+    saved = stored.get(flag) if field is None else getattr(cfg, field)
+    if given is not None and given != saved:
+      conflicts.append(f"--{flag.replace('_', '-')} {given} (the run has {saved!r})")
+  if conflicts:
+    raise ValueError(f"--resume {folder} continues with its stored settings; conflicting: "
+                     + "; ".join(conflicts))
+  for flag, field in RUN_FLAGS.items():
+    if field is None:
+      setattr(args, flag, stored.get(flag))
+  if not any((folder / ck.FOLDER).glob("*/*")):
+    raise ck.CheckpointError(f"--resume {folder}: no checkpoint there (the run stopped before its "
+                             "first one); start it again with --out and --overwrite")
+  return args, cfg
+
+
+class StopRequest:
+  """SIGINT/SIGTERM handler: the first asks the run to stop after the current chunk
+  (it then checkpoints and exits); a second one stops at once."""
+
+  def __init__(self):
+    self.signum = None
+    self._previous = {}
+
+  def install(self):
+    for sig in (signal.SIGINT, signal.SIGTERM):
+      self._previous[sig] = signal.signal(sig, self._handle)
+
+  def uninstall(self):
+    for sig, handler in self._previous.items():
+      signal.signal(sig, handler)
+
+  def _handle(self, signum, frame):
+    if self.signum is not None:
+      raise KeyboardInterrupt
+    self.signum = signum
+    print(f"\n{signal.Signals(signum).name}: stopping after the current chunk and writing a checkpoint "
+          "(signal again to stop at once)", file=sys.stderr)
+
+  def __call__(self) -> bool:
+    return self.signum is not None
 
 
 def device_line() -> str:
@@ -104,14 +181,22 @@ class ProgressBar:
     self.bar.close()
 
 
-def run_intact(robot, cfg: ex.Config, out: pathlib.Path) -> tuple[ex.Intact, dict]:
+def checkpoints(out: pathlib.Path, phase: str, cfg: ex.Config, every: int | None, **meta) -> ck.Checkpoints:
+  return ck.Checkpoints(out, phase, {"phase": phase, "config": cfg.to_dict(), **meta},
+                        every=every or ck.DEFAULT_EVERY)
+
+
+def run_intact(robot, cfg: ex.Config, out: pathlib.Path, every=None, stop=None) -> tuple[ex.Intact, dict]:
   """Evolves the intact gait and writes its files; returns it and its summary part."""
   from mjx_recover import plots
   bar = ProgressBar("intact gait", cfg.generations)
   try:
-    res = ex.evolve_intact(robot, cfg, progress=bar)
+    res = ex.evolve_intact(robot, cfg, progress=bar, checkpoints=checkpoints(out, "intact", cfg, every),
+                           should_stop=stop)
   finally:
     bar.close()
+  if res.evolve.resumed_from:
+    print(f"intact gait: resumed from the checkpoint of generation {res.evolve.resumed_from}")
   ev = res.evolve
   rs.write_npz(out / rs.INTACT, genome=res.genome, baseline_xy=res.baseline_xy, xy=res.trajectory.xy,
                start_xy=res.trajectory.start_xy, touch=res.trajectory.touch,
@@ -130,6 +215,7 @@ def run_intact(robot, cfg: ex.Config, out: pathlib.Path) -> tuple[ex.Intact, dic
           "min_height": float(res.trajectory.min_height),
           "file": rs.INTACT,
       },
+      "resumed_from": ev.resumed_from,
       "timing": {"compile_s": res.compile_s, "run_s": ev.run_s, "env_steps": ev.env_steps,
                  "env_steps_per_s": ev.env_steps / ev.run_s},
       "diverged_rollouts": int(ev.history.diverged.sum()),
@@ -167,10 +253,44 @@ def load_intact(folder: str, cfg: ex.Config) -> tuple[ex.Intact, dict]:
 
 
 def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: pathlib.Path,
-                 label: str) -> dict:
-  """Detects, recovers and reports the damages; writes table, arrays and plots."""
+                 label: str, every=None, stop=None, video=False) -> dict:
+  """Detects, recovers and reports the damages; writes table, arrays, plots (and videos)."""
+  with ex.make_evaluator(robot, cfg, "recovery") as ev:
+    return _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video)
+
+
+VIDEO_SECONDS, VIDEO_FPS = 4.0, 10.0
+
+
+def write_videos(robot, cfg: ex.Config, intact: ex.Intact, rec, out: pathlib.Path) -> None:
+  """GIFs of the intact gait, and per damage of the intact and the best recovered
+  controller on the damaged body, with a Fig. 8 strip; a warning if GL is missing."""
+  from mjx_recover import render
+  seconds = min(VIDEO_SECONDS, cfg.episode_seconds)
+
+  def film(damage, genome):
+    return render.frames(robot, damage, genome, cfg.controller, cfg.episode, fps=VIDEO_FPS, seconds=seconds)
+
+  try:
+    gait = film(dmg.INTACT, intact.genome)
+  except render.RenderError as e:
+    print(f"warning: no videos: {e}", file=sys.stderr)
+    return
+  render.write_gif(out / "video_intact.gif", gait, VIDEO_FPS)
+  for i, damage in enumerate(rec.damages if rec is not None else []):
+    tag = damage.name.replace(":", "_").replace(",", "+")
+    damaged = film(damage, intact.genome)
+    recovered = film(damage, rec.genomes[i, int(np.argmin(rec.error[i]))])
+    render.write_gif(out / f"video_damaged_{tag}.gif", damaged, VIDEO_FPS)
+    render.write_gif(out / f"video_recovered_{tag}.gif", recovered, VIDEO_FPS)
+    render.strips_png(out / f"fig8_frames_{tag}.png", {
+        "intact body, intact controller": gait, f"{damage.name}, intact controller": damaged,
+        f"{damage.name}, recovered controller": recovered})
+  print(f"videos: {out}/video_*.gif, fig8_frames_*.png")
+
+
+def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video) -> dict:
   from mjx_recover import report
-  ev = ex.Evaluator(robot, cfg, "recovery")
   before = ex.detect(robot, cfg, intact, damages, evaluator=ev)
   detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,
                "false_alarm_rate": before.calibration.false_alarm_rate,
@@ -181,9 +301,13 @@ def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: p
   bar = ProgressBar(label, cfg.generations)
   try:
     rec = ex.recover(robot, cfg, intact, damages, progress=bar, evaluator=ev,
-                     unadapted=before.trajectories)
+                     unadapted=before.trajectories, should_stop=stop,
+                     checkpoints=checkpoints(out, "recovery", cfg, every,
+                                             damages=[d.name for d in damages]))
   finally:
     bar.close()
+  if rec.evolve.resumed_from:
+    print(f"{label}: resumed from the checkpoint of generation {rec.evolve.resumed_from}")
   after = ex.detect(robot, cfg, intact, damages, evaluator=ev, genomes=rec.genomes[:, 0])
   detection["after_recovery"] = after.scenarios
   rows = ex.table2_rows(robot, rec, intact)
@@ -197,11 +321,14 @@ def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: p
                unadapted_touch=rec.unadapted.touch, best_error=-rec.evolve.history.best,
                damages=np.array([d.name for d in damages]))
   _recovery_plots(robot, cfg, intact, rec, rows, out)
+  if video:
+    write_videos(robot, cfg, intact, rec, out)
   ev_res = rec.evolve
   return {
       "table2": rows,
       "detection": detection,
       "recovery": {"runs": cfg.recovery_runs, "init": cfg.recovery_init, "file": "recovery.npz",
+                   "resumed_from": rec.evolve.resumed_from,
                    "compile_s": ev.compile_s, "run_s": ev_res.run_s, "env_steps": ev_res.env_steps,
                    "env_steps_per_s": ev_res.env_steps / ev_res.run_s},
       "diverged_rollouts_recovery": int(ev_res.history.diverged.sum()),
@@ -247,21 +374,44 @@ def setup_compilation_cache(enabled: bool) -> str | None:
 
 def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
+  stop = StopRequest()
+  stop.install()
   try:
-    return _main(args)
+    return _main(args, stop)
   except USER_ERRORS as e:
     if args.debug:
       raise
     print(f"error: {e}", file=sys.stderr)
     return 2
+  except ex.Interrupted as e:
+    print(f"interrupted: {e}; checkpoint in {args.out}/{ck.FOLDER}. Resume with:\n"
+          f"  python -m mjx_recover.run --resume {args.out}", file=sys.stderr)
+    return 128 + (stop.signum or signal.SIGINT)
   except KeyboardInterrupt:
-    print("interrupted", file=sys.stderr)
+    print("interrupted (no checkpoint of the current chunk)", file=sys.stderr)
     return 130
+  finally:
+    stop.uninstall()
 
 
-def _main(args) -> int:
+def backend_line(cfg: ex.Config) -> str:
+  backend = ex.resolve_backend(cfg.backend)
+  if backend == "mujoco":
+    why = "no accelerator: C MuJoCo is faster on CPU" if cfg.backend == "auto" else "asked for"
+    return f"backend: mujoco (C MuJoCo over {cfg.processes or os.cpu_count()} processes; {why})"
+  return "backend: mjx (batched MuJoCo MJX)"
+
+
+def _main(args, stop: StopRequest) -> int:
   t0 = time.perf_counter()
-  cfg = config_from_args(args)
+  if args.resume:
+    args, cfg = resume_args(args)
+    args.out = args.resume
+  else:
+    args.experiment = args.experiment or "pipeline"
+    cfg = config_from_args(args)
+  if args.checkpoint_every is not None and args.checkpoint_every < 1:
+    raise ValueError(f"--checkpoint-every must be at least 1, got {args.checkpoint_every}")
   robot = load_robot(cfg.xml)
   cfg.episode.control_steps(robot.timestep)
   damages = None
@@ -276,21 +426,31 @@ def _main(args) -> int:
   if args.intact and args.experiment == "intact":
     raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")
   summary = {"experiment": args.experiment, "device": device_info(), "versions": versions(),
-             "config": cfg.to_dict()}
-  out = rs.choose_folder(args.out, args.experiment, args.overwrite)
+             "backend": ex.resolve_backend(cfg.backend), "config": cfg.to_dict()}
+  if args.resume:
+    out = pathlib.Path(args.resume)
+  else:
+    out = rs.choose_folder(args.out, args.experiment, args.overwrite)
+    args.out = str(out)
+    rs.write_json(out / RUN_FILE, {**{flag: getattr(args, flag) for flag, field in RUN_FLAGS.items()
+                                      if field is None}, "config": cfg.to_dict()})
   cache = setup_compilation_cache(not args.no_compile_cache)
   print(device_line())
+  print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
   if args.intact:
     intact, part = load_intact(args.intact, cfg)
   else:
-    intact, part = run_intact(robot, cfg, out)
+    intact, part = run_intact(robot, cfg, out, args.checkpoint_every, stop)
   summary.update(part)
   rs.write_json(out / rs.SUMMARY, summary)
+  if args.experiment == "intact" and args.video:
+    write_videos(robot, cfg, intact, None, out)
   if args.experiment != "intact":
     damages = damages or ex.amputations(robot)
     label = "table 2" if args.experiment in ("pipeline", "table2") else f"recover {damages[0].name}"
-    summary.update(run_recovery(robot, cfg, intact, damages, out, label))
+    summary.update(run_recovery(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop,
+                                args.video))
   summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0
   rs.write_json(out / rs.SUMMARY, summary)
   print(f"wrote {out / rs.SUMMARY}")

@@ -9,7 +9,9 @@ compares with (the paper's fork-join cluster, done today). Host-side and sequent
 
 from __future__ import annotations
 
-from typing import Optional
+import copy
+import os
+from typing import Callable, Optional
 
 import mujoco
 import numpy as np
@@ -21,7 +23,8 @@ from mjx_recover.rollout import EpisodeConfig, Layout, Trajectory, lowest_point
 def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
             controller: ctl.ControllerConfig, episode: EpisodeConfig,
             touch_mask: Optional[np.ndarray] = None, record_touch: bool = False,
-            data: Optional[mujoco.MjData] = None) -> Trajectory:
+            data: Optional[mujoco.MjData] = None,
+            on_control_step: Optional[Callable[[int, mujoco.MjData], None]] = None) -> Trajectory:
   """Runs one closed-loop episode in C MuJoCo.
 
   Args:
@@ -31,6 +34,8 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
     touch_mask: (F,) 0.0 for a foot whose sensor reads "no touch".
     record_touch: also return the touch state of every control step.
     data: scratch MjData to reuse (reset here); a new one if None.
+    on_control_step: called as ``f(k, data)`` before control step k and after the last
+      (k = steps), e.g. to render frames.
 
   Returns:
     The trajectory, NumPy arrays, float64.
@@ -52,21 +57,120 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
 
   start = d.qpos[root_xy].copy()
   low = low_now()
+  bad_ctrl = False
   xy = np.empty((episode.samples, 2))
-  touches = np.empty((steps, len(touch_adr)), bool) if record_touch else None
+  touches = np.zeros((steps, len(touch_adr)), bool) if record_touch else None
   for k in range(steps):
+    if on_control_step is not None:
+      on_control_step(k, d)
     touch = ctl.encode_touch(d.sensordata[touch_adr] * mask, controller, xp=np)
     if record_touch:
       touches[k] = touch > 0
     out = ctl.network(genome, touch, d.time, controller, xp=np)
-    d.ctrl[actuators] = ctl.targets(out, ctrl_range)
+    ctrl = ctl.targets(out, ctrl_range)
+    if not np.isfinite(ctrl).all():  # C MuJoCo would zero it; in MJX it poisons the state
+      bad_ctrl = True
+      break
+    d.ctrl[actuators] = ctrl
     for _ in range(episode.control_substeps):
       mujoco.mj_step(model, d)
     low = min(low, low_now())
     if (k + 1) % per_sample == 0:
       xy[(k + 1) // per_sample - 1] = d.qpos[root_xy]
-  # C MuJoCo resets the state when it meets a bad acceleration; count that as diverged.
+  if on_control_step is not None and not bad_ctrl:
+    on_control_step(steps, d)
+  # C MuJoCo resets the state when it meets a bad acceleration; count that as diverged,
+  # as a non-finite control is (MJX would carry the NaN into the state).
   reset = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
-  finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and not reset)
+  finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and not reset and not bad_ctrl)
+  if bad_ctrl:
+    xy[:] = np.nan
   return Trajectory(xy=xy, start_xy=start, touch=touches, min_height=np.float64(low),
                     finite=np.bool_(finite))
+
+
+def scenario_model(base: mujoco.MjModel, fields: dict, qpos: np.ndarray) -> tuple[mujoco.MjModel, np.ndarray]:
+  """A copy of ``base`` with one scenario's field values (those the MJX model gets).
+
+  The fields already hold what ``mj_setConst`` derived for the damaged body, so no
+  recompute is needed; ``qpos`` is the scenario's initial pose.
+  """
+  m = copy.deepcopy(base)
+  for name, value in fields.items():
+    getattr(m, name)[...] = np.asarray(value, np.float64).reshape(getattr(m, name).shape)
+  m.qpos0[:] = qpos
+  return m, np.asarray(qpos, np.float64)
+
+
+# Per-process state of a pool worker: the robot's model and the episode settings.
+_WORKER: dict = {}
+
+
+def _init_worker(xml: str, controller: ctl.ControllerConfig, episode: EpisodeConfig):
+  import signal
+  signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (it checkpoints)
+  from mjx_recover.robot import load_robot
+  robot = load_robot(xml)
+  _WORKER.update(model=robot.mj_model, layout=Layout.of(robot), controller=controller,
+                 episode=episode, models={})
+
+
+def _run_block(task) -> list[Trajectory]:
+  """Episodes of a block of genomes on one scenario, inside a pool worker."""
+  key, fields, qpos, mask, genomes, record_touch = task
+  w = _WORKER
+  if key not in w["models"]:
+    m, _ = scenario_model(w["model"], fields, qpos)
+    w["models"] = {key: (m, mujoco.MjData(m))}  # one scenario at a time is enough
+  m, d = w["models"][key]
+  return [rollout(m, g, layout=w["layout"], controller=w["controller"], episode=w["episode"],
+                  touch_mask=mask, record_touch=record_touch, data=d) for g in genomes]
+
+
+class Pool:
+  """Closed-loop episodes in C MuJoCo over a pool of processes, batched like MJX's.
+
+  ``rollouts`` takes the same stacked :class:`~mjx_recover.damage.Scenario` and the
+  same ``(S, ..., G)`` genomes as the MJX evaluator and returns the same
+  :class:`Trajectory` with the same axes: the GA does not know which engine ran.
+  Workers are started with ``spawn`` (JAX's threads do not survive ``fork``), so a
+  script that uses it needs the usual ``if __name__ == "__main__":`` guard.
+  """
+
+  def __init__(self, xml: str, controller: ctl.ControllerConfig, episode: EpisodeConfig,
+               processes: Optional[int] = None):
+    import multiprocessing as mp
+    self.processes = processes or os.cpu_count() or 1
+    self._pool = mp.get_context("spawn").Pool(
+        self.processes, initializer=_init_worker, initargs=(str(xml), controller, episode))
+
+  def rollouts(self, scenarios, genomes: np.ndarray, record_touch: bool = False) -> Trajectory:
+    genomes = np.asarray(genomes, np.float64)
+    s = genomes.shape[0]
+    batch = genomes.shape[1:-1]
+    flat = genomes.reshape(s, -1, genomes.shape[-1])
+    n = flat.shape[1]
+    block = max(1, -(-s * n // (4 * self.processes)))
+    fields = {k: np.asarray(v) for k, v in scenarios.fields.items()}
+    qpos = np.asarray(scenarios.data0.qpos)
+    masks = np.asarray(scenarios.touch_mask)
+    tasks = []
+    for i in range(s):
+      f_i = {k: v[i] for k, v in fields.items()}
+      key = hash(b"".join(v.tobytes() for v in f_i.values()) + qpos[i].tobytes() + masks[i].tobytes())
+      for j in range(0, n, block):
+        tasks.append((key, f_i, qpos[i], masks[i], flat[i, j:j + block], record_touch))
+    trajs = [t for block_out in self._pool.map(_run_block, tasks) for t in block_out]
+    stacked = Trajectory(*(None if trajs[0][k] is None else np.stack([t[k] for t in trajs])
+                           for k in range(len(Trajectory._fields))))
+    return Trajectory(*(None if a is None else a.reshape((s,) + batch + a.shape[1:]) for a in stacked))
+
+  def close(self):
+    self._pool.terminate()
+    self._pool.join()
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()

@@ -147,7 +147,8 @@ def lowest_point(geom_xpos, geom_xmat, geom_size, geom_rbound, layout: Layout, x
 
 def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Layout,
             controller: ctl.ControllerConfig, episode: EpisodeConfig, timestep: float,
-            touch_mask: Optional[jax.Array] = None, record_touch: bool = False) -> Trajectory:
+            touch_mask: Optional[jax.Array] = None, record_touch: bool = False, unroll: int = 1
+            ) -> Trajectory:
   """Runs one closed-loop episode.
 
   Args:
@@ -160,6 +161,9 @@ def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Lay
     timestep: the model's timestep (static; fixes the number of steps).
     touch_mask: (F,) 1.0 for a working sensor, 0.0 for one that reads "no touch".
     record_touch: also return the touch state of every control step.
+    unroll: control steps per iteration of the compiled loop (``lax.scan``'s unroll;
+      above 1 the physics substeps of a control step are unrolled too). A performance
+      knob: fewer loop iterations, a bigger program.
 
   Returns:
     The trajectory.
@@ -180,12 +184,12 @@ def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Lay
     touch = ctl.encode_touch(d.sensordata[touch_adr] * mask, controller)
     out = ctl.network(genome, touch, d.time, controller)
     d = d.replace(ctrl=d.ctrl.at[actuators].set(ctl.targets(out, ctrl_range)))
-    d, _ = jax.lax.scan(physics_step, d, None, length=episode.control_substeps)
+    d, _ = jax.lax.scan(physics_step, d, None, length=episode.control_substeps, unroll=unroll > 1)
     low = jnp.minimum(low, lowest_point(d.geom_xpos, d.geom_xmat, model.geom_size, model.geom_rbound, layout))
     return (d, low), (touch > 0 if record_touch else None)
 
   def sample(carry, _):
-    carry, touch = jax.lax.scan(control_step, carry, None, length=per_sample)
+    carry, touch = jax.lax.scan(control_step, carry, None, length=per_sample, unroll=unroll)
     return carry, (carry[0].qpos[root_xy], touch)
 
   low0 = lowest_point(data0.geom_xpos, data0.geom_xmat, model.geom_size, model.geom_rbound, layout)

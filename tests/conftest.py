@@ -23,6 +23,8 @@ from mjx_recover.robot import load_robot  # noqa: E402
 
 # 2 s episodes (100 control steps, one per sample), 8 genomes, 4 generations in chunks of 2.
 TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2)
+TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2",
+             "--recovery-runs", "2", "--checkpoint-every", "2"]
 
 
 @pytest.fixture(scope="session")
@@ -33,6 +35,18 @@ def robot():
 @pytest.fixture(scope="session")
 def tiny_cfg():
   return ex.Config(**TINY)
+
+
+@pytest.fixture(scope="session")
+def pipeline_run(tmp_path_factory):
+  """The default pipeline (intact gait, detection, Table 2) at a tiny size, uninterrupted.
+
+  On this CPU-only machine the default backend is C MuJoCo (the process pool).
+  """
+  from mjx_recover import cli
+  out = tmp_path_factory.mktemp("run") / "pipeline"
+  assert cli.main(["--out", str(out), *TINY_ARGS]) == 0
+  return out
 
 
 @pytest.fixture(scope="session")

@@ -6,23 +6,31 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import TINY, TINY_ARGS
 
 from mjx_recover import cli
 from mjx_recover import damage as dmg
-
-TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2",
-             "--recovery-runs", "2"]
+from mjx_recover import experiment as ex
+from mjx_recover import mujoco_backend as mb
+from mjx_recover.rollout import Layout
 
 
 @pytest.fixture(scope="module")
-def intact_run(tmp_path_factory):
-  """The default pipeline (intact gait, detection, Table 2) at a tiny size."""
-  out = tmp_path_factory.mktemp("run") / "pipeline"
-  assert cli.main(["--out", str(out), *TINY_ARGS]) == 0
-  return out
+def intact_run(pipeline_run):
+  return pipeline_run
 
 
-def test_table2_is_computed_from_the_saved_controllers(intact_run, robot, intact_evaluator):
+def c_distance(robot, damage: str, genome) -> float:
+  """Distance along +X of ``genome`` on the damaged body, re-simulated in C MuJoCo."""
+  cfg = ex.Config(**TINY)
+  sc = dmg.scenario(robot, dmg.parse(damage, robot))
+  m, _ = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  traj = mb.rollout(m, genome, layout=Layout.of(robot), controller=cfg.controller,
+                    episode=cfg.episode, touch_mask=sc.touch_mask)
+  return float(traj.displacement[0])
+
+
+def test_table2_is_computed_from_the_saved_controllers(intact_run, robot):
   summary = json.loads((intact_run / "summary.json").read_text())
   rows = summary["table2"]
   assert [r["joint"] for r in rows] == list(range(1, 9))
@@ -35,11 +43,11 @@ def test_table2_is_computed_from_the_saved_controllers(intact_run, robot, intact
     d = saved["distance_x"][i]
     assert r["mean_distance_x"] == pytest.approx(d.mean(), rel=1e-6)
     assert r["recovery_ratio"] == pytest.approx(d.mean() / intact_distance, rel=1e-6)
-  # Re-simulate one recovered controller on its damaged body: the same distance.
-  sc = dmg.stack([dmg.scenario(robot, dmg.parse("7", robot))])
-  traj = intact_evaluator.simulate(sc, saved["genomes"][6:7, :1])
-  np.testing.assert_allclose(traj.xy[0, 0, -1, 0] - traj.start_xy[0, 0, 0], rows[6]["run_distances_x"][0],
-                             rtol=1e-4, atol=1e-5)
+  # Re-simulate one recovered controller on its damaged body (the run's backend, C
+  # MuJoCo on this CPU machine): the same distance.
+  assert summary["backend"] == "mujoco"
+  np.testing.assert_allclose(c_distance(robot, "7", saved["genomes"][6, 0]), rows[6]["run_distances_x"][0],
+                             rtol=1e-5, atol=1e-6)
   # Recovery lowered the trajectory error: the best of generation 4 beats generation 1.
   best_error = saved["best_error"]  # (generations, 8, 2)
   assert np.all(np.diff(best_error, axis=0) <= 0)
@@ -52,7 +60,7 @@ def test_table2_is_computed_from_the_saved_controllers(intact_run, robot, intact
     assert (intact_run / name).stat().st_size > 0
 
 
-def test_intact_run_writes_its_results(intact_run, robot, intact_evaluator):
+def test_intact_run_writes_its_results(intact_run, robot):
   summary = json.loads((intact_run / "summary.json").read_text())
   assert summary["device"]["platform"] == "cpu"
   assert summary["config"]["population"] == 8 and summary["config"]["generations"] == 4
@@ -66,19 +74,18 @@ def test_intact_run_writes_its_results(intact_run, robot, intact_evaluator):
   assert saved["genome"].shape == (32,) and saved["baseline_xy"].shape == (100, 2)
   assert saved["touch"].shape == (100, 4)
   # The reported distance is the saved genome's, re-simulated.
-  traj = intact_evaluator.simulate(dmg.stack([dmg.scenario(robot, dmg.INTACT)]), saved["genome"][None, None])
-  np.testing.assert_allclose(traj.xy[0, 0, -1, 0] - traj.start_xy[0, 0, 0], intact["distance_x"], rtol=1e-5)
+  np.testing.assert_allclose(c_distance(robot, "intact", saved["genome"]), intact["distance_x"], rtol=1e-5)
   np.testing.assert_allclose(saved["baseline_xy"][-1], intact["final_xy"], rtol=1e-6)
   for png in ("baseline_trajectory.png", "intact_fitness.png"):
     assert (intact_run / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_existing_results_are_refused_and_kept(intact_run, capsys):
-  before = {p.name: p.read_bytes() for p in intact_run.iterdir()}
+  before = {p: p.read_bytes() for p in intact_run.rglob("*") if p.is_file()}
   assert cli.main(["--out", str(intact_run), *TINY_ARGS]) == 2
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "already holds results" in err[0]
-  assert {p.name: p.read_bytes() for p in intact_run.iterdir()} == before
+  assert {p: p.read_bytes() for p in intact_run.rglob("*") if p.is_file()} == before
 
 
 @pytest.mark.parametrize("args,message", [

@@ -12,24 +12,29 @@ from mjx_recover import experiment as ex
 def evolved(robot, tiny_cfg, intact_evaluator, compile_counter):
   """Three independent runs of the tiny configuration, with the compilations recorded."""
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
-  before = len(compile_counter.names)
   jax.config.update("jax_enable_compilation_cache", False)  # count real compilations
   try:
+    first = len(compile_counter.names)
     res = ex.evolve(intact_evaluator, sc, ex.run_keys(0, 1, 3, stream=0))
+    second = len(compile_counter.names)
     again = ex.evolve(intact_evaluator, sc, ex.run_keys(0, 1, 3, stream=0))
   finally:
     jax.config.update("jax_enable_compilation_cache", True)
-  return sc, res, again, compile_counter.names[before:]
+  names = compile_counter.names
+  return sc, res, again, (names[first:second], names[second:])
 
 
-def test_generations_run_as_one_compiled_chunk(evolved, tiny_cfg):
-  sc, res, again, compiled = evolved
-  # 4 generations in chunks of 2, two experiments: the chunk ran four times, but was
-  # compiled once; the initial evaluation is the only other program with physics.
+def test_generations_run_as_one_compiled_chunk(evolved, tiny_cfg, intact_evaluator):
+  sc, res, again, (compiled_first, compiled_again) = evolved
+  # 4 generations in chunks of 2, two experiments: the chunk ran four times but exists
+  # once (the first experiment compiled it unless an earlier test of this session had);
+  # the initial evaluation is the only other program with physics.
   assert ex.chunk_length(tiny_cfg.generations, tiny_cfg.chunk) == 2
   assert res.history.best.shape == (4, 1, 3)
-  assert compiled.count("jit(_evolve_chunk)") == 1, compiled
-  assert compiled.count("jit(_init_states)") == 1, compiled
+  assert compiled_first.count("jit(_evolve_chunk)") <= 1, compiled_first
+  assert compiled_again == [], compiled_again
+  programs = [key[0] for key in intact_evaluator._executables]
+  assert programs.count(intact_evaluator._evolve) == 1 and programs.count(intact_evaluator._init) == 1
 
 
 def test_best_never_gets_worse_and_beats_the_initial_best(evolved):

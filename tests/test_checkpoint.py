@@ -1,0 +1,164 @@
+"""Checkpoints: a killed run resumes bit for bit; bad resume folders are refused cleanly."""
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+from conftest import TINY, TINY_ARGS
+
+from mjx_recover import checkpoint as ck
+from mjx_recover import experiment as ex
+
+# Everything in summary.json but the clock.
+RESULTS = ("intact", "table2", "detection", "diverged_rollouts", "diverged_rollouts_recovery", "config")
+
+
+def start(out, *extra):
+  return subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *TINY_ARGS, *extra],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_for(path, proc, timeout=300):
+  t = time.monotonic()
+  while not path.exists():
+    assert proc.poll() is None, proc.communicate()[0][-2000:]
+    assert time.monotonic() - t < timeout, f"{path} never appeared"
+    time.sleep(0.02)
+
+
+def resume(out):
+  return subprocess.run([sys.executable, "-m", "mjx_recover.run", "--resume", str(out)],
+                        capture_output=True, text=True, timeout=600)
+
+
+def assert_same_results(a, b):
+  sa, sb = (json.loads((p / "summary.json").read_text()) for p in (a, b))
+  for key in RESULTS:
+    assert sa[key] == sb[key], key
+  for name in ("intact.npz", "recovery.npz"):
+    x, y = np.load(a / name), np.load(b / name)
+    assert x.files == y.files
+    for k in x.files:
+      np.testing.assert_array_equal(x[k], y[k], err_msg=f"{name}:{k}")
+  for phase in ("intact", "recovery"):  # the final populations, fitnesses and keys
+    final = str(TINY["generations"])
+    x, y = (ocp.StandardCheckpointer().restore((p / ck.FOLDER / phase / final / "state").absolute())
+            for p in (a, b))
+    for k in x:
+      np.testing.assert_array_equal(np.asarray(x[k]), np.asarray(y[k]), err_msg=f"{phase}:{k}")
+
+
+def test_sigkill_mid_recovery_then_resume_is_bit_identical(pipeline_run, tmp_path):
+  out = tmp_path / "killed"
+  proc = start(out)
+  wait_for(out / ck.FOLDER / "recovery" / "2", proc)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  assert not (out / "table2.md").exists()  # it really was killed before the end
+  done = resume(out)
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert "resumed from the checkpoint of generation 2" in done.stdout
+  assert_same_results(pipeline_run, out)
+
+
+def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(pipeline_run, tmp_path):
+  out = tmp_path / "stopped"
+  proc = start(out)
+  wait_for(out / ck.FOLDER / "intact" / "0", proc)
+  proc.send_signal(signal.SIGTERM)
+  log = proc.communicate(timeout=300)[0]
+  assert proc.returncode == 128 + signal.SIGTERM, log[-2000:]
+  assert f"--resume {out}" in log
+  steps = sorted(int(p.name) for p in (out / ck.FOLDER / "intact").iterdir() if p.name.isdigit())
+  assert steps and steps[-1] < TINY["generations"]
+  done = resume(out)
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert_same_results(pipeline_run, out)
+
+
+def test_resume_refuses_conflicting_flags_and_empty_folders(pipeline_run, tmp_path):
+  def run(*args):
+    return subprocess.run([sys.executable, "-m", "mjx_recover.run", *args], capture_output=True,
+                          text=True, timeout=120)
+
+  before = {p: p.read_bytes() for p in pipeline_run.rglob("*") if p.is_file()}
+  bad = run("--resume", str(pipeline_run), "--population", "10")
+  assert bad.returncode == 2 and "--population 10 (the run has 8)" in bad.stderr
+  empty = tmp_path / "empty"
+  empty.mkdir()
+  no_run = run("--resume", str(empty))
+  assert no_run.returncode == 2 and "not a readable mjx_recover run" in no_run.stderr
+  # A run folder whose checkpoints are gone.
+  bare = tmp_path / "bare"
+  bare.mkdir()
+  shutil.copy(pipeline_run / "run.json", bare / "run.json")
+  none = run("--resume", str(bare))
+  assert none.returncode == 2 and "no checkpoint there" in none.stderr
+  for proc in (bad, no_run, none):
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in proc.stderr
+  assert {p: p.read_bytes() for p in pipeline_run.rglob("*") if p.is_file()} == before
+
+
+def _snapshot(generation, value):
+  return ck.Snapshot(generation=generation, population=np.full((1, 1, 4, 3), value, np.float32),
+                     fitness=np.full((1, 1, 4), value, np.float32), key_data=np.zeros((1, 1, 2), np.uint32),
+                     initial_fitness=np.zeros((1, 1, 4), np.float32), best=np.zeros((6, 1, 1), np.float32),
+                     mean=np.zeros((6, 1, 1), np.float32), diverged=np.zeros((6, 1, 1), np.int32),
+                     env_steps=generation * 10, baseline=None)
+
+
+def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(tmp_path, capsys):
+  meta = {"phase": "intact", "config": {"seed": 0}}
+  cks = ck.Checkpoints(tmp_path, "intact", meta, every=2, keep=3)
+  for g in (0, 2, 4):
+    cks.save(_snapshot(g, float(g)))
+  assert cks.steps() == [0, 2, 4]
+  like = _snapshot(0, 0.0)
+  snap = cks.latest(like)
+  assert snap.generation == 4 and snap.env_steps == 40 and np.all(np.asarray(snap.population) == 4.0)
+  # Corrupt step 4's arrays: resume uses step 2 and says so.
+  for f in (tmp_path / ck.FOLDER / "intact" / "4" / "state").rglob("*"):
+    if f.is_file():
+      f.write_bytes(b"garbage")
+  snap = cks.latest(like)
+  assert snap.generation == 2 and np.all(np.asarray(snap.population) == 2.0)
+  assert "skipped unreadable checkpoint" in capsys.readouterr().err
+  # Keep only the last three.
+  cks.save(_snapshot(6, 6.0))
+  assert cks.steps() == [2, 4, 6]
+  # Another experiment's checkpoints are refused, not silently continued.
+  other = ck.Checkpoints(tmp_path, "intact", {**meta, "config": {"seed": 1}})
+  with pytest.raises(ck.CheckpointError, match="belongs to another experiment"):
+    other.latest(like)
+  # Nothing readable at all: a clear error.
+  for f in (tmp_path / ck.FOLDER / "intact").rglob("*"):
+    if f.is_file():
+      f.write_bytes(b"garbage")
+  with pytest.raises(ck.CheckpointError, match="no readable checkpoint"):
+    ck.Checkpoints(tmp_path, "intact", meta).latest(like)
+
+
+def test_diverging_rollouts_rank_last_and_are_counted(robot, tiny_cfg, intact_evaluator):
+  """NaN mutations (sigma = NaN) poison ~80% of the offspring: evolution goes on."""
+  sc = ex.dmg.stack([ex.dmg.scenario(robot, ex.dmg.INTACT)])
+  params = tiny_cfg.ga_params._replace(mutation_sigma=float("nan"))
+  results = {"mjx": ex.evolve(intact_evaluator, sc, ex.run_keys(0, 1, 3, stream=0), params=params)}
+  with ex.PoolEvaluator(robot, tiny_cfg, "distance_x", processes=2) as pool_ev:
+    results["mujoco"] = ex.evolve(pool_ev, sc, ex.run_keys(0, 1, 3, stream=0), params=params)
+  offspring = tiny_cfg.ga.offspring * 3
+  for name, res in results.items():
+    diverged = res.history.diverged.sum(axis=(1, 2))  # per generation, over the 3 runs
+    assert np.all(diverged > 0) and np.all(diverged < offspring), (name, diverged)
+    fitness = np.asarray(res.states.fitness)
+    assert np.all(np.isfinite(res.history.best)), name
+    assert np.all(np.diff(res.history.best, axis=0) >= 0), name
+    genomes, best = ex.best_of(res.states)
+    assert np.all(np.isfinite(genomes)) and np.all(np.isfinite(best)), name
+    assert np.isneginf(fitness).any(), name  # the poisoned ones are kept only as -inf
