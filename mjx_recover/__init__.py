@@ -2,6 +2,13 @@
 
 import contextlib as _contextlib
 import io as _io
+import os as _os
+import sys as _sys
+
+# Off-screen rendering (mjx_recover.render): mujoco picks its OpenGL backend when it is
+# first imported; on a Linux machine without a display that has to be EGL.
+if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY"):
+  _os.environ.setdefault("MUJOCO_GL", "egl")
 
 # mujoco.mjx prints "Failed to import warp" to stdout when the optional warp backend
 # is absent; import it once here, quietly, so the CLI's output stays clean.
