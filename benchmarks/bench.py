@@ -1,10 +1,18 @@
-"""Throughput of the batched MJX rollout against a C MuJoCo process pool, one process.
+"""Throughput of the batched MJX rollout against a C MuJoCo process pool, one process;
+the Table 2 pipeline end to end; compilation cold and with the persistent cache.
 
     python benchmarks/bench.py [--sizes 50 2000 8192 32768] [--peer-rollouts 64]
+                               [--table2-generations 20]
 
 Prints a table last, appends a JSON line to benchmarks/results.jsonl (or --jsonl).
 Env-steps are physics steps (one mjx.step = one mujoco.mj_step), 10 s episodes of the
 closed-loop paper controller on the intact robot, random genomes.
+
+``--table2-generations N`` runs ``python -m mjx_recover.run --backend mjx`` (paper
+settings but N generations for the intact gait and for the recoveries) in a fresh
+compilation cache, and extrapolates its wall time to 300 generations from the
+measured run time per generation (compile time counted once); then an intact-only run
+in a second process with the same cache gives the warm compile time.
 """
 
 from __future__ import annotations
@@ -15,7 +23,9 @@ import json
 import multiprocessing as mp
 import os
 import pathlib
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -26,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 # Paper Table 2 workload, in rollouts: intact 50 + 300 x 25, recovery 8 x 5 x that.
 ROLLOUTS_INTACT = 50 + 300 * 25
 ROLLOUTS_TABLE2 = ROLLOUTS_INTACT + 8 * 5 * ROLLOUTS_INTACT
+TABLE2_SECONDS = 10.0
 
 
 def _peer_worker(args):
@@ -62,6 +73,23 @@ def peer(n: int, workers: int, seconds: float) -> float:
   return steps / dt
 
 
+def time_rollouts(run, sc, n: int):
+  """Compile time, best-of-2 wall time of one batched episode of ``n`` random genomes, its
+  trajectories (after a warm-up call) and the compiled executable."""
+  import jax
+  g = jax.random.uniform(jax.random.key(n), (1, n, 32), minval=-1, maxval=1)
+  t = time.perf_counter()
+  exe = run.lower(sc, g).compile()
+  compile_s = time.perf_counter() - t
+  out = jax.block_until_ready(exe(sc, g))  # warm
+  times = []
+  for _ in range(2):
+    t = time.perf_counter()
+    jax.block_until_ready(exe(sc, g))
+    times.append(time.perf_counter() - t)
+  return compile_s, min(times), out, exe
+
+
 def mjx_throughput(sizes, seconds: float):
   import jax
   from mjx_recover import damage as dmg
@@ -74,17 +102,7 @@ def mjx_throughput(sizes, seconds: float):
   run = jax.jit(ev._rollouts)
   rows = []
   for n in sizes:
-    g = jax.random.uniform(jax.random.key(n), (1, n, 32), minval=-1, maxval=1)
-    t = time.perf_counter()
-    exe = run.lower(sc, g).compile()
-    compile_s = time.perf_counter() - t
-    jax.block_until_ready(exe(sc, g))  # warm
-    times = []
-    for rep in range(2):
-      t = time.perf_counter()
-      jax.block_until_ready(exe(sc, g))
-      times.append(time.perf_counter() - t)
-    dt = min(times)
+    compile_s, dt, _, _ = time_rollouts(run, sc, n)
     steps = n * ev.physics_steps
     stats = jax.devices()[0].memory_stats() or {}
     rows.append({"batch": n, "compile_s": compile_s, "run_s": dt, "steps_per_s": steps / dt,
@@ -94,6 +112,34 @@ def mjx_throughput(sizes, seconds: float):
   return rows
 
 
+def _pipeline(out: pathlib.Path, cache: str, *args: str) -> tuple[dict, float]:
+  env = {**os.environ, "MJX_RECOVER_CACHE_DIR": cache}
+  t = time.perf_counter()
+  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--out", str(out), "--backend", "mjx", *args],
+                        capture_output=True, text=True, env=env, cwd=ROOT)
+  wall = time.perf_counter() - t
+  if proc.returncode:
+    raise RuntimeError(f"pipeline failed: {proc.stderr[-2000:]}")
+  return json.loads((out / "summary.json").read_text()), wall
+
+
+def table2_end_to_end(generations: int, chunk: int) -> dict:
+  """Wall time of the Table 2 pipeline at ``generations``, extrapolated to 300."""
+  root = pathlib.Path(tempfile.mkdtemp(prefix="bench_table2_"))
+  cache = str(root / "cache")
+  summary, wall = _pipeline(root / "table2", cache, "--generations", str(generations), "--chunk", str(chunk))
+  intact, rec = summary["timing"], summary["recovery"]
+  per_gen = (intact["run_s"] + rec["run_s"]) / generations
+  warm, _ = _pipeline(root / "warm", cache, "--experiment", "intact", "--generations", str(generations),
+                      "--chunk", str(chunk))
+  return {"generations": generations, "wall_s": wall, "run_s_per_generation": per_gen,
+          "table2_wall_s": wall + per_gen * (300 - generations),
+          "compile_total_s": intact["compile_s"] + rec["compile_s"],
+          "compile_cold_s": intact["compile_s"], "compile_warm_s": warm["timing"]["compile_s"],
+          "intact_distance_x": summary["intact"]["distance_x"],
+          "mean_recovery_ratio": sum(r["recovery_ratio"] for r in summary["table2"]) / len(summary["table2"])}
+
+
 def main():
   p = argparse.ArgumentParser()
   p.add_argument("--sizes", type=int, nargs="+", default=[50, 2000, 8192, 32768])
@@ -101,14 +147,18 @@ def main():
   p.add_argument("--peer-rollouts", type=int, default=64)
   p.add_argument("--workers", type=int, default=os.cpu_count())
   p.add_argument("--jsonl", default=str(ROOT / "benchmarks" / "results.jsonl"))
+  p.add_argument("--table2-generations", type=int, default=0,
+                 help="also run the Table 2 pipeline at this many generations (0: skip)")
+  p.add_argument("--table2-chunk", type=int, default=10)
   args = p.parse_args()
   import jax
   import mujoco
+  e2e = table2_end_to_end(args.table2_generations, args.table2_chunk) if args.table2_generations else None
   rows = mjx_throughput(args.sizes, args.seconds)
   peer_pool = peer(args.peer_rollouts, args.workers, args.seconds)
   peer_one = peer(max(4, args.peer_rollouts // args.workers), 1, args.seconds)
   best = max(rows, key=lambda r: r["steps_per_s"])
-  steps_per_rollout = round(args.seconds / 0.01)
+  steps_per_rollout = round(TABLE2_SECONDS / 0.01)  # the Table 2 workload's 10 s episodes
   peer_table2_s = ROLLOUTS_TABLE2 * steps_per_rollout / peer_pool
   record = {
       "date": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -120,6 +170,11 @@ def main():
       "peer_steps_per_s": peer_pool, "peer_one_core_steps_per_s": peer_one,
       "peer_workers": args.workers,
       "peer_table2_wall_s_extrapolated": peer_table2_s,
+      "peer_table2_wall_s": peer_table2_s,
+      "table2_wall_s": e2e and e2e["table2_wall_s"],
+      "speedup_table2": e2e and peer_table2_s / e2e["table2_wall_s"],
+      "compile_cold_s": e2e and e2e["compile_cold_s"], "compile_warm_s": e2e and e2e["compile_warm_s"],
+      "table2_end_to_end": e2e,
       "command": " ".join(sys.argv),
   }
   with open(args.jsonl, "a") as f:
@@ -133,6 +188,12 @@ def main():
   print(f"| C MuJoCo, 1 proc | {peer_one:,.0f} | {peer_one / peer_pool:.2f}x (pool speedup {peer_pool / peer_one:.1f}x) |")
   print(f"peer Table 2 workload ({ROLLOUTS_TABLE2} rollouts), extrapolated: {peer_table2_s:,.0f} s; "
         f"best MJX batch {best['batch']}")
+  if e2e:
+    print(f"Table 2 end to end (MJX, {e2e['generations']} generations measured, {e2e['wall_s']:.0f} s; "
+          f"{e2e['run_s_per_generation']:.2f} s per generation of intact + recovery): "
+          f"{e2e['table2_wall_s']:,.0f} s extrapolated to 300, vs peer {peer_table2_s:,.0f} s "
+          f"= {peer_table2_s / e2e['table2_wall_s']:.2f}x; compile {e2e['compile_total_s']:.0f} s in all, "
+          f"intact programs cold {e2e['compile_cold_s']:.1f} s / warm {e2e['compile_warm_s']:.1f} s")
 
 
 if __name__ == "__main__":

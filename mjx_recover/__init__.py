@@ -1,13 +1,16 @@
 """mjx_recover: a four-legged robot that evolves a new controller after damage, in MJX."""
 
 import contextlib as _contextlib
+import ctypes.util as _ctypes_util
 import io as _io
 import os as _os
 import sys as _sys
 
 # Off-screen rendering (mjx_recover.render): mujoco picks its OpenGL backend when it is
-# first imported; on a Linux machine without a display that has to be EGL.
-if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY"):
+# first imported; on a Linux machine without a display that has to be EGL, where libEGL
+# exists (without it, asking for EGL would break `import mujoco` itself).
+if (_sys.platform.startswith("linux") and not _os.environ.get("DISPLAY")
+    and _ctypes_util.find_library("EGL")):
   _os.environ.setdefault("MUJOCO_GL", "egl")
 
 # mujoco.mjx prints "Failed to import warp" to stdout when the optional warp backend

@@ -1,8 +1,11 @@
 """Pictures of a gait: frames rendered headless with ``mujoco.Renderer``, a GIF, a strip.
 
 The rollout is re-run in C MuJoCo (the same closed loop as
-:func:`mjx_recover.mujoco_backend.rollout`) on the damaged model, whose lost segment
-is transparent, with the model's ``track`` camera following the torso. Off screen
+:func:`mjx_recover.mujoco_backend.rollout`) on the very model the C MuJoCo backend
+evaluates (the scenario's field values), with the lost segment made transparent and the
+model's ``track`` camera following the torso. So a run of the C backend is replayed
+exactly; a run of the MJX backend is replayed by C MuJoCo, which agrees for about a
+second before the chaotic gait parts the two (README, backends). Off screen
 rendering needs OpenGL: ``MUJOCO_GL=egl`` (set by this package on a Linux machine
 without a display; works with Mesa on CPU machines and on NVIDIA GPUs) or ``osmesa``.
 Without it :class:`RenderError` says so in one line. Host-side, impure.
@@ -37,7 +40,9 @@ def frames(robot: Robot, damage: dmg.Damage, genome: np.ndarray, controller, epi
     seconds: render only the first ``seconds`` of the episode (default: all of it).
     camera: a camera of the MJCF (default the torso-tracking ``track``); -1 for the free camera.
   """
-  m = dmg.damaged_mj_model(robot, damage)
+  sc = dmg.scenario(robot, damage)
+  m, _ = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  m.geom_rgba[:] = dmg.damaged_mj_model(robot, damage).geom_rgba  # lost geoms transparent
   try:
     renderer = mujoco.Renderer(m, height, width)
   except Exception as e:  # noqa: BLE001 - every GL failure means the same to the user
@@ -57,7 +62,7 @@ def frames(robot: Robot, damage: dmg.Damage, genome: np.ndarray, controller, epi
 
   try:
     mb.rollout(m, genome, layout=Layout.of(robot), controller=controller, episode=episode,
-               touch_mask=dmg.touch_mask(robot, damage), on_control_step=capture)
+               touch_mask=sc.touch_mask, on_control_step=capture)
   finally:
     renderer.close()
   return np.stack(out)

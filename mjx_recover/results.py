@@ -15,6 +15,8 @@ import tempfile
 
 import numpy as np
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 SUMMARY = "summary.json"
 INTACT = "intact.npz"
 
@@ -57,6 +59,7 @@ def write_bytes(path: pathlib.Path, data: bytes) -> None:
   path = pathlib.Path(path)
   fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
   try:
+    os.fchmod(fd, 0o666 & ~_UMASK)  # as open() would have made it, not mkstemp's 0600
     with os.fdopen(fd, "wb") as f:
       f.write(data)
       f.flush()
