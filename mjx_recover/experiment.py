@@ -219,8 +219,22 @@ class _Programs:
   replicated = None  # the sharding of inputs every device sees in full (None: one device)
 
   def place(self, tree):
-    """``tree``'s arrays on this evaluator's devices (replicated over a mesh)."""
-    return tree if self.replicated is None else jax.device_put(tree, self.replicated)
+    """``tree``'s arrays on this evaluator's devices (replicated over a mesh).
+
+    Goes through host memory, which is what a multi-process mesh accepts (every process
+    holds the same values); PRNG keys travel as their key data.
+    """
+    if self.replicated is None:
+      return tree
+
+    def put(x):
+      if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return x  # already a global array of this mesh
+      if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        return jax.random.wrap_key_data(put(jax.random.key_data(x)))
+      return jax.device_put(np.asarray(x), self.replicated)
+
+    return jax.tree.map(put, tree)
 
   def close(self):
     pass
@@ -259,7 +273,7 @@ class Evaluator(_Programs):
     out = {} if self.mesh is None else {"out_shardings": self.replicated}
     self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)
     self._init = jax.jit(self._init_states, **out)
-    self._simulate = jax.jit(functools.partial(self._rollouts, record_touch=True))
+    self._simulate = jax.jit(functools.partial(self._rollouts, record_touch=True), **out)
 
   def _rollouts(self, scenarios: dmg.Scenario, genomes: jax.Array, record_touch: bool = False
                 ) -> ro.Trajectory:

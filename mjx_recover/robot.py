@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 
 import mujoco
@@ -154,11 +155,19 @@ def description_for(xml_path: pathlib.Path) -> pathlib.Path:
   return pathlib.Path(xml_path).with_suffix(".json")
 
 
+def _check_file(path: pathlib.Path) -> None:
+  if not path.exists():
+    raise RobotError(f"robot MJCF not found: {path}")
+  if not path.is_file():
+    raise RobotError(f"robot MJCF {path} is not a file")
+  if not os.access(path, os.R_OK):
+    raise RobotError(f"robot MJCF {path} is not readable")
+
+
 def load_mj_model(xml_path: pathlib.Path) -> mujoco.MjModel:
   """Compiles an MJCF, turning every failure into one clear :class:`RobotError`."""
   path = pathlib.Path(xml_path)
-  if not path.is_file():
-    raise RobotError(f"robot MJCF not found: {path}")
+  _check_file(path)
   try:
     return mujoco.MjModel.from_xml_path(str(path))
   except (ValueError, OSError) as e:
@@ -181,8 +190,7 @@ def load_robot(xml_path: str | pathlib.Path = DEFAULT_XML,
     RobotError: a missing or malformed file, or a name the MJCF lacks.
   """
   xml_path = pathlib.Path(xml_path)
-  if not xml_path.is_file():
-    raise RobotError(f"robot MJCF not found: {xml_path}")
+  _check_file(xml_path)
   spec = RobotSpec.from_json(pathlib.Path(description) if description else description_for(xml_path))
   m = load_mj_model(xml_path)
 

@@ -1,0 +1,63 @@
+"""Every bad input of the reliability issue: one line on stderr, exit 2, no traceback,
+nothing written or changed. (Population 0, generations 0, a short episode, a missing
+MJCF and an existing --out are in test_cli.py; --resume folders in test_checkpoint.py.)"""
+
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from mjx_recover.robot import DEFAULT_XML
+
+
+def robot_copy(tmp_path, edit):
+  """The default MJCF and its description, copied, the MJCF text passed through ``edit``."""
+  xml = tmp_path / "robot.xml"
+  xml.write_text(edit(DEFAULT_XML.read_text()))
+  shutil.copy(DEFAULT_XML.with_suffix(".json"), xml.with_suffix(".json"))
+  return str(xml)
+
+
+def no_touch_sensor(text):
+  start = text.index("<touch")
+  return text[:start] + text[text.index("/>", start) + 2:]
+
+
+CASES = {
+    "malformed XML": (lambda t: ["--xml", robot_copy(t, lambda s: s[: len(s) // 2])], "cannot load MJCF"),
+    "MJCF that is a folder": (lambda t: ["--xml", str(t)], "is not a file"),
+    "MJCF without a touch sensor": (lambda t: ["--xml", robot_copy(t, no_touch_sensor)], "which the MJCF lacks"),
+    "MJCF without a joint": (lambda t: ["--xml", robot_copy(t, lambda s: s.replace(
+        '<joint name="knee_rear_left"', '<joint name="x"').replace('joint="knee_rear_left"', 'joint="x"'))],
+                             "which the MJCF lacks"),
+    "unknown damage name": (lambda t: ["--experiment", "recover", "--damage", "tail"], "unknown joint 'tail'"),
+    "unknown joint number": (lambda t: ["--experiment", "recover", "--damage", "9"], "9"),
+    "population 1": (lambda t: ["--population", "1"], "population must be at least 2"),
+    "negative generations": (lambda t: ["--generations", "-3"], "generations must be at least 1"),
+    "checkpoint interval 0": (lambda t: ["--checkpoint-every", "0"], "--checkpoint-every must be at least 1"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_bad_input_is_one_clear_line_and_writes_nothing(case, tmp_path):
+  args, message = CASES[case]
+  inputs = tmp_path / "inputs"
+  inputs.mkdir()
+  args = args(inputs)
+  before = {p: p.read_bytes() for p in inputs.rglob("*") if p.is_file()}
+  out = tmp_path / "out"
+  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *args],
+                        capture_output=True, text=True, timeout=120)
+  lines = proc.stderr.strip().splitlines()
+  assert proc.returncode == 2, proc.stderr
+  assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
+  assert "Traceback" not in proc.stderr
+  assert not out.exists()
+  assert {p: p.read_bytes() for p in inputs.rglob("*") if p.is_file()} == before
+
+
+def test_odd_population_is_handled_not_refused():
+  from mjx_recover import experiment as ex
+  cfg = ex.Config(population=7)
+  assert (cfg.ga.survivors, cfg.ga.offspring) == (3, 4)  # P // 2 survive, P - P // 2 are bred
