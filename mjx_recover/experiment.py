@@ -636,7 +636,8 @@ class RecoveryResult(NamedTuple):
   Attributes:
     damages: the S scenarios.
     genomes: (S, R, G) best recovered controller of every run.
-    error: (S, R) its trajectory error to the baseline (m; the paper's fitness).
+    error: (S, R) its re-simulated trajectory's error to the baseline (m; the paper's
+      fitness); the GA's own value is ``-evolve.history.best[-1]``.
     recovered: trajectories of those controllers on their damaged bodies, (S, R, ...).
     unadapted: the intact controller on each damaged body, (S, ...).
     evolve: the GA's result (history best is -error).
@@ -693,7 +694,12 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   finally:
     if evaluator is None:
       ev.close()
-  return RecoveryResult(damages=list(damages), genomes=genomes, error=-fitness, recovered=recovered,
+  # The error of the re-simulated trajectories, so that the error and the distance of a
+  # Table 2 row describe one simulation (MJX re-simulating at another batch shape can
+  # differ from the GA's own evaluation by a few per cent: chaotic gait, XLA:CPU code
+  # that depends on the batch shape; equal on the C backend).
+  error = np.asarray(fit.trajectory_error(recovered, jnp.asarray(intact.baseline_xy)))
+  return RecoveryResult(damages=list(damages), genomes=genomes, error=error, recovered=recovered,
                         unadapted=unadapted, evolve=res, compile_s=ev.compile_s - compile_before)
 
 

@@ -78,3 +78,31 @@ def test_fitness_is_the_simulated_distance(evolved, intact_evaluator):
 def test_bad_config_is_refused(field, value, message):
   with pytest.raises(ValueError, match=message):
     ex.Config(**{field: value})
+
+
+def test_recovery_through_mjx(robot, tiny_cfg, intact_evaluator):
+  """The GPU default path (MJX recovery) on CPU: two amputations x 2 runs in one program.
+
+  The CLI tests run the C MuJoCo backend (the CPU default); this one keeps the MJX
+  recovery program, the one a GPU runs, under test.
+  """
+  cfg = tiny_cfg.replace(backend="mjx")
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
+  traj = jax.tree.map(lambda a: a[0, 0], intact_evaluator.simulate(sc, genome[None, None]))
+  intact = ex.Intact(genome, traj.relative_xy, float(traj.displacement[0]), traj.touch)
+  damages = [dmg.parse("2", robot), dmg.parse("7", robot)]
+  rec = ex.recover(robot, cfg, intact, damages)
+  assert rec.genomes.shape == (2, 2, 32) and rec.error.shape == (2, 2)
+  best = rec.evolve.history.best  # (generations, scenarios, runs), fitness = -error
+  assert np.all(np.diff(best, axis=0) >= 0)
+  # The reported error is the re-simulated recovered trajectory's distance to the baseline.
+  again = np.sum(np.linalg.norm(rec.recovered.relative_xy - intact.baseline_xy, axis=-1), axis=-1)
+  np.testing.assert_allclose(again, rec.error, rtol=1e-6)
+  # ... and close to the GA's own evaluation of that genome (another batch shape on
+  # XLA:CPU: last bits differ, and the chaotic gait can amplify them to a few per cent).
+  rel = np.abs(-best[-1] - rec.error) / rec.error
+  assert np.median(rel) < 1e-3 and rel.max() < 0.1, rel
+  rows = ex.table2_rows(robot, rec, intact)
+  assert [r["joint"] for r in rows] == [2, 7]
+  assert rows[0]["mean_distance_x"] == pytest.approx(float(np.mean(rec.distance_x[0])))
