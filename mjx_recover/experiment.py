@@ -459,7 +459,7 @@ def _snapshot(generation, states, f0, history, env_steps, baseline, generations)
                   best=hist[0], mean=hist[1], diverged=hist[2], env_steps=env_steps, baseline=baseline)
 
 
-def _snapshot_like(cfg: Config, keys: jax.Array, baseline) -> "object":
+def _snapshot_like(cfg: Config, keys: jax.Array, baseline) -> "checkpoint.Snapshot":
   """The shapes and dtypes of a checkpoint of this evolution."""
   from mjx_recover.checkpoint import Snapshot
   s, r = keys.shape
@@ -740,7 +740,7 @@ class DetectionResult(NamedTuple):
 
 
 def detect(robot: Robot, cfg: Config, intact: Intact, damages: list, det=None,
-           evaluator: Optional[Evaluator] = None, genomes: Optional[np.ndarray] = None
+           evaluator=None, genomes: Optional[np.ndarray] = None
            ) -> DetectionResult:
   """Scores a controller on each damaged body against the calibrated threshold.
 
