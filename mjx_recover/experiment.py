@@ -252,7 +252,9 @@ class Evaluator(_Programs):
   A generation (ask, every rollout, tell) of every scenario and run is one program; a
   chunk of generations is that program under ``lax.scan``. With several devices the
   rollout batch is sharded over them (a 1-D ``Mesh``, axis "batch"; padded to a
-  multiple of the device count), and results equal those of one device.
+  multiple of the device count). The physics agrees with one device to float
+  rounding; it is not bit-identical (XLA:CPU compiles per batch shape, and the gait
+  is chaotic: see tests/test_sharding.py).
 
   Attributes:
     robot, cfg: what it was built from.
@@ -524,8 +526,6 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
     history = [Stats(np.zeros((0, s, r), np.float32), np.zeros((0, s, r), np.float32),
                      np.zeros((0, s, r), np.int32))]
     env_steps = s * r * cfg.population * ev.physics_steps
-    if checkpoints is not None:
-      checkpoints.save(_snapshot(0, states, f0, history, env_steps, base, cfg.generations))
   else:
     states = ev.place(ga.GAState(population=jnp.asarray(restored.population),
                                  fitness=jnp.asarray(restored.fitness),
@@ -537,11 +537,17 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
       from mjx_recover.checkpoint import CheckpointError
       raise CheckpointError(f"the checkpoint in {checkpoints.path} was evolved against another intact "
                             "baseline trajectory than this run's")
+
+  def save():
+    checkpoints.save(_snapshot(done, states, f0, history, env_steps, base, cfg.generations))
+
+  if checkpoints is not None and restored is None:
+    save()
   saved_at = done
   while done < cfg.generations:
     if should_stop is not None and should_stop():
       if checkpoints is not None and saved_at != done:
-        checkpoints.save(_snapshot(done, states, f0, history, env_steps, base, cfg.generations))
+        save()
       raise Interrupted(done if checkpoints is not None else 0, cfg.generations)
     t = time.perf_counter()
     states, stats = ev.advance(states, sc, base, params, length)
@@ -549,7 +555,7 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
     done += length
     env_steps += per_gen_steps * length
     if checkpoints is not None and (done - saved_at >= checkpoints.every or done == cfg.generations):
-      checkpoints.save(_snapshot(done, states, f0, history, env_steps, base, cfg.generations))
+      save()
       saved_at = done
     if progress is not None:
       dt = time.perf_counter() - t
