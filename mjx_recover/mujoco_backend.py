@@ -89,7 +89,7 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
                     finite=np.bool_(finite))
 
 
-def scenario_model(base: mujoco.MjModel, fields: dict, qpos: np.ndarray) -> tuple[mujoco.MjModel, np.ndarray]:
+def scenario_model(base: mujoco.MjModel, fields: dict, qpos: np.ndarray) -> mujoco.MjModel:
   """A copy of ``base`` with one scenario's field values (those the MJX model gets).
 
   The fields already hold what ``mj_setConst`` derived for the damaged body, so no
@@ -99,7 +99,7 @@ def scenario_model(base: mujoco.MjModel, fields: dict, qpos: np.ndarray) -> tupl
   for name, value in fields.items():
     getattr(m, name)[...] = np.asarray(value, np.float64).reshape(getattr(m, name).shape)
   m.qpos0[:] = qpos
-  return m, np.asarray(qpos, np.float64)
+  return m
 
 
 # Per-process state of a pool worker: the robot's model and the episode settings.
@@ -120,7 +120,7 @@ def _run_block(task) -> list[Trajectory]:
   key, fields, qpos, mask, genomes, record_touch = task
   w = _WORKER
   if key not in w["models"]:
-    m, _ = scenario_model(w["model"], fields, qpos)
+    m = scenario_model(w["model"], fields, qpos)
     w["models"] = {key: (m, mujoco.MjData(m))}  # one scenario at a time is enough
   m, d = w["models"][key]
   return [rollout(m, g, layout=w["layout"], controller=w["controller"], episode=w["episode"],

@@ -41,7 +41,7 @@ def frames(robot: Robot, damage: dmg.Damage, genome: np.ndarray, controller, epi
     camera: a camera of the MJCF (default the torso-tracking ``track``); -1 for the free camera.
   """
   sc = dmg.scenario(robot, damage)
-  m, _ = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  m = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
   m.geom_rgba[:] = dmg.damaged_mj_model(robot, damage).geom_rgba  # lost geoms transparent
   try:
     renderer = mujoco.Renderer(m, height, width)

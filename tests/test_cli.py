@@ -24,7 +24,7 @@ def c_distance(robot, damage: str, genome) -> float:
   """Distance along +X of ``genome`` on the damaged body, re-simulated in C MuJoCo."""
   cfg = ex.Config(**TINY)
   sc = dmg.scenario(robot, dmg.parse(damage, robot))
-  m, _ = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  m = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
   traj = mb.rollout(m, genome, layout=Layout.of(robot), controller=cfg.controller,
                     episode=cfg.episode, touch_mask=sc.touch_mask)
   return float(traj.displacement[0])
