@@ -7,11 +7,13 @@ file is touched (``--debug`` shows the traceback instead).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import pathlib
 import signal
 import sys
 import time
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -70,6 +72,14 @@ def build_parser() -> argparse.ArgumentParser:
                       "strips (needs off-screen OpenGL: EGL or OSMesa; skipped with a warning without)")
   p.add_argument("--resume", metavar="DIR",
                  help="continue the interrupted run in DIR from its latest checkpoint, with its settings")
+  hosts = p.add_argument_group(
+      "several processes (jax.distributed; MJX only)",
+      "start the same command once per process, each with its --process-id; process 0 writes "
+      "the results, every process takes part in each step, and --out must be a folder they all see")
+  hosts.add_argument("--coordinator", metavar="HOST:PORT",
+                     help="address of process 0's coordinator (default: $JAX_COORDINATOR_ADDRESS)")
+  hosts.add_argument("--num-processes", type=int, metavar="N", help="default: $JAX_NUM_PROCESSES")
+  hosts.add_argument("--process-id", type=int, metavar="I", help="0 .. N-1 (default: $JAX_PROCESS_ID)")
   p.add_argument("--no-compile-cache", action="store_true",
                  help="do not use JAX's persistent compilation cache (also MJX_RECOVER_NO_CACHE=1)")
   p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -114,6 +124,63 @@ def resume_args(args: argparse.Namespace) -> tuple[argparse.Namespace, ex.Config
   return args, cfg
 
 
+class Processes(NamedTuple):
+  """Where this process stands among the processes of one run."""
+
+  coordinator: str | None  # None: a single process, no jax.distributed
+  count: int
+  index: int
+
+  @property
+  def primary(self) -> bool:
+    return self.index == 0
+
+
+def processes_from(args: argparse.Namespace) -> Processes:
+  """The multi-process flags (or their JAX_* environment variables), checked."""
+  env = os.environ
+  coordinator = args.coordinator or env.get("JAX_COORDINATOR_ADDRESS")
+  raw = {"--num-processes": args.num_processes if args.num_processes is not None
+         else env.get("JAX_NUM_PROCESSES"),
+         "--process-id": args.process_id if args.process_id is not None else env.get("JAX_PROCESS_ID")}
+  if coordinator is None and all(v is None for v in raw.values()):
+    return Processes(None, 1, 0)
+  missing = [flag for flag, v in {"--coordinator": coordinator, **raw}.items() if v is None]
+  if missing:
+    raise ValueError(f"several processes need --coordinator, --num-processes and --process-id; "
+                     f"missing {', '.join(missing)}")
+  try:
+    count, index = int(raw["--num-processes"]), int(raw["--process-id"])
+  except ValueError:
+    raise ValueError(f"--num-processes and --process-id must be whole numbers, got "
+                     f"{raw['--num-processes']!r} and {raw['--process-id']!r}") from None
+  if count < 1 or not 0 <= index < count:
+    raise ValueError(f"--process-id must be in 0..{count - 1} and --num-processes at least 1, "
+                     f"got {index} of {count}")
+  if ":" not in coordinator:
+    raise ValueError(f"--coordinator must be HOST:PORT, got {coordinator!r}")
+  return Processes(coordinator, count, index)
+
+
+def start_processes(procs: Processes) -> None:
+  """Joins the run's other processes (blocks until all have started)."""
+  if procs.coordinator is None:
+    return
+  import jax
+  jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU devices across processes
+  jax.config.update("jax_enable_preemption_service", False)  # it would take SIGTERM from StopRequest
+  jax.distributed.initialize(procs.coordinator, num_processes=procs.count, process_id=procs.index)
+
+
+def agreed(stop) -> Callable[[], bool]:
+  """``stop`` polled on every process, true when any is: all stop after the same chunk."""
+  import jax
+  if jax.process_count() == 1:
+    return stop
+  from jax.experimental import multihost_utils
+  return lambda: bool(np.any(multihost_utils.process_allgather(np.array(stop()))))
+
+
 class StopRequest:
   """SIGINT/SIGTERM handler: the first asks the run to stop after the current chunk
   (it then checkpoints and exits); a second one stops at once."""
@@ -144,13 +211,15 @@ class StopRequest:
 def device_line() -> str:
   import jax
   devices = jax.devices()
-  return f"device: {devices[0].platform} ({devices[0].device_kind}) x{len(devices)}"
+  hosts = f" over {jax.process_count()} processes" if jax.process_count() > 1 else ""
+  return f"device: {devices[0].platform} ({devices[0].device_kind}) x{len(devices)}{hosts}"
 
 
 def device_info() -> dict:
   import jax
   devices = jax.devices()
-  return {"platform": devices[0].platform, "kind": devices[0].device_kind, "count": len(devices)}
+  return {"platform": devices[0].platform, "kind": devices[0].device_kind, "count": len(devices),
+          "processes": jax.process_count()}
 
 
 def versions() -> dict:
@@ -169,7 +238,8 @@ class ProgressBar:
 
   def __init__(self, label: str, generations: int):
     from tqdm import tqdm
-    self.bar = tqdm(total=generations, desc=label, unit="gen", file=sys.stderr, dynamic_ncols=True)
+    self.bar = tqdm(total=generations, desc=label, unit="gen", file=sys.stderr, dynamic_ncols=True,
+                    disable=not primary())
 
   def __call__(self, p: ex.Progress):
     self.bar.n = p.generation
@@ -179,6 +249,12 @@ class ProgressBar:
 
   def close(self):
     self.bar.close()
+
+
+def primary() -> bool:
+  """Whether this process writes the results (the only one, or process 0 of several)."""
+  import jax
+  return jax.process_index() == 0
 
 
 def checkpoints(out: pathlib.Path, phase: str, cfg: ex.Config, every: int | None, **meta) -> ck.Checkpoints:
@@ -198,13 +274,14 @@ def run_intact(robot, cfg: ex.Config, out: pathlib.Path, every=None, stop=None) 
   if res.evolve.resumed_from:
     print(f"intact gait: resumed from the checkpoint of generation {res.evolve.resumed_from}")
   ev = res.evolve
-  rs.write_npz(out / rs.INTACT, genome=res.genome, baseline_xy=res.baseline_xy, xy=res.trajectory.xy,
-               start_xy=res.trajectory.start_xy, touch=res.trajectory.touch,
-               best_fitness=ev.history.best[:, 0], mean_fitness=ev.history.mean[:, 0])
-  plots.baseline_trajectory(res.baseline_xy, res.distance_x, path=out / "baseline_trajectory.png")
-  plots.fitness_curves({f"run {r}": ev.history.best[:, 0, r] for r in range(cfg.runs)},
-                       "distance along +X (m)", "Intact gait: best per generation",
-                       path=out / "intact_fitness.png")
+  if primary():
+    rs.write_npz(out / rs.INTACT, genome=res.genome, baseline_xy=res.baseline_xy, xy=res.trajectory.xy,
+                 start_xy=res.trajectory.start_xy, touch=res.trajectory.touch,
+                 best_fitness=ev.history.best[:, 0], mean_fitness=ev.history.mean[:, 0])
+    plots.baseline_trajectory(res.baseline_xy, res.distance_x, path=out / "baseline_trajectory.png")
+    plots.fitness_curves({f"run {r}": ev.history.best[:, 0, r] for r in range(cfg.runs)},
+                         "distance along +X (m)", "Intact gait: best per generation",
+                         path=out / "intact_fitness.png")
   print(f"intact gait: {res.distance_x:.3f} m along +X (initial best {res.initial_best_distance_x:.3f} m)")
   part = {
       "intact": {
@@ -313,16 +390,17 @@ def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, vide
   rows = ex.table2_rows(robot, rec, intact)
   table = report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs)
   print(table)
-  rs.write_text(out / "table2.md", table)
-  rs.write_text(out / "table2.csv", report.table2_csv(rows))
-  rs.write_npz(out / "recovery.npz", genomes=rec.genomes, error=rec.error, distance_x=rec.distance_x,
-               xy=rec.recovered.xy, start_xy=rec.recovered.start_xy, touch=rec.recovered.touch,
-               unadapted_xy=rec.unadapted.xy, unadapted_start_xy=rec.unadapted.start_xy,
-               unadapted_touch=rec.unadapted.touch, best_error=-rec.evolve.history.best,
-               damages=np.array([d.name for d in damages]))
-  _recovery_plots(robot, cfg, intact, rec, rows, out)
-  if video:
-    write_videos(robot, cfg, intact, rec, out)
+  if primary():
+    rs.write_text(out / "table2.md", table)
+    rs.write_text(out / "table2.csv", report.table2_csv(rows))
+    rs.write_npz(out / "recovery.npz", genomes=rec.genomes, error=rec.error, distance_x=rec.distance_x,
+                 xy=rec.recovered.xy, start_xy=rec.recovered.start_xy, touch=rec.recovered.touch,
+                 unadapted_xy=rec.unadapted.xy, unadapted_start_xy=rec.unadapted.start_xy,
+                 unadapted_touch=rec.unadapted.touch, best_error=-rec.evolve.history.best,
+                 damages=np.array([d.name for d in damages]))
+    _recovery_plots(robot, cfg, intact, rec, rows, out)
+    if video:
+      write_videos(robot, cfg, intact, rec, out)
   ev_res = rec.evolve
   return {
       "table2": rows,
@@ -376,17 +454,24 @@ def main(argv=None) -> int:
   args = build_parser().parse_args(argv)
   stop = StopRequest()
   stop.install()
+  procs = None
   try:
-    return _main(args, stop)
+    procs = processes_from(args)
+    if procs.primary:
+      return _main(args, stop, procs)
+    with open(os.devnull, "w") as quiet, contextlib.redirect_stdout(quiet):
+      return _main(args, stop, procs)  # process 0 reports; errors still reach stderr
   except USER_ERRORS as e:
     if args.debug:
       raise
     print(f"error: {e}", file=sys.stderr)
     return 2
   except ex.Interrupted as e:
-    print(f"interrupted: {e}; checkpoint in {args.out}/{ck.FOLDER}. Resume with:\n"
+    every = (" on every process, each with its --coordinator, --num-processes, --process-id"
+             if procs is not None and procs.count > 1 else "")
+    print(f"interrupted: {e}; checkpoint in {args.out}/{ck.FOLDER}. Resume with{every}:\n"
           f"  python -m mjx_recover.run --resume {args.out}", file=sys.stderr)
-    return 128 + (stop.signum or signal.SIGINT)
+    return 128 + (stop.signum or signal.SIGTERM)  # no signal here: another process of the run had one
   except KeyboardInterrupt:
     print("interrupted (no checkpoint of the current chunk)", file=sys.stderr)
     return 130
@@ -402,7 +487,7 @@ def backend_line(cfg: ex.Config) -> str:
   return "backend: mjx (batched MuJoCo MJX)"
 
 
-def _main(args, stop: StopRequest) -> int:
+def _main(args, stop: StopRequest, procs: Processes) -> int:
   t0 = time.perf_counter()
   if args.resume:
     args, cfg = resume_args(args)
@@ -412,6 +497,15 @@ def _main(args, stop: StopRequest) -> int:
     cfg = config_from_args(args)
   if args.checkpoint_every is not None and args.checkpoint_every < 1:
     raise ValueError(f"--checkpoint-every must be at least 1, got {args.checkpoint_every}")
+  if procs.count > 1:  # before anything starts JAX: jax.distributed must come first
+    if cfg.backend == "mujoco":
+      raise ValueError("--backend mujoco runs in one process; several processes need --backend mjx")
+    if args.out is None:
+      raise ValueError("several processes need --out, a folder every process sees")
+    if not args.resume:
+      rs.choose_folder(args.out, args.experiment, args.overwrite, create=False)  # before any process writes
+    start_processes(procs)
+    stop = agreed(stop)
   robot = load_robot(cfg.xml)
   cfg.episode.control_steps(robot.timestep)
   damages = None
@@ -430,10 +524,13 @@ def _main(args, stop: StopRequest) -> int:
   if args.resume:
     out = pathlib.Path(args.resume)
   else:
-    out = rs.choose_folder(args.out, args.experiment, args.overwrite)
+    if primary():
+      out = rs.choose_folder(args.out, args.experiment, args.overwrite)
+      rs.write_json(out / RUN_FILE, {**{flag: getattr(args, flag) for flag, field in RUN_FLAGS.items()
+                                        if field is None}, "config": cfg.to_dict()})
+    else:
+      out = pathlib.Path(args.out)
     args.out = str(out)
-    rs.write_json(out / RUN_FILE, {**{flag: getattr(args, flag) for flag, field in RUN_FLAGS.items()
-                                      if field is None}, "config": cfg.to_dict()})
   cache = setup_compilation_cache(not args.no_compile_cache)
   print(device_line())
   print(backend_line(cfg))
@@ -443,8 +540,9 @@ def _main(args, stop: StopRequest) -> int:
   else:
     intact, part = run_intact(robot, cfg, out, args.checkpoint_every, stop)
   summary.update(part)
-  rs.write_json(out / rs.SUMMARY, summary)
-  if args.experiment == "intact" and args.video:
+  if primary():
+    rs.write_json(out / rs.SUMMARY, summary)
+  if args.experiment == "intact" and args.video and primary():
     write_videos(robot, cfg, intact, None, out)
   if args.experiment != "intact":
     damages = damages or ex.amputations(robot)
@@ -452,6 +550,10 @@ def _main(args, stop: StopRequest) -> int:
     summary.update(run_recovery(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop,
                                 args.video))
   summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0
-  rs.write_json(out / rs.SUMMARY, summary)
+  if primary():
+    rs.write_json(out / rs.SUMMARY, summary)
+  if procs.count > 1:
+    from jax.experimental import multihost_utils
+    multihost_utils.sync_global_devices("mjx_recover: results written")  # none exits while others work
   print(f"wrote {out / rs.SUMMARY}")
   return 0

@@ -172,13 +172,14 @@ def resolve_backend(name: str) -> str:
   """"mjx" or "mujoco" for ``name``; "auto" is MJX on an accelerator, C MuJoCo on a CPU.
 
   On a 2-core CPU the C MuJoCo pool runs about 16x more env-steps per second than MJX
-  (benchmarks/RESULTS.md), so without an accelerator "auto" picks it.
+  (benchmarks/RESULTS.md), so without an accelerator "auto" picks it, unless the run
+  spans several processes (jax.distributed), which only the MJX programs do.
   """
   if name not in BACKENDS:
     raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
   if name != "auto":
     return name
-  return "mjx" if jax.default_backend() != "cpu" else "mujoco"
+  return "mjx" if jax.default_backend() != "cpu" or jax.process_count() > 1 else "mujoco"
 
 
 class _Programs:
@@ -232,7 +233,10 @@ class _Programs:
         return x  # already a global array of this mesh
       if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
         return jax.random.wrap_key_data(put(jax.random.key_data(x)))
-      return jax.device_put(np.asarray(x), self.replicated)
+      host = np.asarray(x)
+      # Built from this process's copy, with no cross-process check (device_put's
+      # check is a collective per leaf, which several processes can call out of step).
+      return jax.make_array_from_callback(host.shape, self.replicated, lambda index: host[index])
 
     return jax.tree.map(put, tree)
 
@@ -270,7 +274,7 @@ class Evaluator(_Programs):
     self.mesh = jax.sharding.Mesh(np.array(devices), ("batch",)) if len(devices) > 1 else None
     if self.mesh is not None:
       self.replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
-    self.model = mjx.put_model(robot.mj_model)
+    self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])  # MJX picks jax.devices()[0], another process's under jax.distributed
     # Between programs the GA state is replicated; only the rollouts inside are sharded.
     out = {} if self.mesh is None else {"out_shardings": self.replicated}
     self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)

@@ -25,7 +25,8 @@ class ResultsError(ValueError):
   """A results folder that cannot be used; the message says why."""
 
 
-def choose_folder(out: str | None, experiment: str, overwrite: bool, root: str = "results") -> pathlib.Path:
+def choose_folder(out: str | None, experiment: str, overwrite: bool, root: str = "results",
+                  create: bool = True) -> pathlib.Path:
   """The folder to write into, refusing one that already holds results.
 
   Args:
@@ -33,6 +34,7 @@ def choose_folder(out: str | None, experiment: str, overwrite: bool, root: str =
     experiment: name used in the default folder name.
     overwrite: allow an ``out`` that already has files in it.
     root: parent of default folders.
+    create: make the folder (False: only check that it could be used).
   """
   if out is None:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -48,6 +50,8 @@ def choose_folder(out: str | None, experiment: str, overwrite: bool, root: str =
     if path.is_dir() and any(path.iterdir()) and not overwrite:
       raise ResultsError(f"--out {path} already holds results; pass --overwrite to replace them "
                          "or choose another folder")
+  if not create:
+    return path
   path.mkdir(parents=True, exist_ok=True)
   if not os.access(path, os.W_OK):
     raise ResultsError(f"results folder {path} is not writable")

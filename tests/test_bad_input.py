@@ -36,6 +36,12 @@ CASES = {
     "population 1": (lambda t: ["--population", "1"], "population must be at least 2"),
     "negative generations": (lambda t: ["--generations", "-3"], "generations must be at least 1"),
     "checkpoint interval 0": (lambda t: ["--checkpoint-every", "0"], "--checkpoint-every must be at least 1"),
+    "process id alone": (lambda t: ["--process-id", "0"], "missing --coordinator, --num-processes"),
+    "process id out of range": (lambda t: ["--coordinator", "localhost:1", "--num-processes", "2",
+                                           "--process-id", "2"], "--process-id must be in 0..1"),
+    "C MuJoCo over processes": (lambda t: ["--coordinator", "localhost:1", "--num-processes", "2",
+                                           "--process-id", "0", "--backend", "mujoco"],
+                                "--backend mujoco runs in one process"),
 }
 
 
