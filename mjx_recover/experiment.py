@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -23,8 +25,9 @@ from mjx_recover import controller as ctl
 from mjx_recover import damage as dmg
 from mjx_recover import fitness as fit
 from mjx_recover import ga
+from mjx_recover import programs
 from mjx_recover import rollout as ro
-from mjx_recover.robot import DEFAULT_XML, Robot
+from mjx_recover.robot import DEFAULT_XML, Robot, description_for
 
 RECOVERY_INITS = ("random", "intact")
 BACKENDS = ("auto", "mjx", "mujoco")
@@ -208,9 +211,12 @@ class _Programs:
            tuple((tuple(x.shape), str(x.dtype)) for x in leaves))
     if key not in self._executables:
       t = time.perf_counter()
-      self._executables[key] = fn.lower(*args, **static).compile()
+      self._executables[key] = self._compile(fn, args, static)
       self.compile_s += time.perf_counter() - t
     return self._executables[key]
+
+  def _compile(self, fn, args, static):
+    return fn.lower(*args, **static).compile()
 
   @property
   def physics_steps(self) -> int:
@@ -280,6 +286,25 @@ class Evaluator(_Programs):
     self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)
     self._init = jax.jit(self._init_states, **out)
     self._simulate = jax.jit(functools.partial(self._rollouts, record_touch=True), **out)
+    # What a stored program (mjx_recover.programs) is traced from: name, function, donated args.
+    self._stored = {self._evolve: ("evolve_chunk", self._evolve_chunk, (0,)),
+                    self._init: ("init_states", self._init_states, ()),
+                    self._simulate: ("simulate", functools.partial(self._rollouts, record_touch=True), ())}
+    self._identity = None
+
+  def _compile(self, fn, args, static):
+    """From the program store when it is on and the program runs on one device."""
+    if fn in self._stored and self.mesh is None and jax.process_count() == 1:
+      name, raw, donate = self._stored[fn]
+      if self._identity is None:
+        self._identity = hashlib.sha256(b"".join([
+            programs.model_digest(self.robot.mj_model), description_for(self.robot.xml_path).read_bytes(),
+            json.dumps(self.cfg.to_dict(), sort_keys=True).encode(), self.kind.encode(),
+            programs.environment_digest()])).digest()
+      exe = programs.compile_cached(name, raw, args, static, donate, self._identity)
+      if exe is not None:
+        return exe
+    return super()._compile(fn, args, static)
 
   def _rollouts(self, scenarios: dmg.Scenario, genomes: jax.Array, record_touch: bool = False
                 ) -> ro.Trajectory:
