@@ -19,6 +19,8 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 from bench import time_rollouts  # noqa: E402 (benchmarks/ is this script's folder)
@@ -29,12 +31,18 @@ VARIANTS = {
     "baseline": ({}, {}, ""),
     "newton_1it_4ls": ({"iterations": 1, "ls_iterations": 4}, {}, ""),
     "newton_2it_4ls": ({"iterations": 2, "ls_iterations": 4}, {}, ""),
+    "newton_4it_4ls": ({"ls_iterations": 4}, {}, ""),
+    "newton_4it_2ls": ({"ls_iterations": 2}, {}, ""),
+    "no_eulerdamp": ({"disableflags": "EULERDAMP"}, {}, ""),
     "cg_4it": ({"solver": "CG"}, {}, ""),
     "unroll_5": ({}, {"unroll": 5}, ""),
     "dt_20ms": ({"timestep": 0.02}, {"control_substeps": 1}, ""),
     "command_buffers": ({}, {}, COMMAND_BUFFERS),
     "best_combo": ({"iterations": 1, "ls_iterations": 4}, {"unroll": 5}, COMMAND_BUFFERS),
 }
+
+
+COMPARED = 256  # genomes whose distances are compared with the baseline's
 
 
 def measure(name: str, sizes, seconds: float) -> dict:
@@ -50,6 +58,8 @@ def measure(name: str, sizes, seconds: float) -> dict:
   for key, value in options.items():
     if key == "solver":
       value = getattr(mujoco.mjtSolver, f"mjSOL_{value}")
+    if key == "disableflags":
+      value = opt.disableflags | getattr(mujoco.mjtDisableBit, f"mjDSBL_{value}")
     setattr(opt, key, value)
   cfg = ex.Config(episode_seconds=seconds, backend="mjx", **changes)
   ev = ex.Evaluator(robot, cfg, "distance_x")
@@ -65,7 +75,9 @@ def measure(name: str, sizes, seconds: float) -> dict:
                     "finite": float(out.finite.mean()),
                     # Size of the compiled program: kernels launched per step are what a
                     # latency-bound GPU pays for.
-                    "hlo_fusions": hlo.count(" fusion("), "hlo_whiles": hlo.count(" while(")}
+                    "hlo_fusions": hlo.count(" fusion("), "hlo_whiles": hlo.count(" while("),
+                    # The same genomes in every variant: how far the lever moves the physics.
+                    "distance_x": np.asarray(out.displacement[0, :COMPARED, 0]).tolist()}
   return {"variant": name, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
           "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}
 
@@ -94,14 +106,17 @@ def main():
     print(line[0][7:], flush=True)
   base = next((r for r in results if r["variant"] == "baseline"), None)
   print()
-  print("| variant | batch | env-steps/s | ms/step | sim-s/s | vs baseline | compile s | finite | fusions | whiles |")
-  print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+  print("| variant | batch | env-steps/s | ms/step | sim-s/s | vs baseline | compile s | finite | fusions | whiles "
+        "| median abs change of distance (m) |")
+  print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
   for r in results:
     for n, row in r["rows"].items():
       ratio = row["sim_s_per_s"] / base["rows"][n]["sim_s_per_s"] if base else float("nan")
+      moved = (np.nanmedian(np.abs(np.subtract(row["distance_x"], base["rows"][n]["distance_x"])))
+               if base else float("nan"))
       print(f"| {r['variant']} | {n} | {row['steps_per_s']:,.0f} | {row['ms_per_step']:.3f} | "
             f"{row['sim_s_per_s']:,.0f} | {ratio:.2f}x | {row['compile_s']:.1f} | {row['finite']:.3f} | "
-            f"{row['hlo_fusions']} | {row['hlo_whiles']} |")
+            f"{row['hlo_fusions']} | {row['hlo_whiles']} | {moved:.4f} |")
 
 
 if __name__ == "__main__":
