@@ -140,6 +140,17 @@ def table2_end_to_end(generations: int, chunk: int) -> dict:
           "mean_recovery_ratio": sum(r["recovery_ratio"] for r in summary["table2"]) / len(summary["table2"])}
 
 
+def results_row(r: dict) -> str:
+  """One dated markdown row of a run (date, card, versions, rates, Table 2, command)."""
+  fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
+  rates = ", ".join(f"{b}: {v:,.0f}" for b, v in r["steps_per_s"].items())
+  return (f"| {r['date']} | {r['device']} | {r['host_cores']} | jax {r['jax']}, mujoco {r['mujoco']} | "
+          f"{rates} | {r['peer_steps_per_s']:,.0f} ({r['peer_workers']} procs), "
+          f"{r['peer_one_core_steps_per_s']:,.0f} (1) | {fmt(r['table2_wall_s'], ',.0f')} | "
+          f"{fmt(r['peer_table2_wall_s'], ',.0f')} | {fmt(r['speedup_table2'], '.2f')} | "
+          f"{fmt(r['compile_cold_s'], '.1f')} / {fmt(r['compile_warm_s'], '.1f')} | `{r['command']}` |")
+
+
 def main():
   p = argparse.ArgumentParser()
   p.add_argument("--sizes", type=int, nargs="+", default=[50, 2000, 8192, 32768])
@@ -147,6 +158,8 @@ def main():
   p.add_argument("--peer-rollouts", type=int, default=64)
   p.add_argument("--workers", type=int, default=os.cpu_count())
   p.add_argument("--jsonl", default=str(ROOT / "benchmarks" / "results.jsonl"))
+  p.add_argument("--results-md", default=str(ROOT / "benchmarks" / "RESULTS.md"),
+                 help="markdown file the dated summary row is appended to")
   p.add_argument("--table2-generations", type=int, default=0,
                  help="also run the Table 2 pipeline at this many generations (0: skip)")
   p.add_argument("--table2-chunk", type=int, default=10)
@@ -179,6 +192,8 @@ def main():
   }
   with open(args.jsonl, "a") as f:
     f.write(json.dumps(record) + "\n")
+  with open(args.results_md, "a") as f:
+    f.write(results_row(record) + "\n")
   print()
   print(f"| what | env-steps/s | ratio to C pool ({args.workers} procs) |")
   print("| --- | --- | --- |")
