@@ -3,8 +3,7 @@
     python benchmarks/levers.py [--sizes 50 2000] [--seconds 10] [--variants NAME ...]
 
 Each variant changes one thing against ``baseline`` (the package's defaults: 10 ms
-Euler, Newton 4 iterations / 4 line-search (8 before 2026-12-14), control every 2 steps,
-no unroll); XLA
+Euler, Newton 4 iterations / 8 line-search, control every 2 steps, no unroll); XLA
 flag variants set ``XLA_FLAGS`` before JAX starts. Prints one JSON line per variant
 and a table of env-steps/s and ms per physics step, with the ratio to the baseline
 measured in the same call. Physics steps count as env-steps whatever the timestep, so
@@ -32,7 +31,7 @@ VARIANTS = {
     "baseline": ({}, {}, ""),
     "newton_1it_4ls": ({"iterations": 1, "ls_iterations": 4}, {}, ""),
     "newton_2it_4ls": ({"iterations": 2, "ls_iterations": 4}, {}, ""),
-    "newton_4it_8ls": ({"ls_iterations": 8}, {}, ""),  # the default until 2026-12-14
+    "newton_4it_4ls": ({"ls_iterations": 4}, {}, ""),
     "newton_4it_2ls": ({"ls_iterations": 2}, {}, ""),
     "no_eulerdamp": ({"disableflags": "EULERDAMP"}, {}, ""),
     "cg_4it": ({"solver": "CG"}, {}, ""),

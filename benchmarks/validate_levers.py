@@ -29,7 +29,7 @@ VARIANTS = {"baseline": ({}, {}),
             "start_1urad_off": ({"qpos0_hinge": 1e-6}, {}),
             "converged_100it_50ls": ({"iterations": 100, "ls_iterations": 50, "tolerance": 1e-12,
                                       "ls_tolerance": 1e-6}, {}),
-            "newton_4it_8ls": ({"ls_iterations": 8}, {}),  # the default until 2026-12-14
+            "newton_4it_4ls": ({"ls_iterations": 4}, {}),
             "newton_4it_2ls": ({"ls_iterations": 2}, {}),
             "newton_2it_8ls": ({"iterations": 2}, {}),
             "newton_2it_4ls": ({"iterations": 2, "ls_iterations": 4}, {}),

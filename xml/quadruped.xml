@@ -12,7 +12,7 @@
   <compiler angle="degree" autolimits="true"/>
   <!-- 10 ms steps, 4 Newton iterations: chosen for MJX speed; checked against
        C MuJoCo in tests/test_robot.py and benchmarks/validate_robot.py. -->
-  <option timestep="0.01" iterations="4" ls_iterations="4" integrator="Euler" cone="elliptic">
+  <option timestep="0.01" iterations="4" ls_iterations="8" integrator="Euler" cone="elliptic">
     <flag eulerdamp="enable"/>
   </option>
   <size memory="1M"/>
