@@ -211,7 +211,8 @@ def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Sc
     d.qpos[:] = qpos
   mujoco.mj_forward(m, d)
   fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in FIELDS}
-  return Scenario(fields=fields, data0=mjx.put_data(m, d, device=jax.local_devices()[0]), touch_mask=touch_mask(robot, damage))
+  data0 = mjx.put_data(m, d, device=jax.local_devices()[0])
+  return Scenario(fields=fields, data0=data0, touch_mask=touch_mask(robot, damage))
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:

@@ -280,7 +280,9 @@ class Evaluator(_Programs):
     self.mesh = jax.sharding.Mesh(np.array(devices), ("batch",)) if len(devices) > 1 else None
     if self.mesh is not None:
       self.replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
-    self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])  # MJX picks jax.devices()[0], another process's under jax.distributed
+    # This process's device: MJX's default, jax.devices()[0], is another process's under
+    # jax.distributed.
+    self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
     # Between programs the GA state is replicated; only the rollouts inside are sharded.
     out = {} if self.mesh is None else {"out_shardings": self.replicated}
     self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)
