@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import json
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -287,11 +285,12 @@ class Evaluator(_Programs):
     out = {} if self.mesh is None else {"out_shardings": self.replicated}
     self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)
     self._init = jax.jit(self._init_states, **out)
-    self._simulate = jax.jit(functools.partial(self._rollouts, record_touch=True), **out)
+    simulate = functools.partial(self._rollouts, record_touch=True)
+    self._simulate = jax.jit(simulate, **out)
     # What a stored program (mjx_recover.programs) is traced from: name, function, donated args.
     self._stored = {self._evolve: ("evolve_chunk", self._evolve_chunk, (0,)),
                     self._init: ("init_states", self._init_states, ()),
-                    self._simulate: ("simulate", functools.partial(self._rollouts, record_touch=True), ())}
+                    self._simulate: ("simulate", simulate, ())}
     self._identity = None
 
   def _compile(self, fn, args, static):
@@ -299,10 +298,8 @@ class Evaluator(_Programs):
     if fn in self._stored and self.mesh is None and jax.process_count() == 1:
       name, raw, donate = self._stored[fn]
       if self._identity is None:
-        self._identity = hashlib.sha256(b"".join([
-            programs.model_digest(self.robot.mj_model), description_for(self.robot.xml_path).read_bytes(),
-            json.dumps(self.cfg.to_dict(), sort_keys=True).encode(), self.kind.encode(),
-            programs.environment_digest()])).digest()
+        description = description_for(self.robot.xml_path).read_bytes()
+        self._identity = programs.identity(self.robot.mj_model, description, self.cfg.to_dict(), self.kind)
       exe = programs.compile_cached(name, raw, args, static, donate, self._identity)
       if exe is not None:
         return exe

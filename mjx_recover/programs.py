@@ -35,6 +35,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mjx_recover import results
+
 SUBFOLDER = "mjx_recover_programs"
 _PACKAGE = pathlib.Path(__file__).resolve().parent
 
@@ -56,6 +58,13 @@ def model_digest(model: mujoco.MjModel) -> bytes:
   buffer = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
   mujoco.mj_saveModel(model, None, buffer)
   return hashlib.sha256(buffer.tobytes()).digest()
+
+
+def identity(model: mujoco.MjModel, description: bytes, settings: dict, kind: str) -> bytes:
+  """A hash of what an evaluator's programs close over, and of this environment."""
+  return hashlib.sha256(b"".join([model_digest(model), description, kind.encode(),
+                                  json.dumps(settings, sort_keys=True).encode(),
+                                  environment_digest()])).digest()
 
 
 def environment_digest() -> bytes:
@@ -122,8 +131,12 @@ def compile_cached(name: str, fn: Callable, args: Sequence, static: dict, donate
   leaves, in_tree = jax.tree.flatten(args)
   avals = _avals(leaves)
   path = store / f"{program_key(name, identity, static, in_tree, avals)}.jaxprogram"
-  donated = [i for i, _ in enumerate(leaves)
-             if _argument_of(i, args) in set(donate)]
+  donated, start = [], 0  # the leaves of the donated arguments
+  for position, arg in enumerate(args):
+    count = len(jax.tree.leaves(arg))
+    if position in donate:
+      donated.extend(range(start, start + count))
+    start += count
   exported = out_tree = None
   if path.exists():
     try:
@@ -142,14 +155,7 @@ def compile_cached(name: str, fn: Callable, args: Sequence, static: dict, donate
 
     exported = jax.export.export(jax.jit(flat))(*avals)
     out_tree = trees[0]
-    from mjx_recover import results
     store.mkdir(parents=True, exist_ok=True)
     results.write_bytes(path, pickle.dumps({"exported": exported.serialize(), "out_tree": out_tree}))
   compiled = jax.jit(exported.call, donate_argnums=tuple(donated)).lower(*avals).compile()
   return FlatExecutable(compiled, in_tree, out_tree, avals)
-
-
-def _argument_of(leaf: int, args: Sequence) -> int:
-  """The position in ``args`` of the ``leaf``-th leaf of their flattening."""
-  counts = np.cumsum([len(jax.tree.leaves(a)) for a in args])
-  return int(np.searchsorted(counts, leaf, side="right"))
