@@ -164,8 +164,6 @@ def processes_from(args: argparse.Namespace) -> Processes:
 
 def start_processes(procs: Processes) -> None:
   """Joins the run's other processes (blocks until all have started)."""
-  if procs.coordinator is None:
-    return
   import jax
   jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU devices across processes
   jax.config.update("jax_enable_preemption_service", False)  # it would take SIGTERM from StopRequest
@@ -174,9 +172,6 @@ def start_processes(procs: Processes) -> None:
 
 def agreed(stop) -> Callable[[], bool]:
   """``stop`` polled on every process, true when any is: all stop after the same chunk."""
-  import jax
-  if jax.process_count() == 1:
-    return stop
   from jax.experimental import multihost_utils
   return lambda: bool(np.any(multihost_utils.process_allgather(np.array(stop()))))
 
@@ -503,7 +498,7 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     if args.out is None:
       raise ValueError("several processes need --out, a folder every process sees")
     if not args.resume:
-      rs.choose_folder(args.out, args.experiment, args.overwrite, create=False)  # before any process writes
+      rs.choose_folder(args.out, args.experiment, args.overwrite, create=False)  # before anyone writes
     start_processes(procs)
     stop = agreed(stop)
   robot = load_robot(cfg.xml)
