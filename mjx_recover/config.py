@@ -1,0 +1,128 @@
+"""The settings of an experiment, and which simulator runs its rollouts."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+from mjx_recover import controller as ctl
+from mjx_recover import ga
+from mjx_recover import rollout as ro
+from mjx_recover.robot import DEFAULT_XML
+
+RECOVERY_INITS = ("random", "intact")
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  """Every setting of an experiment: one source for the CLI, notebooks and tests.
+
+  Defaults are the paper's (Table 1) with this package's robot and episode.
+  """
+
+  xml: str = str(DEFAULT_XML)
+  seed: int = 0
+  population: int = 50
+  generations: int = 300
+  runs: int = 1  # independent intact-gait runs; the best one is kept
+  recovery_runs: int = 5  # independent recovery runs per damage scenario
+  episode_seconds: float = 10.0
+  control_substeps: int = 2
+  crossover_rate: float = 0.9
+  mutation_rate: float = 0.05
+  mutation_sigma: float = 1.0
+  clip: bool = True
+  hidden: int = 0
+  bias: bool = False
+  oscillator_hz: float = 0.0
+  touch_encoding: str = "binary"
+  chunk: int = 10  # generations per compiled chunk (progress and checkpoint granularity)
+  recovery_init: str = "random"  # "random" (the paper) or "intact" (seeded with the intact genome)
+  backend: str = "auto"  # "mjx", "mujoco" (C MuJoCo process pool) or "auto" (see resolve_backend)
+  processes: int = 0  # C MuJoCo pool size; 0: one per core
+  unroll: int = 1  # MJX: control steps per compiled loop iteration (a speed knob)
+
+  def __post_init__(self):
+    for name in ("population", "generations", "runs", "recovery_runs", "chunk", "control_substeps",
+                 "processes", "unroll"):
+      value = getattr(self, name)
+      if not isinstance(value, int) or isinstance(value, bool):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if self.population < 2:
+      raise ValueError(f"population must be at least 2 (the GA needs two parents), got {self.population}")
+    if self.generations < 1:
+      raise ValueError(f"generations must be at least 1, got {self.generations}")
+    for name in ("runs", "recovery_runs", "chunk", "unroll"):
+      if getattr(self, name) < 1:
+        raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+    if not self.episode_seconds > 0:
+      raise ValueError(f"episode_seconds must be positive, got {self.episode_seconds}")
+    if not 0 <= self.crossover_rate <= 1 or not 0 <= self.mutation_rate <= 1:
+      raise ValueError("crossover_rate and mutation_rate must lie in [0, 1]")
+    if self.recovery_init not in RECOVERY_INITS:
+      raise ValueError(f"recovery_init must be one of {RECOVERY_INITS}, got {self.recovery_init!r}")
+    if self.processes < 0:
+      raise ValueError(f"processes must be 0 (one per core) or more, got {self.processes}")
+    if self.backend not in BACKENDS:
+      raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+    self.controller  # validates the architecture
+
+  @property
+  def controller(self) -> ctl.ControllerConfig:
+    return ctl.ControllerConfig(hidden=self.hidden, bias=self.bias, oscillator_hz=self.oscillator_hz,
+                                touch_encoding=self.touch_encoding)
+
+  @property
+  def episode(self) -> ro.EpisodeConfig:
+    return ro.EpisodeConfig(seconds=self.episode_seconds, control_substeps=self.control_substeps)
+
+  @property
+  def ga(self) -> ga.GAConfig:
+    return ga.GAConfig(population=self.population, generations=self.generations,
+                       genome_size=self.controller.genome_size, clip=self.clip)
+
+  @property
+  def ga_params(self) -> ga.GAParams:
+    return ga.GAParams(crossover_rate=self.crossover_rate, mutation_rate=self.mutation_rate,
+                       mutation_sigma=self.mutation_sigma)
+
+  def replace(self, **changes) -> Config:
+    return dataclasses.replace(self, **changes)
+
+  def to_dict(self) -> dict:
+    return dataclasses.asdict(self)
+
+  @classmethod
+  def from_dict(cls, raw: dict) -> Config:
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(raw) - known
+    if unknown:
+      raise ValueError(f"unknown config keys: {sorted(unknown)}")
+    return cls(**raw)
+
+  @classmethod
+  def quick(cls, **changes) -> Config:
+    """A small budget that finishes in about a minute on a 2-core CPU (C MuJoCo backend).
+
+    With ``backend="mjx"`` on XLA:CPU keep the population at 8 or below for recovery:
+    jaxlib 0.10.2 hangs on the recovery program with 8 scenarios x 2 runs x 8 offspring
+    (README, known issues).
+    """
+    return cls(**{"population": 16, "generations": 10, "recovery_runs": 2, "episode_seconds": 4.0,
+                  "chunk": 5, **changes})
+
+
+def resolve_backend(name: str) -> str:
+  """"mjx" or "mujoco" for ``name``; "auto" is MJX on an accelerator, C MuJoCo on a CPU.
+
+  On a 2-core CPU the C MuJoCo pool runs about 16x more env-steps per second than MJX
+  (benchmarks/RESULTS.md), so without an accelerator "auto" picks it, unless the run
+  spans several processes (jax.distributed), which only the MJX programs do.
+  """
+  if name not in BACKENDS:
+    raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+  if name != "auto":
+    return name
+  return "mjx" if jax.default_backend() != "cpu" or jax.process_count() > 1 else "mujoco"

@@ -1,0 +1,287 @@
+"""The two evaluators: one generation of every scenario and run as one program.
+
+:class:`Evaluator` simulates the rollouts in batched MJX, with the GA inside the same
+compiled chunk; :class:`PoolEvaluator` runs them in C MuJoCo over a process pool and
+keeps the GA's jitted functions. Both offer ``prepare``, ``start``, ``advance`` and
+``simulate``, which is all :func:`mjx_recover.evolve.evolve` needs.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from mjx_recover import damage as dmg
+from mjx_recover import fitness as fit
+from mjx_recover import ga
+from mjx_recover import programs
+from mjx_recover import rollout as ro
+from mjx_recover.config import Config, resolve_backend
+from mjx_recover.evolve import Stats, ask_all, initial_populations, tell_all
+from mjx_recover.robot import Robot, description_for
+
+
+def score(kind: str, traj: ro.Trajectory, baseline: Optional[jax.Array]) -> jax.Array:
+  """Fitness (S, ...) of trajectories (S, ...); baseline (S, samples, 2) for recovery."""
+  if baseline is None:
+    return fit.fitness(kind, traj)
+  return jax.vmap(functools.partial(fit.fitness, kind))(traj, baseline)
+
+
+class _Programs:
+  """What both evaluators share: the robot, settings, compile bookkeeping."""
+
+  backend = ""
+
+  def __init__(self, robot: Robot, cfg: Config, kind: str):
+    if kind not in fit.KINDS:
+      raise ValueError(f"unknown fitness {kind!r}")
+    self.robot, self.cfg, self.kind = robot, cfg, kind
+    self.timestep = robot.timestep
+    cfg.episode.control_steps(self.timestep)  # validates the episode early
+    self.layout = ro.Layout.of(robot)
+    self._executables = {}
+    self.compile_s = 0.0  # total seconds spent compiling, over this evaluator's life
+
+  def compiled(self, fn, *args, **static):
+    """The ahead-of-time compiled executable of jitted ``fn`` for these argument shapes.
+
+    Compiled once per shape signature and kept, so repeated experiments of one shape
+    (and a resumed run) reuse it; :attr:`compile_s` accumulates the compile time.
+    """
+    leaves, tree = jax.tree.flatten(args)
+    key = (fn, tuple(sorted(static.items())), tree,
+           tuple((tuple(x.shape), str(x.dtype)) for x in leaves))
+    if key not in self._executables:
+      t = time.perf_counter()
+      self._executables[key] = self._compile(fn, args, static)
+      self.compile_s += time.perf_counter() - t
+    return self._executables[key]
+
+  def _compile(self, fn, args, static):
+    return fn.lower(*args, **static).compile()
+
+  @property
+  def physics_steps(self) -> int:
+    """Physics steps per episode."""
+    return self.cfg.episode.physics_steps(self.timestep)
+
+  replicated = None  # the sharding of inputs every device sees in full (None: one device)
+
+  def place(self, tree):
+    """``tree``'s arrays on this evaluator's devices (replicated over a mesh).
+
+    Goes through host memory, which is what a multi-process mesh accepts (every process
+    holds the same values); PRNG keys travel as their key data.
+    """
+    if self.replicated is None:
+      return tree
+
+    def put(x):
+      if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return x  # already a global array of this mesh
+      if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        return jax.random.wrap_key_data(put(jax.random.key_data(x)))
+      host = np.asarray(x)
+      # Built from this process's copy, with no cross-process check (device_put's
+      # check is a collective per leaf, which several processes can call out of step).
+      return jax.make_array_from_callback(host.shape, self.replicated, lambda index: host[index])
+
+    return jax.tree.map(put, tree)
+
+  def close(self):
+    pass
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
+
+
+class Evaluator(_Programs):
+  """The compiled MJX programs of one (robot, controller, episode, fitness) combination.
+
+  A generation (ask, every rollout, tell) of every scenario and run is one program; a
+  chunk of generations is that program under ``lax.scan``. With several devices the
+  rollout batch is sharded over them (a 1-D ``Mesh``, axis "batch"; padded to a
+  multiple of the device count). The physics agrees with one device to float
+  rounding; it is not bit-identical (XLA:CPU compiles per batch shape, and the gait
+  is chaotic: see tests/test_sharding.py).
+
+  Attributes:
+    robot, cfg: what it was built from.
+    kind: "distance_x" or "recovery".
+    mesh: the device mesh, or None on one device.
+  """
+
+  backend = "mjx"
+
+  def __init__(self, robot: Robot, cfg: Config, kind: str, devices=None):
+    super().__init__(robot, cfg, kind)
+    devices = list(jax.devices() if devices is None else devices)
+    self.mesh = jax.sharding.Mesh(np.array(devices), ("batch",)) if len(devices) > 1 else None
+    if self.mesh is not None:
+      self.replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
+    # This process's device: MJX's default, jax.devices()[0], is another process's under
+    # jax.distributed.
+    self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
+    # Between programs the GA state is replicated; only the rollouts inside are sharded.
+    out = {} if self.mesh is None else {"out_shardings": self.replicated}
+    self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)
+    self._init = jax.jit(self._init_states, **out)
+    simulate = functools.partial(self._rollouts, record_touch=True)
+    self._simulate = jax.jit(simulate, **out)
+    # What a stored program (mjx_recover.programs) is traced from: name, function, donated args.
+    self._stored = {self._evolve: ("evolve_chunk", self._evolve_chunk, (0,)),
+                    self._init: ("init_states", self._init_states, ()),
+                    self._simulate: ("simulate", simulate, ())}
+    self._identity = None
+
+  def _compile(self, fn, args, static):
+    """From the program store when it is on and the program runs on one device."""
+    if fn in self._stored and self.mesh is None and jax.process_count() == 1:
+      name, raw, donate = self._stored[fn]
+      if self._identity is None:
+        description = description_for(self.robot.xml_path).read_bytes()
+        self._identity = programs.identity(self.robot.mj_model, description, self.cfg.to_dict(), self.kind)
+      exe = programs.compile_cached(name, raw, args, static, donate, self._identity)
+      if exe is not None:
+        return exe
+    return super()._compile(fn, args, static)
+
+  def _rollouts(self, scenarios: dmg.Scenario, genomes: jax.Array, record_touch: bool = False
+                ) -> ro.Trajectory:
+    """Trajectories of genomes (S, ..., G) on scenarios (S leading): (S, ...) batched."""
+    run = functools.partial(ro.rollout, layout=self.layout, controller=self.cfg.controller,
+                            episode=self.cfg.episode, timestep=self.timestep,
+                            record_touch=record_touch, unroll=self.cfg.unroll)
+    s, batch, g = genomes.shape[0], genomes.shape[1:-1], genomes.shape[-1]
+    flat = genomes.reshape(s, -1, g)
+    n = flat.shape[1]
+    if self.mesh is not None:
+      pad = -n % self.mesh.size
+      flat = jnp.concatenate([flat, jnp.broadcast_to(flat[:, :1], (s, pad, g))], axis=1)
+      flat = jax.lax.with_sharding_constraint(
+          flat, jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(None, "batch")))
+
+    def one_scenario(sc: dmg.Scenario, x: jax.Array) -> ro.Trajectory:
+      m = dmg.apply(self.model, sc.fields)
+      return jax.vmap(lambda genome: run(m, sc.data0, genome, touch_mask=sc.touch_mask))(x)
+
+    traj = jax.vmap(one_scenario)(scenarios, flat)
+    return jax.tree.map(lambda a: a[:, :n].reshape((s,) + batch + a.shape[2:]), traj)
+
+  def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array
+               ) -> jax.Array:
+    return score(self.kind, self._rollouts(scenarios, genomes), baseline)
+
+  def _init_states(self, keys: jax.Array, scenarios: dmg.Scenario, baseline: Optional[jax.Array],
+                   seed_genome: Optional[jax.Array]) -> tuple[ga.GAState, jax.Array]:
+    """Random initial populations (S, R, P, G), evaluated; optional seed in slot 0."""
+    pop, k_next = initial_populations(keys, self.cfg.ga, seed_genome)
+    f = ga.sanitize(self._fitness(scenarios, baseline, pop))
+    return ga.GAState(population=pop, fitness=f, key=k_next), f
+
+  def _evolve_chunk(self, states: ga.GAState, scenarios: dmg.Scenario, baseline, params: ga.GAParams,
+                    length: int) -> tuple[ga.GAState, Stats]:
+    def generation(states, _):
+      offspring, states = ask_all(states, params, self.cfg.ga)
+      return tell_all(states, offspring, self._fitness(scenarios, baseline, offspring))
+
+    return jax.lax.scan(generation, states, None, length=length)
+
+  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True):
+    """Compiles the programs :meth:`start` and :meth:`advance` will run."""
+    abstract = jax.eval_shape(self._init, keys, scenarios, baseline, seed_genome)[0]
+    if self.mesh is not None:
+      abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.replicated),
+                              abstract)
+    if initial:
+      self.compiled(self._init, keys, scenarios, baseline, seed_genome)
+    self.compiled(self._evolve, abstract, scenarios, baseline, params, length=length)
+
+  def start(self, keys, scenarios, baseline, seed_genome) -> tuple[ga.GAState, jax.Array]:
+    return self.compiled(self._init, keys, scenarios, baseline, seed_genome)(
+        keys, scenarios, baseline, seed_genome)
+
+  def advance(self, states, scenarios, baseline, params, length: int) -> tuple[ga.GAState, Stats]:
+    exe = self.compiled(self._evolve, states, scenarios, baseline, params, length=length)
+    states, stats = exe(states, scenarios, baseline, params)
+    return states, jax.tree.map(np.asarray, stats)
+
+  def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
+    """Trajectories with touch recorded, as numpy arrays; genomes (S, ..., G)."""
+    scenarios, genomes = self.place((scenarios, jnp.asarray(genomes, jnp.float32)))
+    traj = self.compiled(self._simulate, scenarios, genomes)(scenarios, genomes)
+    return jax.tree.map(np.asarray, traj)
+
+
+class PoolEvaluator(_Programs):
+  """The same experiment with C MuJoCo rollouts over a process pool; the GA stays in JAX.
+
+  Initial populations, offspring and selection are the same jitted functions as the
+  MJX evaluator's (same keys, same genomes); only the rollouts run in C MuJoCo
+  (:class:`mujoco_backend.Pool`), one generation at a time.
+  """
+
+  backend = "mujoco"
+
+  def __init__(self, robot: Robot, cfg: Config, kind: str, processes: Optional[int] = None):
+    super().__init__(robot, cfg, kind)
+    from mjx_recover import mujoco_backend as mb
+    self.pool = mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes)
+    gcfg = cfg.ga
+    self._initial = jax.jit(lambda keys, seed: initial_populations(keys, gcfg, seed))
+    self._ask = jax.jit(lambda states, params: ask_all(states, params, gcfg))
+    self._tell = jax.jit(tell_all)
+    self._score = jax.jit(functools.partial(score, kind))
+
+  def _fitness(self, scenarios, baseline, genomes) -> jax.Array:
+    traj = self.pool.rollouts(scenarios, np.asarray(genomes))
+    return self._score(traj, baseline)
+
+  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True):
+    """Compiles the GA's programs (the rollouts need none)."""
+    pop, k_next = jax.eval_shape(self._initial, keys, seed_genome)
+    states = ga.GAState(pop, jax.ShapeDtypeStruct(pop.shape[:-1], jnp.float32), k_next)
+    offspring, reduced = jax.eval_shape(self._ask, states, params)
+    if initial:
+      self.compiled(self._initial, keys, seed_genome)
+    self.compiled(self._ask, states, params)
+    self.compiled(self._tell, reduced, offspring, jax.ShapeDtypeStruct(offspring.shape[:-1], jnp.float32))
+
+  def start(self, keys, scenarios, baseline, seed_genome) -> tuple[ga.GAState, jax.Array]:
+    pop, k_next = self.compiled(self._initial, keys, seed_genome)(keys, seed_genome)
+    f = ga.sanitize(self._fitness(scenarios, baseline, pop))
+    return ga.GAState(population=pop, fitness=f, key=k_next), f
+
+  def advance(self, states, scenarios, baseline, params, length: int) -> tuple[ga.GAState, Stats]:
+    history = []
+    for _ in range(length):
+      offspring, states = self.compiled(self._ask, states, params)(states, params)
+      f = jnp.asarray(self._fitness(scenarios, baseline, offspring), jnp.float32)
+      states, stats = self.compiled(self._tell, states, offspring, f)(states, offspring, f)
+      history.append(jax.tree.map(np.asarray, stats))
+    return states, Stats(*(np.stack(x) for x in zip(*history)))
+
+  def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
+    traj = self.pool.rollouts(scenarios, np.asarray(genomes, np.float32), record_touch=True)
+    return traj._replace(xy=traj.xy.astype(np.float32), start_xy=traj.start_xy.astype(np.float32),
+                         min_height=traj.min_height.astype(np.float32))
+
+  def close(self):
+    self.pool.close()
+
+
+def make_evaluator(robot: Robot, cfg: Config, kind: str):
+  """The evaluator of ``cfg.backend`` (resolved: see :func:`resolve_backend`)."""
+  if resolve_backend(cfg.backend) == "mujoco":
+    return PoolEvaluator(robot, cfg, kind, processes=cfg.processes or None)
+  return Evaluator(robot, cfg, kind)
