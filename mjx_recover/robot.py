@@ -11,6 +11,7 @@ description, not new code.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import json
 import os
 import pathlib
@@ -18,7 +19,17 @@ import pathlib
 import mujoco
 import numpy as np
 
-DEFAULT_XML = pathlib.Path(__file__).resolve().parent.parent / "xml" / "quadruped.xml"
+
+def _robots() -> pathlib.Path:
+  """The folder of the shipped robots: package data when installed from a wheel (the
+  repository's xml/ becomes mjx_recover/xml), the repository's xml/ in a checkout."""
+  installed = importlib.resources.files("mjx_recover") / "xml"
+  if installed.is_dir():
+    return pathlib.Path(str(installed))
+  return pathlib.Path(__file__).resolve().parent.parent / "xml"
+
+
+DEFAULT_XML = _robots() / "quadruped.xml"
 SEGMENTS = ("upper", "lower")
 
 
