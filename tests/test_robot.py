@@ -42,6 +42,27 @@ def test_upper_joints_carry_the_whole_leg(robot):
   assert dmg.lost_joints(robot, 5) == [5]
 
 
+def test_the_sky_and_floor_textures_are_visual_only(robot):
+  """The MJCF's skybox and floor grid change no physics: C MuJoCo steps bit for bit the same."""
+  spec = mujoco.MjSpec.from_file(str(DEFAULT_XML))
+  for texture in list(spec.textures):
+    spec.delete(texture)
+  for material in list(spec.materials):
+    spec.delete(material)
+  spec.geom("floor").material = ""
+  bare = spec.compile()
+  assert bare.ntex == 0 and robot.mj_model.ntex >= 2
+  ctrl = np.random.default_rng(4).uniform(-0.8, 0.8, (100, robot.mj_model.nu))
+  traces = []
+  for m in (robot.mj_model, bare):
+    d = mujoco.MjData(m)
+    for c in ctrl:
+      d.ctrl[:] = c
+      mujoco.mj_step(m, d)
+    traces.append(np.concatenate([d.qpos, d.qvel]))
+  np.testing.assert_array_equal(*traces)
+
+
 def test_mjx_matches_c_mujoco_open_loop(robot):
   m = robot.mj_model
   steps = 200  # 2 s at 10 ms

@@ -21,10 +21,14 @@
     <global offwidth="640" offheight="480"/>
   </visual>
 
+  <!-- Visual only (no physics field depends on it; tests/test_robot.py checks that):
+       a pale sky and a light floor grid that read well on screen and in print. -->
   <asset>
-    <texture name="grid" type="2d" builtin="checker" rgb1=".85 .85 .85" rgb2=".65 .65 .65"
-             width="256" height="256"/>
-    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1=".92 .95 1" rgb2=".62 .74 .88"
+             width="512" height="3072"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1=".9 .9 .88" rgb2=".74 .75 .74"
+             mark="edge" markrgb=".6 .6 .6" width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="1 1" texuniform="true" reflectance="0"/>
   </asset>
 
   <default>
