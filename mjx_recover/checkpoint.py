@@ -5,8 +5,10 @@ populations, fitnesses, PRNG key data, the statistics so far and the counters, p
 JSON sidecar with the generation, the experiment's config and what it compares
 against (the baseline trajectory is in the arrays). Orbax writes each step into a
 temporary folder and renames it when complete, so a kill mid-write leaves no step that
-looks finished; a step that still cannot be read (a disk error, a file removed by
-hand) is skipped with a warning and the one before it is used.
+looks finished; a step that still cannot be read (a disk error, a truncated file, a
+missing commit marker) is moved aside into ``checkpoints/unreadable/<phase>/<step>``
+with a one-line warning, and the newest readable step before it is used. Nothing is
+deleted, and the generations after it are computed and saved again normally.
 
 Arrays are restored onto the local devices of the machine that resumes (an abstract
 target tree with this process's sharding), so a checkpoint written on a GPU resumes
@@ -17,21 +19,41 @@ from __future__ import annotations
 
 import logging
 import pathlib
+import shutil
 import sys
 import warnings
 from typing import NamedTuple, Optional
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 FOLDER = "checkpoints"
 DEFAULT_EVERY = 10  # generations between checkpoints
 DEFAULT_KEEP = 3
 COUNTERS = ("generation", "env_steps")  # kept in the JSON sidecar, not among the arrays
+UNREADABLE = "unreadable"  # checkpoints/unreadable/<phase>/<step>: steps set aside on resume
+COMMIT_MARKER = "commit_success.txt"  # orbax writes it into a step folder last
 
 
 class CheckpointError(ValueError):
   """No usable checkpoint; the message says why."""
+
+
+class _Unreadable(Exception):
+  """A checkpoint step that cannot be read; the message is a one-line reason."""
+
+
+def _reason(e: Exception, limit: int = 160) -> str:
+  """The first line of an exception, shortened: tensorstore's carry whole array specs."""
+  line = (str(e).strip().splitlines() or [""])[0]
+  return f"{type(e).__name__}: {line[:limit]}{'...' if len(line) > limit else ''}"
+
+
+def has_steps(results: pathlib.Path) -> bool:
+  """Whether a results folder holds any checkpoint step (set-aside ones do not count)."""
+  root = pathlib.Path(results) / FOLDER
+  return any(p for p in root.glob("*/*") if p.parent.name != UNREADABLE)
 
 
 class Snapshot(NamedTuple):
@@ -95,45 +117,78 @@ class Checkpoints:
   def latest(self, like: Snapshot, sharding=None) -> Optional[Snapshot]:
     """The newest readable checkpoint, with the shapes and dtypes of ``like``.
 
+    Newer steps that cannot be read are moved aside (:meth:`set_aside`) with one
+    warning line, so that the run saves those generations again.
+
     Returns None when there is none at all; raises CheckpointError when there are
-    steps but none can be read, or when they belong to another experiment.
+    steps but none can be read (nothing is moved then), or when they belong to
+    another experiment.
     """
-    ocp = self.ocp
-    steps = self.steps()
     sharding = sharding or jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    errors = []
-    for step in reversed(steps):
+    unreadable = {}  # step -> why, newest first
+    for step in reversed(self.steps()):
       try:
-        meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-      except Exception as e:  # noqa: BLE001 - any unreadable step falls back to an older one
-        errors.append(f"step {step}: {type(e).__name__}: {e}")
+        snap = self._read(step, like, sharding)
+      except _Unreadable as e:
+        unreadable[step] = str(e)
         continue
-      meta = dict(meta)
-      counters = {k: meta.pop(k, None) for k in COUNTERS}
-      if meta != self.meta:
-        diff = sorted(k for k in set(meta) | set(self.meta) if meta.get(k) != self.meta.get(k))
-        raise CheckpointError(f"checkpoint {self.path / str(step)} belongs to another experiment "
-                              f"(differs in {', '.join(diff)})")
-      abstract = {}
-      for k, v in like._asdict().items():
-        if k not in COUNTERS and v is not None:
-          abstract[k] = jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding)
-      try:
-        with warnings.catch_warnings():
-          warnings.simplefilter("ignore")
-          state = self.manager.restore(step, args=ocp.args.Composite(
-              state=ocp.args.StandardRestore(abstract)))["state"]
-      except Exception as e:  # noqa: BLE001
-        errors.append(f"step {step}: {type(e).__name__}: {e}")
-        continue
-      if errors:
-        print(f"warning: skipped unreadable checkpoint(s) in {self.path}: {'; '.join(errors)}",
-              file=sys.stderr)
-      return Snapshot(generation=step, env_steps=int(counters["env_steps"]),
-                      baseline=state.pop("baseline", None), **state)
-    if errors:
-      raise CheckpointError(f"no readable checkpoint in {self.path} ({errors[0]})")
+      if unreadable:
+        moved = self.set_aside(list(unreadable))
+        why = "; ".join(f"step {k}: {v}" for k, v in unreadable.items())
+        # tqdm.write: a line of its own under a progress bar that is already drawn.
+        tqdm.write(f"warning: {self.phase} checkpoint unreadable, moved to {moved} ({why}); "
+                   f"resuming from step {step}", file=sys.stderr)
+      return snap
+    if unreadable:
+      step, why = next(iter(unreadable.items()))
+      raise CheckpointError(f"no readable checkpoint in {self.path} (step {step}: {why})")
     return None
+
+  def _read(self, step: int, like: Snapshot, sharding) -> Snapshot:
+    """Step ``step``; raises _Unreadable with a one-line reason, CheckpointError if foreign."""
+    ocp = self.ocp
+    if not (self.path / str(step) / COMMIT_MARKER).exists():
+      raise _Unreadable(f"no {COMMIT_MARKER}: its write did not finish")
+    try:
+      meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    except Exception as e:  # noqa: BLE001 - any unreadable step falls back to an older one
+      raise _Unreadable(_reason(e)) from None
+    meta = dict(meta)
+    counters = {k: meta.pop(k, None) for k in COUNTERS}
+    if meta != self.meta:
+      diff = sorted(k for k in set(meta) | set(self.meta) if meta.get(k) != self.meta.get(k))
+      raise CheckpointError(f"checkpoint {self.path / str(step)} belongs to another experiment "
+                            f"(differs in {', '.join(diff)})")
+    abstract = {}
+    for k, v in like._asdict().items():
+      if k not in COUNTERS and v is not None:
+        abstract[k] = jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=sharding)
+    try:
+      with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        state = self.manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract)))["state"]
+    except Exception as e:  # noqa: BLE001
+      raise _Unreadable(_reason(e)) from None
+    return Snapshot(generation=step, env_steps=int(counters["env_steps"]),
+                    baseline=state.pop("baseline", None), **state)
+
+  def set_aside(self, steps: list[int]) -> pathlib.Path:
+    """Moves these step folders into ``checkpoints/unreadable/<phase>/``; returns that folder.
+
+    A step already set aside before keeps its folder; the new one gets a suffix. Only
+    process 0 moves (the others see the result); orbax then forgets the steps.
+    """
+    aside = self.path.parent / UNREADABLE / self.phase
+    if jax.process_index() == 0:
+      aside.mkdir(parents=True, exist_ok=True)
+      for step in steps:
+        target, n = aside / str(step), 1
+        while target.exists():
+          target, n = aside / f"{step}.{n}", n + 1
+        shutil.move(str(self.path / str(step)), str(target))
+    self.manager.reload()
+    return aside
 
   def close(self):
     self.manager.close()

@@ -114,35 +114,97 @@ def _snapshot(generation, value):
                      env_steps=generation * 10, baseline=None)
 
 
-def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(tmp_path, capsys):
+def corrupt(step_dir, how):
+  """Damages one checkpoint step as a crash mid-write or a bad disk would."""
+  if how == "arrays":  # every array file, with random bytes of the same size
+    rng = np.random.default_rng(0)
+    for f in (step_dir / "state").rglob("*"):
+      if f.is_file() and f.parent.name == "d":
+        f.write_bytes(rng.bytes(f.stat().st_size))
+  elif how == "metadata":
+    f = step_dir / "meta" / "metadata"
+    f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])
+  elif how == "commit":
+    (step_dir / ck.COMMIT_MARKER).unlink()
+  else:
+    raise ValueError(how)
+
+
+def files(folder):
+  return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+@pytest.mark.parametrize("how", ["arrays", "metadata", "commit", "middle"])
+def test_an_unreadable_step_is_set_aside_and_saved_again(tmp_path, capsys, how):
   meta = {"phase": "intact", "config": {"seed": 0}}
   cks = ck.Checkpoints(tmp_path, "intact", meta, every=2, keep=3)
   for g in (0, 2, 4):
     cks.save(_snapshot(g, float(g)))
-  assert cks.steps() == [0, 2, 4]
   like = _snapshot(0, 0.0)
-  snap = cks.latest(like)
-  assert snap.generation == 4 and snap.env_steps == 40 and np.all(np.asarray(snap.population) == 4.0)
-  # Corrupt step 4's arrays: resume uses step 2 and says so.
-  for f in (tmp_path / ck.FOLDER / "intact" / "4" / "state").rglob("*"):
-    if f.is_file():
-      f.write_bytes(b"garbage")
-  snap = cks.latest(like)
-  assert snap.generation == 2 and np.all(np.asarray(snap.population) == 2.0)
-  assert "skipped unreadable checkpoint" in capsys.readouterr().err
-  # Keep only the last three.
-  cks.save(_snapshot(6, 6.0))
-  assert cks.steps() == [2, 4, 6]
-  # Another experiment's checkpoints are refused, not silently continued.
+  assert cks.latest(like).generation == 4 and capsys.readouterr().err == ""
+  root = tmp_path / ck.FOLDER / "intact"
+  bad = [2, 4] if how == "middle" else [4]  # "middle": the newest two, the older one arrays
+  for step in bad:
+    corrupt(root / str(step), "arrays" if how == "middle" else how)
+  before = {step: files(root / str(step)) for step in bad}
+  good = files(root / "0")
+  snap = ck.Checkpoints(tmp_path, "intact", meta, every=2, keep=3).latest(like)
+  resumed_at = min(bad) - 2
+  assert snap.generation == resumed_at and np.all(np.asarray(snap.population) == resumed_at)
+  err = capsys.readouterr().err.strip().splitlines()
+  assert len(err) == 1 and err[0].startswith("warning: intact checkpoint unreadable"), err
+  assert all(f"step {step}:" in err[0] for step in bad) and f"resuming from step {resumed_at}" in err[0]
+  # Set aside byte for byte, nothing readable touched, and the same steps save again.
+  aside = tmp_path / ck.FOLDER / ck.UNREADABLE / "intact"
+  assert {step: files(aside / str(step)) for step in bad} == before
+  assert files(root / "0") == good
+  cks = ck.Checkpoints(tmp_path, "intact", meta, every=2, keep=3)
+  assert cks.steps() == [0, 2, 4][: 3 - len(bad)]
+  for g in bad:
+    cks.save(_snapshot(g, 10.0 + g))
+  assert cks.steps() == [0, 2, 4]
+  assert np.all(np.asarray(cks.latest(like).population) == 14.0)
+  assert ck.has_steps(tmp_path)
+
+
+def test_foreign_or_wholly_unreadable_checkpoints_are_refused(tmp_path):
+  meta = {"phase": "intact", "config": {"seed": 0}}
+  cks = ck.Checkpoints(tmp_path, "intact", meta, every=2, keep=3)
+  for g in (0, 2, 4, 6):
+    cks.save(_snapshot(g, float(g)))
+  assert cks.steps() == [2, 4, 6]  # keeps the last three
+  like = _snapshot(0, 0.0)
   other = ck.Checkpoints(tmp_path, "intact", {**meta, "config": {"seed": 1}})
   with pytest.raises(ck.CheckpointError, match="belongs to another experiment"):
     other.latest(like)
-  # Nothing readable at all: a clear error.
-  for f in (tmp_path / ck.FOLDER / "intact").rglob("*"):
-    if f.is_file():
-      f.write_bytes(b"garbage")
+  root = tmp_path / ck.FOLDER / "intact"
+  for step in (2, 4, 6):
+    corrupt(root / str(step), "metadata")
+  before = files(root)
   with pytest.raises(ck.CheckpointError, match="no readable checkpoint"):
     ck.Checkpoints(tmp_path, "intact", meta).latest(like)
+  assert files(root) == before  # nothing moved when there is nothing to resume from
+
+
+def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path):
+  """Each phase's newest steps damaged four ways; the resumed run saves them again."""
+  cases = {"newest_arrays_and_metadata": {"intact": {4: "arrays"}, "recovery": {4: "metadata"}},
+           "commit_marker_and_middle": {"intact": {4: "commit"}, "recovery": {2: "arrays", 4: "commit"}}}
+  for name, damage in cases.items():
+    out = tmp_path / name
+    shutil.copytree(pipeline_run, out)
+    for f in ("summary.json", "table2.md", "intact.npz", "recovery.npz"):
+      (out / f).unlink()
+    for phase, steps in damage.items():
+      for step, how in steps.items():
+        corrupt(out / ck.FOLDER / phase / str(step), how)
+    done = resume(out)
+    assert done.returncode == 0, done.stderr[-2000:]
+    warnings = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 2 and all("checkpoint unreadable" in w for w in warnings), done.stderr[-2000:]
+    assert "Traceback" not in done.stderr
+    assert_same_results(pipeline_run, out)
+    assert sorted(int(p.name) for p in (out / ck.FOLDER / "recovery").iterdir()) == [0, 2, 4]
 
 
 def test_diverging_rollouts_rank_last_and_are_counted(robot, tiny_cfg, intact_evaluator):
