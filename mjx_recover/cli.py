@@ -21,6 +21,7 @@ from mjx_recover import checkpoint as ck
 from mjx_recover import damage as dmg
 from mjx_recover import experiment as ex
 from mjx_recover import results as rs
+from mjx_recover.detection import DetectionConfig
 from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
@@ -118,7 +119,7 @@ def resume_args(args: argparse.Namespace) -> tuple[argparse.Namespace, ex.Config
   for flag, field in RUN_FLAGS.items():
     if field is None:
       setattr(args, flag, stored.get(flag))
-  if not any((folder / ck.FOLDER).glob("*/*")):
+  if not ck.has_steps(folder):
     raise ck.CheckpointError(f"--resume {folder}: no checkpoint there (the run stopped before its "
                              "first one); start it again with --out and --overwrite")
   return args, cfg
@@ -228,18 +229,73 @@ def versions() -> dict:
           "python": sys.version.split()[0]}
 
 
-class ProgressBar:
-  """A tqdm bar on stderr showing generation, best and mean fitness and env-steps/s."""
+class Work:
+  """The run's work per phase (rollouts, env-steps), printed at start-up, and the
+  estimate of when the whole run ends, from the rate of the chunk just done."""
 
-  def __init__(self, label: str, generations: int):
+  def __init__(self, phases: dict[str, tuple[int, int]]):
+    self.phases = phases  # label -> (rollouts, env-steps), in the order they run
+
+  @classmethod
+  def of(cls, cfg: ex.Config, physics_steps: int, evolve_intact: bool, recovery: str | None,
+         scenarios: int, calibration: int) -> Work:
+    """Intact gait (if evolved), detection before and after recovery, and recovery."""
+    phases = {}
+    if evolve_intact:
+      phases["intact gait"] = ex.evolution_rollouts(cfg, 1, cfg.runs) + 1  # + the best's re-simulation
+    if recovery is not None:
+      phases["detection"] = 2 * (scenarios + calibration)
+      phases[recovery] = ex.evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * (
+          cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations
+    return cls({k: (n, n * physics_steps) for k, n in phases.items()})
+
+  def text(self) -> str:
+    def steps(n):
+      return f"{n / 1e6:,.1f} M" if n >= 1e6 else f"{n / 1e3:,.0f} k"
+
+    parts = [f"{k} {n:,} rollouts ({steps(k_steps)} env-steps)" for k, (n, k_steps) in self.phases.items()]
+    total = sum(k_steps for _, k_steps in self.phases.values())
+    return f"work: {'; '.join(parts)}; total {steps(total)} env-steps"
+
+  def left(self, label: str, fraction: float) -> float:
+    """Env-steps still to run when phase ``label`` is ``fraction`` done."""
+    labels = list(self.phases)
+    if label not in self.phases:
+      return 0.0
+    i = labels.index(label)
+    return self.phases[label][1] * (1 - fraction) + sum(self.phases[k][1] for k in labels[i + 1:])
+
+
+def duration(seconds: float) -> str:
+  minutes = round(seconds / 60)
+  return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{max(minutes, 1)} min"
+
+
+class ProgressBar:
+  """A tqdm bar on stderr showing generation, best and mean fitness, env-steps/s and,
+  with the run's :class:`Work`, the time left for the whole run (printed once as a
+  line after the phase's first chunk)."""
+
+  def __init__(self, label: str, generations: int, work: Work | None = None):
     from tqdm import tqdm
+    self.tqdm, self.label, self.work, self.told = tqdm, label, work, False
     self.bar = tqdm(total=generations, desc=label, unit="gen", file=sys.stderr, dynamic_ncols=True,
                     disable=not primary())
 
   def __call__(self, p: ex.Progress):
     self.bar.n = p.generation
+    eta = ""
+    if self.work is not None and p.steps_per_s > 0:
+      seconds = self.work.left(self.label, p.generation / p.generations) / p.steps_per_s
+      eta = f" run left ~{duration(seconds)}"
+      if not self.told and primary():
+        self.told = True
+        end = time.strftime("%H:%M", time.localtime(time.time() + seconds))
+        self.tqdm.write(f"{self.label}: the whole run should end at about {end} (in {duration(seconds)}, "
+                        f"at this chunk's {p.steps_per_s:,.0f} env-steps/s; compilation not counted)",
+                        file=sys.stderr)
     self.bar.set_postfix_str(f"best {p.best:.3f} mean {p.mean:.3f} steps/s {p.steps_per_s:,.0f}"
-                             + (f" diverged {p.diverged}" if p.diverged else ""))
+                             + (f" diverged {p.diverged}" if p.diverged else "") + eta)
     self.bar.refresh()
 
   def close(self):
@@ -257,10 +313,11 @@ def checkpoints(out: pathlib.Path, phase: str, cfg: ex.Config, every: int | None
                         every=every or ck.DEFAULT_EVERY)
 
 
-def run_intact(robot, cfg: ex.Config, out: pathlib.Path, every=None, stop=None) -> tuple[ex.Intact, dict]:
+def run_intact(robot, cfg: ex.Config, out: pathlib.Path, every=None, stop=None, work=None
+               ) -> tuple[ex.Intact, dict]:
   """Evolves the intact gait and writes its files; returns it and its summary part."""
   from mjx_recover import plots
-  bar = ProgressBar("intact gait", cfg.generations)
+  bar = ProgressBar("intact gait", cfg.generations, work)
   try:
     res = ex.evolve_intact(robot, cfg, progress=bar, checkpoints=checkpoints(out, "intact", cfg, every),
                            should_stop=stop)
@@ -325,10 +382,10 @@ def load_intact(folder: str, cfg: ex.Config) -> tuple[ex.Intact, dict]:
 
 
 def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: pathlib.Path,
-                 label: str, every=None, stop=None, video=False) -> dict:
+                 label: str, every=None, stop=None, video=False, work=None) -> dict:
   """Detects, recovers and reports the damages; writes table, arrays, plots (and videos)."""
   with ex.make_evaluator(robot, cfg, "recovery") as ev:
-    return _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video)
+    return _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work)
 
 
 VIDEO_SECONDS, VIDEO_FPS = 4.0, 10.0
@@ -361,7 +418,7 @@ def write_videos(robot, cfg: ex.Config, intact: ex.Intact, rec, out: pathlib.Pat
   print(f"videos: {out}/video_*.gif, fig8_frames_*.png")
 
 
-def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video) -> dict:
+def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work) -> dict:
   from mjx_recover import report
   before = ex.detect(robot, cfg, intact, damages, evaluator=ev)
   detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,
@@ -370,7 +427,7 @@ def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, vide
                "calibration_scores": before.calibration.calibration_scores.tolist(),
                "holdout_scores": before.calibration.holdout_scores.tolist()}
   print(report.detection_text(detection))
-  bar = ProgressBar(label, cfg.generations)
+  bar = ProgressBar(label, cfg.generations, work)
   try:
     rec = ex.recover(robot, cfg, intact, damages, progress=bar, evaluator=ev,
                      unadapted=before.trajectories, should_stop=stop,
@@ -530,20 +587,27 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   print(device_line())
   print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
+  if args.experiment != "intact":
+    damages = damages or ex.amputations(robot)
+    label = "table 2" if args.experiment in ("pipeline", "table2") else f"recover {damages[0].name}"
+  else:
+    label = None
+  det = DetectionConfig()
+  work = Work.of(cfg, cfg.episode.physics_steps(robot.timestep), not args.intact, label,
+                 len(damages or []), det.calibration + det.holdout)
+  print(work.text())
   if args.intact:
     intact, part = load_intact(args.intact, cfg)
   else:
-    intact, part = run_intact(robot, cfg, out, args.checkpoint_every, stop)
+    intact, part = run_intact(robot, cfg, out, args.checkpoint_every, stop, work)
   summary.update(part)
   if primary():
     rs.write_json(out / rs.SUMMARY, summary)
   if args.experiment == "intact" and args.video and primary():
     write_videos(robot, cfg, intact, None, out)
-  if args.experiment != "intact":
-    damages = damages or ex.amputations(robot)
-    label = "table 2" if args.experiment in ("pipeline", "table2") else f"recover {damages[0].name}"
+  if label is not None:
     summary.update(run_recovery(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop,
-                                args.video))
+                                args.video, work))
   summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0
   if primary():
     rs.write_json(out / rs.SUMMARY, summary)
