@@ -103,3 +103,20 @@ def test_bad_input_is_one_clear_line(args, message, tmp_path):
   assert len(lines) == 1 and message in lines[0], proc.stderr
   assert "Traceback" not in proc.stderr
   assert not out.exists()
+
+
+def test_the_start_up_work_line_counts_every_rollout_of_the_run():
+  cfg = ex.Config(**TINY)  # population 8 (4 offspring a generation), 4 generations, 2 recovery runs
+  work = cli.Work.of(cfg, physics_steps=200, evolve_intact=True, recovery="table 2", scenarios=8,
+                     calibration=32)
+  intact = 8 + 4 * 4 + 1  # initial population, offspring, the best one re-simulated
+  detection = 2 * (8 + 32)  # before and after recovery: the damages and the perturbed starts
+  table2 = 8 * 2 * (8 + 4 * 4) + 8 * (2 + 1)  # evolutions, then recovered and unadapted re-runs
+  assert work.phases == {"intact gait": (intact, intact * 200), "detection": (detection, detection * 200),
+                         "table 2": (table2, table2 * 200)}
+  assert work.text().endswith(f"total {(intact + detection + table2) * 200 / 1e3:,.0f} k env-steps")
+  # Half-way through the intact gait: half of it and everything after it are left.
+  assert work.left("intact gait", 0.5) == (intact / 2 + detection + table2) * 200
+  assert work.left("table 2", 1.0) == 0
+  loaded = cli.Work.of(cfg, 200, evolve_intact=False, recovery="recover lost:5", scenarios=1, calibration=32)
+  assert list(loaded.phases) == ["detection", "recover lost:5"]
