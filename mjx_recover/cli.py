@@ -20,12 +20,13 @@ import numpy as np
 from mjx_recover import checkpoint as ck
 from mjx_recover import damage as dmg
 from mjx_recover import experiment as ex
+from mjx_recover import plant
 from mjx_recover import results as rs
 from mjx_recover.detection import DetectionConfig
 from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
-EXPERIMENTS = ("pipeline", "intact", "table2", "recover")
+EXPERIMENTS = ("pipeline", "intact", "table2", "recover", "detect")
 USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ck.CheckpointError, ValueError,
                FileNotFoundError)
 RUN_FILE = "run.json"  # what was asked for; --resume reads it
@@ -34,7 +35,9 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "xml": "xml", "seed": "seed", "population": "population", "generations": "generations",
              "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
              "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "backend": "backend",
-             "processes": "processes"}
+             "processes": "processes", "scenarios": None, "fault_time": None, "intact_episodes": None,
+             "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
+             "noise_touch": None}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,11 +46,26 @@ def build_parser() -> argparse.ArgumentParser:
       description="Evolve a quadruped gait, damage the robot, and evolve its recovery (MJX).")
   p.add_argument("--experiment", choices=EXPERIMENTS,
                  help="pipeline (default): the intact gait, then Table 2; intact: the gait only; "
-                      "table2: the 8 amputations x --recovery-runs; recover: one --damage scenario")
+                      "table2: the 8 amputations x --recovery-runs; recover: one --damage scenario; "
+                      "detect: residual fault detection and diagnosis on the plant (see below)")
   p.add_argument("--intact", metavar="DIR",
                  help="load the intact gait from an earlier results folder instead of evolving it")
   p.add_argument("--damage", help="for --experiment recover: e.g. 5, knee_front_left, limp:3,weak:2:0.5")
   p.add_argument("--recovery-runs", type=int, help="independent recovery runs per scenario (paper: 5)")
+  det = p.add_argument_group(
+      "fault detection and diagnosis on the plant (--experiment detect)",
+      "the plant is C MuJoCo with the genuinely damaged body; it is seen through sensors with this noise")
+  det.add_argument("--scenarios", help="single faults to detect, e.g. lost:5,limp:3,locked:4 (a locked joint "
+                                       "seizes where it is); default: every joint lost, limp and locked")
+  det.add_argument("--fault-time", type=float, help="seconds into the plant episode the fault strikes (default 1)")
+  det.add_argument("--intact-episodes", type=int, metavar="N",
+                   help="intact noisy episodes that calibrate, and as many that measure false alarms (default 100)")
+  noise = plant.SensorNoise()
+  for name, unit in (("encoder", "rad"), ("position", "m"), ("orientation", "rad"), ("gyro", "rad/s")):
+    det.add_argument(f"--noise-{name}", type=float, metavar="SD",
+                     help=f"standard deviation ({unit}; default {getattr(noise, name + '_' + unit.replace('/', '_'))})")
+  det.add_argument("--noise-touch", type=float, metavar="P",
+                   help=f"probability that a touch reading flips (default {noise.touch_flip})")
   p.add_argument("--recovery-init", choices=ex.RECOVERY_INITS,
                  help="recovery starts from a random population (paper) or one seeded with the intact genome")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
@@ -388,6 +406,58 @@ def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: p
     return _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work)
 
 
+NOISE_FLAGS = {"noise_encoder": "encoder_rad", "noise_position": "position_m",
+               "noise_orientation": "orientation_rad", "noise_gyro": "gyro_rad_s", "noise_touch": "touch_flip"}
+
+
+class DetectPlan(NamedTuple):
+  faults: list
+  noise: plant.SensorNoise
+  fault_time: float
+  episodes: int
+
+
+def detect_plan(args: argparse.Namespace, robot) -> DetectPlan:
+  """The checked settings of --experiment detect (one-line errors before any work)."""
+  faults = ex.single_faults(robot)
+  if args.scenarios:
+    faults = []
+    for item in args.scenarios.split(","):
+      kind, _, joint = item.strip().partition(":")
+      if kind not in ex.FAULT_KINDS or not joint:
+        raise ValueError(f"--scenarios {item.strip()!r}: each scenario is KIND:JOINT with KIND one of "
+                         f"{', '.join(ex.FAULT_KINDS)} (e.g. lost:5)")
+      number = dmg.parse(f"lost:{joint}", robot).faults[0].joint
+      faults.append(dmg.Fault(kind, number, 0.0 if kind == "locked" else None))
+  noise = plant.SensorNoise(**{field: getattr(args, flag) for flag, field in NOISE_FLAGS.items()
+                               if getattr(args, flag) is not None})
+  episodes = 100 if args.intact_episodes is None else args.intact_episodes
+  if episodes < 1:
+    raise ValueError(f"--intact-episodes must be at least 1, got {episodes}")
+  fault_time = 1.0 if args.fault_time is None else args.fault_time
+  if not fault_time > 0:
+    raise ValueError(f"--fault-time must be positive, got {fault_time}")
+  return DetectPlan(faults, noise, fault_time, episodes)
+
+
+def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: pathlib.Path) -> dict:
+  """Residual detection and diagnosis of every planned fault; writes diagnosis.md."""
+  from mjx_recover import report
+  t = time.perf_counter()
+  print(f"fault diagnosis: {len(plan.faults)} faults x (noise, noise-free) on the plant, "
+        f"{plan.episodes} + {plan.episodes} intact noisy episodes")
+  res = ex.diagnose(robot, cfg, intact.genome, plan.faults, noise=plan.noise, fault_time=plan.fault_time,
+                    calibration=plan.episodes, holdout=plan.episodes, seed=cfg.seed)
+  summary = report.diagnosis_summary(res.rows)
+  table = report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings)
+  print(table)
+  if primary():
+    rs.write_text(out / "diagnosis.md", table)
+  return {"fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms,
+                              "thresholds": {k: c.threshold for k, c in res.calibration.items()},
+                              "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
+
+
 VIDEO_SECONDS, VIDEO_FPS = 4.0, 10.0
 
 
@@ -569,6 +639,11 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
       dmg.scenario(robot, d)  # refuses an out-of-range locked angle before any work
   elif args.damage:
     raise ValueError("--damage goes with --experiment recover")
+  detecting = None
+  if args.experiment == "detect":
+    detecting = detect_plan(args, robot)
+  elif any(getattr(args, f) is not None for f in ("scenarios", "fault_time", "intact_episodes", *NOISE_FLAGS)):
+    raise ValueError("--scenarios, --fault-time, --intact-episodes and --noise-* go with --experiment detect")
   if args.intact and args.experiment == "intact":
     raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")
   summary = {"experiment": args.experiment, "device": device_info(), "versions": versions(),
@@ -587,7 +662,7 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   print(device_line())
   print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
-  if args.experiment != "intact":
+  if args.experiment not in ("intact", "detect"):
     damages = damages or ex.amputations(robot)
     label = "table 2" if args.experiment in ("pipeline", "table2") else f"recover {damages[0].name}"
   else:
@@ -605,6 +680,8 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     rs.write_json(out / rs.SUMMARY, summary)
   if args.experiment == "intact" and args.video and primary():
     write_videos(robot, cfg, intact, None, out)
+  if detecting is not None:
+    summary.update(run_detect(robot, cfg, intact, detecting, out))
   if label is not None:
     summary.update(run_recovery(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop,
                                 args.video, work))

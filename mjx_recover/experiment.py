@@ -7,6 +7,8 @@ the evaluators and the loop are importable from here too, as notebooks use them.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import NamedTuple, Optional
 
 import jax
@@ -223,3 +225,138 @@ def detect(robot: Robot, cfg: Config, intact: Intact, damages: list, det=None,
   verdicts = [detection.verdict(scores[i], cal, d.name) for i, d in enumerate(damages)]
   return DetectionResult(calibration=cal, scenarios=verdicts,
                          trajectories=jax.tree.map(lambda a: a[:len(damages)], traj))
+
+
+FAULT_KINDS = ("lost", "limp", "locked")  # the single-joint plant faults that detection is measured on
+
+
+def single_faults(robot: Robot, kinds=FAULT_KINDS) -> list[dmg.Fault]:
+  """Every joint with every kind of fault (a locked joint's angle is the one it has then)."""
+  return [dmg.Fault(kind, j.number, 0.0 if kind == "locked" else None) for kind in kinds
+          for j in robot.spec.joints]
+
+
+class DiagnosisResult(NamedTuple):
+  """Detection and diagnosis on the plant; see :func:`diagnose`."""
+
+  rows: list[dict]  # one per fault x noise x sensor set
+  false_alarms: dict  # sensor set -> {"rate", "episodes", "alarms"} on the intact hold-out
+  calibration: dict  # sensor set -> diagnosis.Calibration
+  settings: dict
+
+
+def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=None, noise=None, *,
+             fault_time: float = 1.0, detect_s: float = 1.0, calibration: int = 100, holdout: int = 100,
+             seed: int = 0) -> DiagnosisResult:
+  """Residual detection and hypothesis-bank diagnosis of ``faults`` on the plant.
+
+  Each fault strikes a plant episode at ``fault_time``, once with the sensors' noise and
+  once without; intact noisy episodes calibrate (``calibration``) and measure false
+  alarms (``holdout``). Every start is randomised (hinges and torso yaw, as the paper's
+  detector's perturbed starts). Each episode is tracked by the intact self-model with
+  every sensor and with the torso and touch sensors only; each detected fault is then
+  diagnosed by every hypothesis of :func:`diagnosis.hypotheses` over
+  ``dcfg.window_s`` from the alarm. Impure: C MuJoCo plant runs, two MJX programs.
+  """
+  from mjx_recover import detection
+  from mjx_recover import diagnosis as dg
+  from mjx_recover import plant as pl
+  dcfg = dcfg or dg.DiagnosisConfig()
+  noise = pl.SensorNoise() if noise is None else noise
+  if fault_time <= 0 or detect_s <= 0:
+    raise ValueError(f"fault time and detection time must be positive, got {fault_time} and {detect_s}")
+  if calibration < 1 or holdout < 1:
+    raise ValueError("diagnosis needs at least one calibration and one hold-out episode")
+  episode = ro.EpisodeConfig(seconds=fault_time + detect_s + dcfg.window_s,
+                             control_substeps=cfg.control_substeps, samples=1)
+  dt = episode.control_dt(robot.timestep)
+  steps = episode.control_steps(robot.timestep)
+  window = dg.window_steps(dcfg, dt)
+  rng = np.random.default_rng(seed)
+  starts = detection.DetectionConfig()
+
+  def plant_run(fault, sensors):
+    q0 = detection.perturbed_pose(robot, rng, starts)
+    return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0)
+
+  intact_logs = [plant_run(None, noise) for _ in range(calibration + holdout)]
+  trials = [(f, level) for f in faults for level in ("noise", "noise-free")]
+  fault_logs = [plant_run(f, noise if level == "noise" else pl.NOISE_FREE) for f, level in trials]
+  logs = intact_logs + fault_logs
+  ch = pl.Channels.of(robot)
+  tracker = dg.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
+  bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
+  n = len(logs)
+  obs = np.stack([x.obs for x in logs])
+  ctrl = np.stack([x.ctrl for x in logs])
+  qpos0 = np.broadcast_to(robot.mj_model.qpos0, (n, robot.mj_model.nq))
+  qvel0 = np.zeros((n, robot.mj_model.nv))
+  intact_fields = {k: np.broadcast_to(v[0], (n,) + v.shape[1:]) for k, v in bank.fields.items()}
+  # Both sensor sets in one program (whether encoders re-synchronise is an input).
+  tracked = {}
+  both = tracker(jax.tree.map(lambda a: np.concatenate([a, a]), intact_fields),
+                 np.ones((2 * n, robot.num_joints)), np.ones((2 * n, robot.num_feet)),
+                 np.concatenate([qpos0, qpos0]), np.concatenate([qvel0, qvel0]),
+                 np.concatenate([ctrl, ctrl]), np.concatenate([obs, obs]),
+                 np.repeat([True, False], n))
+  for i, sensors in enumerate(dg.SENSOR_SETS):
+    tracked[sensors] = tuple(a[i * n:(i + 1) * n] for a in both)
+  cal, false_alarms, alarms = {}, {}, {}
+  for sensors in dg.SENSOR_SETS:
+    pred = tracked[sensors][0]
+    r = dg.residuals(obs, pred, ch)
+    cal[sensors] = c = dg.calibrate(r[:calibration], robot, sensors, dcfg)
+    g = dg.detector(r, c.scale, c.use, dcfg.drift)
+    alarms[sensors] = dg.first_alarm(g, c.threshold)
+    held = alarms[sensors][calibration:calibration + holdout] >= 0
+    false_alarms[sensors] = {"rate": float(np.mean(held)), "episodes": holdout, "alarms": int(held.sum())}
+
+  # The bank, from each detected fault's alarm on.
+  jobs = []  # (trial index, sensor set, window start)
+  for t, log in enumerate(fault_logs):
+    for sensors in dg.SENSOR_SETS:
+      a = alarms[sensors][len(intact_logs) + t]
+      if a >= log.fault_step - 1:
+        jobs.append((t, sensors, min(a + 1, steps - window)))
+  scores = np.zeros((len(jobs), len(bank.names)))
+  if jobs:
+    h = len(bank.names)
+    e = [len(intact_logs) + t for t, _, _ in jobs]
+    qs = np.stack([tracked[s][1][i, t0 - 1] for i, (_, s, t0) in zip(e, jobs)])
+    vs = np.stack([tracked[s][2][i, t0 - 1] for i, (_, s, t0) in zip(e, jobs)])
+    angles = np.stack([obs[i, t0, ch.encoders] if s == "all" else q[robot.joint_qpos]
+                       for i, (_, s, t0), q in zip(e, jobs, qs)])
+    fields = {k: v.reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
+    rep = functools.partial(np.repeat, repeats=h, axis=0)
+    wobs = np.stack([obs[i, t0:t0 + window + 1] for i, (_, _, t0) in zip(e, jobs)])
+    wctrl = np.stack([ctrl[i, t0:t0 + window] for i, (_, _, t0) in zip(e, jobs)])
+    pred = tracker(fields, np.tile(bank.encoder_mask, (len(jobs), 1)), np.tile(bank.touch_mask, (len(jobs), 1)),
+                   rep(qs), rep(vs), rep(wctrl), rep(wobs), rep(np.array([s == "all" for _, s, _ in jobs])))[0]
+    r = dg.residuals(rep(wobs), pred, ch).reshape(len(jobs), h, window, -1)
+    for b, (_, s, _) in enumerate(jobs):
+      scores[b] = dg.statistic(r[b], cal[s].scale, cal[s].use).sum(-1)
+  ranked = {(t, s): dg.rank(scores[b], bank.names) for b, (t, s, _) in enumerate(jobs)}
+  rows = []
+  for t, (fault, level) in enumerate(trials):
+    truth = dg.hypothesis_name(dmg.Damage((fault,)))
+    log = fault_logs[t]
+    for sensors in dg.SENSOR_SETS:
+      a = alarms[sensors][len(intact_logs) + t]
+      top = ranked.get((t, sensors), [])
+      names = [name for name, _ in top]
+      rows.append({
+          "fault": truth, "noise": level, "sensors": sensors,
+          "detected": bool(a >= log.fault_step - 1),
+          "alarm_before_fault": bool(0 <= a < log.fault_step - 1),
+          "detection_delay_s": float((a + 1 - log.fault_step) * dt) if a >= log.fault_step - 1 else None,
+          "diagnosis": names[0] if names else None,
+          "top3": names[:3],
+          "diagnosed_correctly": bool(names and names[0] == truth),
+          "in_top3": truth in names[:3],
+          "scores": {name: value for name, value in top[:5]},
+      })
+  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
+              "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
+              "calibration_episodes": calibration, "holdout_episodes": holdout,
+              "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
+  return DiagnosisResult(rows=rows, false_alarms=false_alarms, calibration=cal, settings=settings)

@@ -51,3 +51,45 @@ def detection_text(detection: dict) -> str:
   for v in detection["scenarios"]:
     lines.append(f"  {v['damage']:>12}: score {v['score']:8.2f}  {'FAULT' if v['detected'] else 'ok'}")
   return "\n".join(lines)
+
+
+def diagnosis_summary(rows: list[dict]) -> list[dict]:
+  """Per (noise, sensor set): detection rate, worst and mean delay, top-1 and top-3 accuracy."""
+  out = []
+  for noise in dict.fromkeys(r["noise"] for r in rows):
+    for sensors in dict.fromkeys(r["sensors"] for r in rows):
+      part = [r for r in rows if r["noise"] == noise and r["sensors"] == sensors]
+      delays = [r["detection_delay_s"] for r in part if r["detected"]]
+      out.append({"noise": noise, "sensors": sensors, "faults": len(part),
+                  "detected": sum(r["detected"] for r in part),
+                  "max_delay_s": max(delays) if delays else None,
+                  "mean_delay_s": sum(delays) / len(delays) if delays else None,
+                  "top1": sum(r["diagnosed_correctly"] for r in part) / len(part),
+                  "top3": sum(r["in_top3"] for r in part) / len(part)})
+  return out
+
+
+def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict, settings: dict) -> str:
+  """The detection and diagnosis tables: the totals, then one row per fault."""
+  def delay(x):
+    return "-" if x is None else f"{x:.2f}"
+
+  lines = [f"Residual fault detection and diagnosis on the plant (C MuJoCo, genuinely damaged; "
+           f"fault at {settings['fault_time_s']:g} s; {len(settings['hypotheses'])} hypotheses ranked over "
+           f"{settings['window_s']:g} s after the alarm; re-synchronised every {settings['resync_every']} "
+           f"control steps).", "",
+           "False alarms on intact noisy episodes: " + "; ".join(
+               f"{s}: {v['alarms']} of {v['episodes']} ({100 * v['rate']:.1f} %)" for s, v in false_alarms.items()),
+           "", "| noise | sensors | detected | worst delay (s) | mean delay (s) | top-1 | top-3 |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
+  for s in summary:
+    lines.append(f"| {s['noise']} | {s['sensors']} | {s['detected']} / {s['faults']} | "
+                 f"{delay(s['max_delay_s'])} | {delay(s['mean_delay_s'])} | {100 * s['top1']:.0f} % | "
+                 f"{100 * s['top3']:.0f} % |")
+  lines += ["", "| fault | noise | sensors | detected | delay (s) | diagnosis | top 3 |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+  for r in rows:
+    mark = "" if r["diagnosis"] is None else (" (right)" if r["diagnosed_correctly"] else " (wrong)")
+    lines.append(f"| {r['fault']} | {r['noise']} | {r['sensors']} | {'yes' if r['detected'] else 'no'} | "
+                 f"{delay(r['detection_delay_s'])} | {r['diagnosis'] or '-'}{mark} | {', '.join(r['top3'])} |")
+  return "\n".join(lines) + "\n"

@@ -1,0 +1,75 @@
+"""Fault detection by residuals and diagnosis by a hypothesis bank, on a plant that is not the model."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+from conftest import TINY
+
+from mjx_recover import controller as ctl
+from mjx_recover import damage as dmg
+from mjx_recover import diagnosis as dg
+from mjx_recover import plant as pl
+from mjx_recover.rollout import EpisodeConfig
+
+
+def test_plant_and_self_model_agree_on_an_intact_rollout(robot):
+  """Noise-free C MuJoCo plant and MJX self-model, synchronised only at the start, for 1 s."""
+  episode = EpisodeConfig(seconds=1.0, samples=1)
+  genome = np.random.default_rng(2).uniform(-1, 1, ctl.ControllerConfig().genome_size)
+  log = pl.run(robot, genome, ctl.ControllerConfig(), episode, None, 0.0, pl.NOISE_FREE,
+               np.random.default_rng(0))
+  tracker = dg.Tracker(robot, episode.control_substeps, resync_every=10_000, touch_threshold=1e-3, batch=2)
+  bank = dg.Bank.of(robot, [dmg.INTACT])
+  n = 1
+  pred = tracker({k: v[:1] for k, v in bank.fields.items()}, bank.encoder_mask, bank.touch_mask,
+                 robot.mj_model.qpos0[None], np.zeros((n, robot.mj_model.nv)), log.ctrl[None], log.obs[None],
+                 np.array([True]))[0][0]
+  ch = pl.Channels.of(robot)
+  moved = np.linalg.norm(log.obs[-1, ch.position][:2] - log.obs[0, ch.position][:2])
+  assert moved > 0.01  # the robot did move: the agreement below means something
+  np.testing.assert_allclose(pred[:, ch.position], log.obs[1:, ch.position], atol=1e-3)
+  np.testing.assert_allclose(pred[:, ch.encoders], log.obs[1:, ch.encoders], atol=1e-2)
+  assert np.mean(pred[:, ch.touch] == log.obs[1:, ch.touch]) > 0.95
+
+
+def test_a_lost_segment_reads_zero_and_its_plant_body_is_amputated(robot):
+  episode = EpisodeConfig(seconds=0.4, samples=1)
+  genome = np.random.default_rng(2).uniform(-1, 1, ctl.ControllerConfig().genome_size)
+  log = pl.run(robot, genome, ctl.ControllerConfig(), episode, dmg.Fault("lost", 1), 0.2, pl.NOISE_FREE,
+               np.random.default_rng(0))
+  ch = pl.Channels.of(robot)
+  after = log.obs[log.fault_step:]
+  lost = [j - 1 for j in dmg.lost_joints(robot, 1)]  # the hip and the knee below it
+  assert np.all(after[:, ch.encoders][:, lost] == 0) and np.any(log.obs[:log.fault_step, ch.encoders][:, 0] != 0)
+  foot = robot.foot_index(robot.spec.joint(1).foot)
+  assert np.all(after[:, ch.touch][:, foot] == 0)
+  assert pl.faulty_model(robot, dmg.Fault("lost", 1), 0.0).nbody == robot.mj_model.nbody - 2
+
+
+def test_cusum_accumulates_only_above_the_intact_mean():
+  s = np.array([1.0, 1.0, 4.0, 4.0, 0.0, 0.0, 0.0])
+  g = dg.cusum(s, drift=1.0)
+  np.testing.assert_allclose(g, [0, 0, 2, 4, 2, 0, 0])
+  assert dg.first_alarm(g, 3.0) == 3 and dg.first_alarm(g, 5.0) == -1
+
+
+def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipeline_run, tmp_path):
+  out = tmp_path / "detect"
+  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "detect", "--intact",
+                         str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]), "--out", str(out),
+                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "3", "--fault-time", "0.5"],
+                        capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  result = json.loads((out / "summary.json").read_text())["fault_diagnosis"]
+  assert len(result["settings"]["hypotheses"]) == 33
+  assert result["false_alarms"]["all"]["rate"] == 0.0  # the seeded intact hold-out stays below threshold
+  rows = {(r["fault"], r["noise"], r["sensors"]): r for r in result["rows"]}
+  assert len(rows) == 8  # 2 faults x (noise, noise-free) x (all, torso)
+  for fault in ("lost:1", "lost:5"):
+    for noise in ("noise", "noise-free"):
+      row = rows[(fault, noise, "all")]
+      assert row["detected"] and 0 <= row["detection_delay_s"] <= 1.0, row
+      assert row["diagnosis"] == fault and row["diagnosed_correctly"], row
+  assert sum(line.startswith("| lost:") for line in (out / "diagnosis.md").read_text().splitlines()) == 8
