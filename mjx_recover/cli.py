@@ -26,7 +26,7 @@ from mjx_recover.detection import DetectionConfig
 from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
-EXPERIMENTS = ("pipeline", "intact", "table2", "recover", "detect")
+EXPERIMENTS = ("pipeline", "intact", "table2", "recover", "detect", "closed-loop", "closed-loop-table")
 USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ck.CheckpointError, ValueError,
                FileNotFoundError)
 RUN_FILE = "run.json"  # what was asked for; --resume reads it
@@ -47,7 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--experiment", choices=EXPERIMENTS,
                  help="pipeline (default): the intact gait, then Table 2; intact: the gait only; "
                       "table2: the 8 amputations x --recovery-runs; recover: one --damage scenario; "
-                      "detect: residual fault detection and diagnosis on the plant (see below)")
+                      "detect: residual fault detection and diagnosis on the plant (see below); "
+                      "closed-loop: one --damage breaks the plant, which is detected, diagnosed and recovered "
+                      "in the self-model, the new controller run on the plant; closed-loop-table: the 8 "
+                      "amputations so")
   p.add_argument("--intact", metavar="DIR",
                  help="load the intact gait from an earlier results folder instead of evolving it")
   p.add_argument("--damage", help="for --experiment recover: e.g. 5, knee_front_left, limp:3,weak:2:0.5")
@@ -256,13 +259,15 @@ class Work:
 
   @classmethod
   def of(cls, cfg: ex.Config, physics_steps: int, evolve_intact: bool, recovery: str | None,
-         scenarios: int, calibration: int) -> Work:
-    """Intact gait (if evolved), detection before and after recovery, and recovery."""
+         scenarios: int, calibration: int | None) -> Work:
+    """Intact gait (if evolved), the paper's detection before and after recovery (unless
+    ``calibration`` is None), and recovery."""
     phases = {}
     if evolve_intact:
       phases["intact gait"] = ex.evolution_rollouts(cfg, 1, cfg.runs) + 1  # + the best's re-simulation
-    if recovery is not None:
+    if recovery is not None and calibration is not None:
       phases["detection"] = 2 * (scenarios + calibration)
+    if recovery is not None:
       phases[recovery] = ex.evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * (
           cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations
     return cls({k: (n, n * physics_steps) for k, n in phases.items()})
@@ -417,18 +422,23 @@ class DetectPlan(NamedTuple):
   episodes: int
 
 
+def parse_faults(flag: str, text: str, robot) -> list:
+  """Single faults from ``KIND:JOINT,...`` (KIND lost, limp or locked; a bare joint is lost)."""
+  faults = []
+  for item in text.split(","):
+    kind, _, joint = item.strip().rpartition(":")
+    kind = kind or "lost"
+    if kind not in ex.FAULT_KINDS or not joint:
+      raise ValueError(f"{flag} {item.strip()!r}: each scenario is KIND:JOINT with KIND one of "
+                       f"{', '.join(ex.FAULT_KINDS)} (e.g. lost:5)")
+    number = dmg.parse(f"lost:{joint}", robot).faults[0].joint
+    faults.append(dmg.Fault(kind, number, None))
+  return faults
+
+
 def detect_plan(args: argparse.Namespace, robot) -> DetectPlan:
   """The checked settings of --experiment detect (one-line errors before any work)."""
-  faults = ex.single_faults(robot)
-  if args.scenarios:
-    faults = []
-    for item in args.scenarios.split(","):
-      kind, _, joint = item.strip().partition(":")
-      if kind not in ex.FAULT_KINDS or not joint:
-        raise ValueError(f"--scenarios {item.strip()!r}: each scenario is KIND:JOINT with KIND one of "
-                         f"{', '.join(ex.FAULT_KINDS)} (e.g. lost:5)")
-      number = dmg.parse(f"lost:{joint}", robot).faults[0].joint
-      faults.append(dmg.Fault(kind, number, 0.0 if kind == "locked" else None))
+  faults = parse_faults("--scenarios", args.scenarios, robot) if args.scenarios else ex.single_faults(robot)
   noise = plant.SensorNoise(**{field: getattr(args, flag) for flag, field in NOISE_FLAGS.items()
                                if getattr(args, flag) is not None})
   episodes = 100 if args.intact_episodes is None else args.intact_episodes
@@ -456,6 +466,56 @@ def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: 
   return {"fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms,
                               "thresholds": {k: c.threshold for k, c in res.calibration.items()},
                               "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
+
+
+def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: pathlib.Path, label: str,
+                    every=None, stop=None, work=None) -> dict:
+  """The plant breaks, detection fires, diagnosis picks a hypothesis, recovery evolves a
+  controller in the self-model built from it, and that controller runs on the plant."""
+  from mjx_recover import report
+  res = ex.diagnose(robot, cfg, intact.genome, plan.faults, noise=plan.noise, fault_time=plan.fault_time,
+                    calibration=plan.episodes, holdout=plan.episodes, seed=cfg.seed, levels=("noise",))
+  seen = [r for r in res.rows if r["sensors"] == "all"]  # the robot uses every sensor it has
+  for r in seen:
+    delay = "-" if r["detection_delay_s"] is None else f"{r['detection_delay_s']:.2f} s"
+    print(f"  {r['fault']:>9}: detected {'yes' if r['detected'] else 'no'} (delay {delay}), "
+          f"diagnosis {r['diagnosis'] or '-'}")
+  found = [r for r in seen if r["detected"]]
+  rec = None
+  if found:
+    damages = [dmg.parse(r["diagnosis_damage"], robot) for r in found]
+    bar = ProgressBar(label, cfg.generations, work)
+    try:
+      with ex.make_evaluator(robot, cfg, "recovery") as ev:
+        rec = ex.recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, should_stop=stop,
+                         checkpoints=checkpoints(out, "recovery", cfg, every, damages=[d.name for d in damages]))
+    finally:
+      bar.close()
+  plant_intact = float(ex.plant_distances(robot, cfg, intact.genome[None], ["intact"], plan.noise, cfg.seed)[0])
+  rows = []
+  for r in seen:
+    runs = range(cfg.recovery_runs) if r["detected"] else [None]
+    if r["detected"]:
+      s = found.index(r)
+      genomes = rec.genomes[s]
+      on_plant = ex.plant_distances(robot, cfg, genomes, [r["true_damage"]] * len(genomes), plan.noise, cfg.seed)
+    for k in runs:
+      row = {"damage": r["fault"], "run": k, "detected": r["detected"],
+             "detection_delay_s": r["detection_delay_s"], "diagnosis": r["diagnosis"],
+             "diagnosed_correctly": r["diagnosed_correctly"], "model_distance_x": None, "plant_distance_x": None,
+             "transfer_ratio": None, "recovery_ratio": None}
+      if k is not None:
+        model = float(rec.distance_x[s, k])
+        row.update(model_distance_x=model, plant_distance_x=float(on_plant[k]),
+                   transfer_ratio=float(on_plant[k] / model) if model else None,
+                   recovery_ratio=float(on_plant[k] / plant_intact))
+      rows.append(row)
+  table = report.closed_loop_markdown(rows, plant_intact, intact.distance_x)
+  print(table)
+  if primary():
+    rs.write_text(out / "closed_loop.md", table)
+  return {"closed_loop": rows, "closed_loop_plant_intact_distance_x": plant_intact,
+          "fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms, "rows": res.rows}}
 
 
 VIDEO_SECONDS, VIDEO_FPS = 4.0, 10.0
@@ -637,13 +697,24 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     damages = [dmg.parse(args.damage, robot)]
     for d in damages:
       dmg.scenario(robot, d)  # refuses an out-of-range locked angle before any work
-  elif args.damage:
-    raise ValueError("--damage goes with --experiment recover")
+  elif args.damage and args.experiment != "closed-loop":
+    raise ValueError("--damage goes with --experiment recover or closed-loop")
   detecting = None
-  if args.experiment == "detect":
+  if args.experiment in ("detect", "closed-loop", "closed-loop-table"):
     detecting = detect_plan(args, robot)
-  elif any(getattr(args, f) is not None for f in ("scenarios", "fault_time", "intact_episodes", *NOISE_FLAGS)):
-    raise ValueError("--scenarios, --fault-time, --intact-episodes and --noise-* go with --experiment detect")
+  if args.scenarios and args.experiment.startswith("closed-loop"):
+    raise ValueError("--scenarios goes with --experiment detect; closed-loop takes --damage, "
+                     "closed-loop-table the 8 amputations")
+  if args.experiment == "closed-loop":
+    if not args.damage:
+      raise ValueError("--experiment closed-loop needs --damage KIND:JOINT (e.g. lost:5, limp:3, locked:4)")
+    detecting = detecting._replace(faults=parse_faults("--damage", args.damage, robot))
+  elif args.experiment == "closed-loop-table":
+    detecting = detecting._replace(faults=[d.faults[0] for d in ex.amputations(robot)])
+  elif detecting is None and any(getattr(args, f) is not None
+                                 for f in ("scenarios", "fault_time", "intact_episodes", *NOISE_FLAGS)):
+    raise ValueError("--scenarios, --fault-time, --intact-episodes and --noise-* go with --experiment detect "
+                     "or closed-loop")
   if args.intact and args.experiment == "intact":
     raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")
   summary = {"experiment": args.experiment, "device": device_info(), "versions": versions(),
@@ -662,14 +733,18 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   print(device_line())
   print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
-  if args.experiment not in ("intact", "detect"):
+  closed = args.experiment in ("closed-loop", "closed-loop-table")
+  if args.experiment in ("pipeline", "table2", "recover"):
     damages = damages or ex.amputations(robot)
     label = "table 2" if args.experiment in ("pipeline", "table2") else f"recover {damages[0].name}"
+  elif closed:
+    label = f"closed loop: recover {len(detecting.faults)} diagnosed"
   else:
     label = None
   det = DetectionConfig()
   work = Work.of(cfg, cfg.episode.physics_steps(robot.timestep), not args.intact, label,
-                 len(damages or []), det.calibration + det.holdout)
+                 len(detecting.faults) if closed else len(damages or []),
+                 None if closed else det.calibration + det.holdout)
   print(work.text())
   if args.intact:
     intact, part = load_intact(args.intact, cfg)
@@ -680,9 +755,11 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     rs.write_json(out / rs.SUMMARY, summary)
   if args.experiment == "intact" and args.video and primary():
     write_videos(robot, cfg, intact, None, out)
-  if detecting is not None:
+  if closed:
+    summary.update(run_closed_loop(robot, cfg, intact, detecting, out, label, args.checkpoint_every, stop, work))
+  elif detecting is not None:
     summary.update(run_detect(robot, cfg, intact, detecting, out))
-  if label is not None:
+  if label is not None and not closed:
     summary.update(run_recovery(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop,
                                 args.video, work))
   summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0

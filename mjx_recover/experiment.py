@@ -231,8 +231,8 @@ FAULT_KINDS = ("lost", "limp", "locked")  # the single-joint plant faults that d
 
 
 def single_faults(robot: Robot, kinds=FAULT_KINDS) -> list[dmg.Fault]:
-  """Every joint with every kind of fault (a locked joint's angle is the one it has then)."""
-  return [dmg.Fault(kind, j.number, 0.0 if kind == "locked" else None) for kind in kinds
+  """Every joint with every kind of fault (a locked joint seizes at the angle it has then)."""
+  return [dmg.Fault(kind, j.number, None) for kind in kinds
           for j in robot.spec.joints]
 
 
@@ -247,11 +247,11 @@ class DiagnosisResult(NamedTuple):
 
 def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=None, noise=None, *,
              fault_time: float = 1.0, detect_s: float = 1.0, calibration: int = 100, holdout: int = 100,
-             seed: int = 0) -> DiagnosisResult:
+             seed: int = 0, levels=("noise", "noise-free")) -> DiagnosisResult:
   """Residual detection and hypothesis-bank diagnosis of ``faults`` on the plant.
 
   Each fault strikes a plant episode at ``fault_time``, once with the sensors' noise and
-  once without; intact noisy episodes calibrate (``calibration``) and measure false
+  once without (``levels``); intact noisy episodes calibrate (``calibration``) and measure false
   alarms (``holdout``). Every start is randomised (hinges and torso yaw, as the paper's
   detector's perturbed starts). Each episode is tracked by the intact self-model with
   every sensor and with the torso and touch sensors only; each detected fault is then
@@ -280,7 +280,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
     return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0)
 
   intact_logs = [plant_run(None, noise) for _ in range(calibration + holdout)]
-  trials = [(f, level) for f in faults for level in ("noise", "noise-free")]
+  trials = [(f, level) for f in faults for level in levels]
   fault_logs = [plant_run(f, noise if level == "noise" else pl.NOISE_FREE) for f, level in trials]
   logs = intact_logs + fault_logs
   ch = pl.Channels.of(robot)
@@ -326,6 +326,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
     vs = np.stack([tracked[s][2][i, t0 - 1] for i, (_, s, t0) in zip(e, jobs)])
     angles = np.stack([obs[i, t0, ch.encoders] if s == "all" else q[robot.joint_qpos]
                        for i, (_, s, t0), q in zip(e, jobs, qs)])
+    locked_deg = {(t, s): np.degrees(a) for (t, s, _), a in zip(jobs, angles)}
     fields = {k: v.reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
     rep = functools.partial(np.repeat, repeats=h, axis=0)
     wobs = np.stack([obs[i, t0:t0 + window + 1] for i, (_, _, t0) in zip(e, jobs)])
@@ -336,6 +337,15 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
     for b, (_, s, _) in enumerate(jobs):
       scores[b] = dg.statistic(r[b], cal[s].scale, cal[s].use).sum(-1)
   ranked = {(t, s): dg.rank(scores[b], bank.names) for b, (t, s, _) in enumerate(jobs)}
+  hyps = dict(zip(bank.names, dg.hypotheses(robot, dcfg.weak_factor)))
+
+  def as_damage(name, t, sensors) -> str:
+    """The hypothesis as a damage text recovery can build (a locked joint at its angle)."""
+    d = hyps[name]
+    if d.faults and d.faults[0].kind == "locked":
+      joint = d.faults[0].joint
+      return f"locked:{joint}:{locked_deg[(t, sensors)][joint - 1]:.3f}"
+    return d.name
   rows = []
   for t, (fault, level) in enumerate(trials):
     truth = dg.hypothesis_name(dmg.Damage((fault,)))
@@ -350,6 +360,9 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
           "alarm_before_fault": bool(0 <= a < log.fault_step - 1),
           "detection_delay_s": float((a + 1 - log.fault_step) * dt) if a >= log.fault_step - 1 else None,
           "diagnosis": names[0] if names else None,
+          "diagnosis_damage": as_damage(names[0], t, sensors) if names else None,
+          "true_damage": truth if fault.kind != "locked" else (
+              f"locked:{fault.joint}:{np.degrees(log.true_qpos[log.fault_step][robot.joint_qpos[fault.joint - 1]]):.3f}"),
           "top3": names[:3],
           "diagnosed_correctly": bool(names and names[0] == truth),
           "in_top3": truth in names[:3],
@@ -360,3 +373,26 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
               "calibration_episodes": calibration, "holdout_episodes": holdout,
               "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
   return DiagnosisResult(rows=rows, false_alarms=false_alarms, calibration=cal, settings=settings)
+
+
+def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: list, noise, seed: int = 0
+                    ) -> np.ndarray:
+  """(N,) distance along +X of each genome (N, G) on the plant, damaged from the start.
+
+  ``damages`` are damage texts (``"lost:5"``, ``"locked:4:12.5"``, ``"intact"``), one per
+  genome; a locked joint starts at its angle. C MuJoCo, the sensors' ``noise`` on the
+  controller's touch input, the episode of ``cfg``; distances from the true state.
+  """
+  from mjx_recover import plant as pl
+  rng = np.random.default_rng(seed)
+  out = []
+  for genome, text in zip(genomes, damages):
+    damage = dmg.parse(text, robot)
+    fault = damage.faults[0] if damage.faults else None
+    q0 = np.array(robot.mj_model.qpos0)
+    if fault is not None and fault.kind == "locked":
+      q0[robot.joint_qpos[fault.joint - 1]] = np.radians(fault.value)
+    log = pl.run(robot, genome, cfg.controller, cfg.episode, fault, 0.0, noise, rng, start_qpos=q0)
+    x = robot.root_qpos[0]
+    out.append(log.true_qpos[-1, x] - log.true_qpos[0, x])
+  return np.array(out)

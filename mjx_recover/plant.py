@@ -45,7 +45,9 @@ class SensorNoise:
   position_m: float = 0.002  # motion capture
   orientation_rad: float = 0.005  # IMU attitude, per axis
   gyro_rad_s: float = 0.02
-  touch_flip: float = 0.01  # probability a touch reading is wrong
+  # Probability a touch reading is wrong. Off by default: the touch-reflex gait runs on
+  # these readings, and 1 % flips take the paper-settings gait from 6.37 m to 0.55 m.
+  touch_flip: float = 0.0
 
   def __post_init__(self):
     for f in dataclasses.fields(self):
@@ -149,12 +151,14 @@ def _find(model, kind, name) -> int:
 
 
 def faulty_model(robot: Robot, fault: dmg.Fault, angle_now: float) -> mujoco.MjModel:
-  """The plant's C model after ``fault``; a locked joint seizes at ``angle_now`` (rad)."""
+  """The plant's C model after ``fault``; a locked joint seizes at ``angle_now`` (rad),
+  or at its fault's own angle (degrees) when it has one."""
   if fault.kind == "lost":
     return dmg.amputated_model(robot, dmg.Damage((fault,)))
   if fault.kind == "locked":
     lo, hi = robot.mj_model.jnt_range[robot.mj_model.joint(robot.spec.joints[fault.joint - 1].name).id]
-    angle = float(np.clip(angle_now, lo + dmg.LOCK_WIDTH, hi - dmg.LOCK_WIDTH))
+    angle = angle_now if fault.value is None else math.radians(fault.value)
+    angle = float(np.clip(angle, lo + dmg.LOCK_WIDTH, hi - dmg.LOCK_WIDTH))
     fault = dmg.Fault("locked", fault.joint, math.degrees(angle))
   return dmg.damaged_mj_model(robot, dmg.Damage((fault,)))
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import io
 
+import numpy as np
+
 from mjx_recover.experiment import PAPER_INTACT_DISTANCE
 
 CSV_FIELDS = ("joint", "name", "segment", "damage", "unadapted_distance_x", "mean_distance_x",
@@ -92,4 +94,31 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
     mark = "" if r["diagnosis"] is None else (" (right)" if r["diagnosed_correctly"] else " (wrong)")
     lines.append(f"| {r['fault']} | {r['noise']} | {r['sensors']} | {'yes' if r['detected'] else 'no'} | "
                  f"{delay(r['detection_delay_s'])} | {r['diagnosis'] or '-'}{mark} | {', '.join(r['top3'])} |")
+  return "\n".join(lines) + "\n"
+
+
+def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: float) -> str:
+  """One row per damage: detection, diagnosis, and the recovered controllers in the
+  self-model and on the plant (mean +- std over runs)."""
+  def stat(key, group, pct=False):
+    vals = [r[key] for r in group if r[key] is not None]
+    if not vals:
+      return "-"
+    m, s = float(np.mean(vals)), float(np.std(vals))
+    return f"{100 * m:.1f} %" if pct else f"{m:.3f} ± {s:.3f}"
+
+  lines = [f"Closed loop: intact gait {model_intact:.3f} m in the self-model, {plant_intact:.3f} m on the plant. "
+           "Recovery evolved in the self-model built from the diagnosis; the same controllers then run on the "
+           "genuinely damaged plant.", "",
+           "| damage | detected | delay (s) | diagnosis | self-model (m) | plant (m) | transfer | recovery ratio |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+  for damage in dict.fromkeys(r["damage"] for r in rows):
+    group = [r for r in rows if r["damage"] == damage]
+    first = group[0]
+    delay = "-" if first["detection_delay_s"] is None else f"{first['detection_delay_s']:.2f}"
+    diag = "-" if first["diagnosis"] is None else (
+        first["diagnosis"] + (" (right)" if first["diagnosed_correctly"] else " (wrong)"))
+    lines.append(f"| {damage} | {'yes' if first['detected'] else 'no'} | {delay} | {diag} | "
+                 f"{stat('model_distance_x', group)} | {stat('plant_distance_x', group)} | "
+                 f"{stat('transfer_ratio', group)} | {stat('recovery_ratio', group, pct=True)} |")
   return "\n".join(lines) + "\n"

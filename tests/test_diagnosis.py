@@ -59,7 +59,7 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
   out = tmp_path / "detect"
   proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "detect", "--intact",
                          str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]), "--out", str(out),
-                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "3", "--fault-time", "0.5"],
+                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "10", "--fault-time", "0.5"],
                         capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-2000:]
   result = json.loads((out / "summary.json").read_text())["fault_diagnosis"]
@@ -73,3 +73,22 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
       assert row["detected"] and 0 <= row["detection_delay_s"] <= 1.0, row
       assert row["diagnosis"] == fault and row["diagnosed_correctly"], row
   assert sum(line.startswith("| lost:") for line in (out / "diagnosis.md").read_text().splitlines()) == 8
+
+
+def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pipeline_run, tmp_path):
+  out = tmp_path / "closed"
+  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "closed-loop", "--damage",
+                         "lost:1", "--intact", str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]),
+                         "--population", "8", "--generations", "2", "--chunk", "1", "--recovery-runs", "2",
+                         "--intact-episodes", "10", "--fault-time", "0.5", "--out", str(out)],
+                        capture_output=True, text=True, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  summary = json.loads((out / "summary.json").read_text())
+  rows = summary["closed_loop"]
+  assert [r["run"] for r in rows] == [0, 1]
+  for r in rows:
+    assert r["damage"] == "lost:1" and r["detected"] and r["diagnosis"] == "lost:1" and r["diagnosed_correctly"]
+    assert np.isclose(r["transfer_ratio"], r["plant_distance_x"] / r["model_distance_x"])
+    assert np.isclose(r["recovery_ratio"], r["plant_distance_x"] / summary["closed_loop_plant_intact_distance_x"])
+    assert r["transfer_ratio"] > 0.5  # the self-model's lost segment is close to the real amputation
+  assert "| lost:1 | yes |" in (out / "closed_loop.md").read_text()
