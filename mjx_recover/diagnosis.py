@@ -62,7 +62,7 @@ class DiagnosisConfig:
   resync_every: int = 5
   drift: float = 1.0
   margin: float = 1.2
-  window_s: float = 1.0
+  window_s: float = 2.0
   weak_factor: float = 0.5
 
   def __post_init__(self):
@@ -216,6 +216,63 @@ class Tracker:
       out = self._run(self.model, self.data0, *floats, jnp.asarray(sync, bool))
       outs.append(jax.tree.map(lambda a: np.asarray(a)[:n - start], out))
     return tuple(np.concatenate(x) for x in zip(*outs))
+
+
+def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray) -> dict:
+  """The intact hypothesis (``bank``'s first) following every sequence, with each sensor set.
+
+  Both sets run in one program (whether the encoders re-synchronise is an input).
+
+  Returns:
+    {sensor set: (predictions (E, L, D), qpos (E, L, nq), qvel (E, L, nv))}.
+  """
+  m = tracker.robot.mj_model
+  n = len(obs)
+  both = tracker({k: np.repeat(v[:1], 2 * n, 0) for k, v in bank.fields.items()},
+                 np.repeat(bank.encoder_mask[:1], 2 * n, 0), np.repeat(bank.touch_mask[:1], 2 * n, 0),
+                 np.broadcast_to(m.qpos0, (2 * n, m.nq)), np.zeros((2 * n, m.nv)),
+                 np.concatenate([ctrl, ctrl]), np.concatenate([obs, obs]), np.repeat([True, False], n))
+  return {sensors: tuple(a[i * n:(i + 1) * n] for a in both) for i, sensors in enumerate(SENSOR_SETS)}
+
+
+def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
+               cal: dict, window: int) -> tuple[np.ndarray, np.ndarray]:
+  """Every hypothesis over ``window`` control steps of each job, in one batched program.
+
+  Args:
+    jobs: (sequence index, sensor set, window start) each; the hypotheses start from
+      the intact self-model's state (``tracked``, from :func:`track_intact`) there.
+    cal: {sensor set: Calibration}, whose scales normalise the residuals.
+
+  Returns:
+    Scores (B, H), the summed statistic (lower is likelier), and the joint angles (B, J)
+    rad that the locked hypotheses were locked at (encoders, or with the torso-only
+    set the self-model's estimate).
+  """
+  robot, h = tracker.robot, len(bank.names)
+  ch = Channels.of(robot)
+  if not jobs:
+    return np.zeros((0, h)), np.zeros((0, robot.num_joints))
+  qs = np.stack([tracked[s][1][i, t0 - 1] for i, s, t0 in jobs])
+  vs = np.stack([tracked[s][2][i, t0 - 1] for i, s, t0 in jobs])
+  angles = np.stack([obs[i, t0, ch.encoders] if s == "all" else q[robot.joint_qpos]
+                     for (i, s, t0), q in zip(jobs, qs)])
+  fields = {k: v.reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
+  # A locked hypothesis starts with its joint still (the intact self-model's estimate of
+  # that joint's velocity would throw it against its own lock).
+  vh = np.repeat(vs[:, None], h, axis=1)
+  for k, joint in enumerate(bank.locked_joint):
+    if joint:
+      vh[:, k, robot.mj_model.jnt_dofadr[robot.mj_model.joint(robot.spec.joints[joint - 1].name).id]] = 0.0
+  rep = functools.partial(np.repeat, repeats=h, axis=0)
+  wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0 in jobs])
+  wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0 in jobs])
+  b = len(jobs)
+  pred = tracker(fields, np.tile(bank.encoder_mask, (b, 1)), np.tile(bank.touch_mask, (b, 1)), rep(qs),
+                 vh.reshape(b * h, -1), rep(wctrl), rep(wobs), rep(np.array([s == "all" for _, s, _ in jobs])))[0]
+  r = residuals(rep(wobs), pred, ch).reshape(b, h, window, -1)
+  scores = np.stack([statistic(r[k], cal[s].scale, cal[s].use).sum(-1) for k, (_, s, _) in enumerate(jobs)])
+  return scores, angles
 
 
 def _quat_error(q_obs: np.ndarray, q_pred: np.ndarray) -> np.ndarray:

@@ -8,7 +8,6 @@ the evaluators and the loop are importable from here too, as notebooks use them.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import NamedTuple, Optional
 
 import jax
@@ -286,57 +285,27 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
   ch = pl.Channels.of(robot)
   tracker = dg.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
-  n = len(logs)
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
-  qpos0 = np.broadcast_to(robot.mj_model.qpos0, (n, robot.mj_model.nq))
-  qvel0 = np.zeros((n, robot.mj_model.nv))
-  intact_fields = {k: np.broadcast_to(v[0], (n,) + v.shape[1:]) for k, v in bank.fields.items()}
-  # Both sensor sets in one program (whether encoders re-synchronise is an input).
-  tracked = {}
-  both = tracker(jax.tree.map(lambda a: np.concatenate([a, a]), intact_fields),
-                 np.ones((2 * n, robot.num_joints)), np.ones((2 * n, robot.num_feet)),
-                 np.concatenate([qpos0, qpos0]), np.concatenate([qvel0, qvel0]),
-                 np.concatenate([ctrl, ctrl]), np.concatenate([obs, obs]),
-                 np.repeat([True, False], n))
-  for i, sensors in enumerate(dg.SENSOR_SETS):
-    tracked[sensors] = tuple(a[i * n:(i + 1) * n] for a in both)
+  tracked = dg.track_intact(tracker, bank, obs, ctrl)
   cal, false_alarms, alarms = {}, {}, {}
   for sensors in dg.SENSOR_SETS:
-    pred = tracked[sensors][0]
-    r = dg.residuals(obs, pred, ch)
+    r = dg.residuals(obs, tracked[sensors][0], ch)
     cal[sensors] = c = dg.calibrate(r[:calibration], robot, sensors, dcfg)
-    g = dg.detector(r, c.scale, c.use, dcfg.drift)
-    alarms[sensors] = dg.first_alarm(g, c.threshold)
+    alarms[sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift), c.threshold)
     held = alarms[sensors][calibration:calibration + holdout] >= 0
     false_alarms[sensors] = {"rate": float(np.mean(held)), "episodes": holdout, "alarms": int(held.sum())}
 
   # The bank, from each detected fault's alarm on.
-  jobs = []  # (trial index, sensor set, window start)
+  jobs = []  # (sequence, sensor set, window start), trials in order
   for t, log in enumerate(fault_logs):
     for sensors in dg.SENSOR_SETS:
       a = alarms[sensors][len(intact_logs) + t]
       if a >= log.fault_step - 1:
-        jobs.append((t, sensors, min(a + 1, steps - window)))
-  scores = np.zeros((len(jobs), len(bank.names)))
-  if jobs:
-    h = len(bank.names)
-    e = [len(intact_logs) + t for t, _, _ in jobs]
-    qs = np.stack([tracked[s][1][i, t0 - 1] for i, (_, s, t0) in zip(e, jobs)])
-    vs = np.stack([tracked[s][2][i, t0 - 1] for i, (_, s, t0) in zip(e, jobs)])
-    angles = np.stack([obs[i, t0, ch.encoders] if s == "all" else q[robot.joint_qpos]
-                       for i, (_, s, t0), q in zip(e, jobs, qs)])
-    locked_deg = {(t, s): np.degrees(a) for (t, s, _), a in zip(jobs, angles)}
-    fields = {k: v.reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
-    rep = functools.partial(np.repeat, repeats=h, axis=0)
-    wobs = np.stack([obs[i, t0:t0 + window + 1] for i, (_, _, t0) in zip(e, jobs)])
-    wctrl = np.stack([ctrl[i, t0:t0 + window] for i, (_, _, t0) in zip(e, jobs)])
-    pred = tracker(fields, np.tile(bank.encoder_mask, (len(jobs), 1)), np.tile(bank.touch_mask, (len(jobs), 1)),
-                   rep(qs), rep(vs), rep(wctrl), rep(wobs), rep(np.array([s == "all" for _, s, _ in jobs])))[0]
-    r = dg.residuals(rep(wobs), pred, ch).reshape(len(jobs), h, window, -1)
-    for b, (_, s, _) in enumerate(jobs):
-      scores[b] = dg.statistic(r[b], cal[s].scale, cal[s].use).sum(-1)
-  ranked = {(t, s): dg.rank(scores[b], bank.names) for b, (t, s, _) in enumerate(jobs)}
+        jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window)))
+  scores, angles = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, cal, window)
+  locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, _), a in zip(jobs, angles)}
+  ranked = {(i - len(intact_logs), s): dg.rank(scores[b], bank.names) for b, (i, s, _) in enumerate(jobs)}
   hyps = dict(zip(bank.names, dg.hypotheses(robot, dcfg.weak_factor)))
 
   def as_damage(name, t, sensors) -> str:
@@ -346,6 +315,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
       joint = d.faults[0].joint
       return f"locked:{joint}:{locked_deg[(t, sensors)][joint - 1]:.3f}"
     return d.name
+
   rows = []
   for t, (fault, level) in enumerate(trials):
     truth = dg.hypothesis_name(dmg.Damage((fault,)))
