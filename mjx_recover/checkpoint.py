@@ -44,6 +44,29 @@ class _Unreadable(Exception):
   """A checkpoint step that cannot be read; the message is a one-line reason."""
 
 
+def _quiet_failed_reads() -> None:
+  """Drops the one error a failed orbax read leaves behind, nothing else.
+
+  When tensorstore fails to read a corrupt array, orbax's restore raises, and a
+  callback of the failed read later fires into the event loop that restore has closed
+  by then: Python prints that ``RuntimeError('Event loop is closed')`` as an unraisable
+  exception, a traceback in the middle of the run's output. It is harmless (the step is
+  already set aside), so this hook drops exactly that error and passes every other one
+  to the hook that was there before.
+  """
+  previous = sys.unraisablehook
+  if getattr(previous, "_mjx_recover_quiet", False):
+    return
+
+  def hook(unraisable):
+    e = unraisable.exc_value
+    if not (isinstance(e, RuntimeError) and str(e) == "Event loop is closed"):
+      previous(unraisable)
+
+  hook._mjx_recover_quiet = True
+  sys.unraisablehook = hook
+
+
 def _reason(e: Exception, limit: int = 160) -> str:
   """The first line of an exception, shortened: tensorstore's carry whole array specs."""
   line = (str(e).strip().splitlines() or [""])[0]
@@ -169,6 +192,7 @@ class Checkpoints:
         state = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract)))["state"]
     except Exception as e:  # noqa: BLE001
+      _quiet_failed_reads()
       raise _Unreadable(_reason(e)) from None
     return Snapshot(generation=step, env_steps=int(counters["env_steps"]),
                     baseline=state.pop("baseline", None), **state)
