@@ -48,8 +48,8 @@ def _quiet_failed_reads() -> None:
   """Drops the one error a failed orbax read leaves behind, nothing else.
 
   When tensorstore fails to read a corrupt array, orbax's restore raises, and a
-  callback of the failed read later fires into the event loop that restore has closed
-  by then: Python prints that ``RuntimeError('Event loop is closed')`` as an unraisable
+  callback of the failed read fires into the event loop that restore has closed (during
+  the failing restore or after it): Python prints that ``RuntimeError('Event loop is closed')`` as an unraisable
   exception, a traceback in the middle of the run's output. It is harmless (the step is
   already set aside), so this hook drops exactly that error and passes every other one
   to the hook that was there before.
@@ -148,6 +148,7 @@ class Checkpoints:
     another experiment.
     """
     sharding = sharding or jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    _quiet_failed_reads()  # before any read: a failed one can report while it fails
     unreadable = {}  # step -> why, newest first
     for step in reversed(self.steps()):
       try:
@@ -192,7 +193,6 @@ class Checkpoints:
         state = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract)))["state"]
     except Exception as e:  # noqa: BLE001
-      _quiet_failed_reads()
       raise _Unreadable(_reason(e)) from None
     return Snapshot(generation=step, env_steps=int(counters["env_steps"]),
                     baseline=state.pop("baseline", None), **state)

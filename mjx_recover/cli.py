@@ -23,6 +23,7 @@ from mjx_recover import experiment as ex
 from mjx_recover import plant
 from mjx_recover import results as rs
 from mjx_recover.detection import DetectionConfig
+from mjx_recover.diagnosis import DiagnosisConfig
 from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
@@ -36,6 +37,7 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
              "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "backend": "backend",
              "processes": "processes", "scenarios": None, "fault_time": None, "intact_episodes": None,
+             "diagnosis_window": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
              "noise_touch": None}
 
@@ -61,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
   det.add_argument("--scenarios", help="single faults to detect, e.g. lost:5,limp:3,locked:4 (a locked joint "
                                        "seizes where it is); default: every joint lost, limp and locked")
   det.add_argument("--fault-time", type=float, help="seconds into the plant episode the fault strikes (default 1)")
+  det.add_argument("--diagnosis-window", type=float, metavar="S",
+                   help="seconds after the alarm over which the hypotheses are ranked (default 2)")
   det.add_argument("--intact-episodes", type=int, metavar="N",
                    help="intact noisy episodes that calibrate, and as many that measure false alarms (default 100)")
   noise = plant.SensorNoise()
@@ -420,6 +424,7 @@ class DetectPlan(NamedTuple):
   noise: plant.SensorNoise
   fault_time: float
   episodes: int
+  diagnosis: DiagnosisConfig
 
 
 def parse_faults(flag: str, text: str, robot) -> list:
@@ -447,7 +452,8 @@ def detect_plan(args: argparse.Namespace, robot) -> DetectPlan:
   fault_time = 1.0 if args.fault_time is None else args.fault_time
   if not fault_time > 0:
     raise ValueError(f"--fault-time must be positive, got {fault_time}")
-  return DetectPlan(faults, noise, fault_time, episodes)
+  window = {} if args.diagnosis_window is None else {"window_s": args.diagnosis_window}
+  return DetectPlan(faults, noise, fault_time, episodes, DiagnosisConfig(**window))
 
 
 def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: pathlib.Path) -> dict:
@@ -456,8 +462,8 @@ def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: 
   t = time.perf_counter()
   print(f"fault diagnosis: {len(plan.faults)} faults x (noise, noise-free) on the plant, "
         f"{plan.episodes} + {plan.episodes} intact noisy episodes")
-  res = ex.diagnose(robot, cfg, intact.genome, plan.faults, noise=plan.noise, fault_time=plan.fault_time,
-                    calibration=plan.episodes, holdout=plan.episodes, seed=cfg.seed)
+  res = ex.diagnose(robot, cfg, intact.genome, plan.faults, plan.diagnosis, noise=plan.noise,
+                    fault_time=plan.fault_time, calibration=plan.episodes, holdout=plan.episodes, seed=cfg.seed)
   summary = report.diagnosis_summary(res.rows)
   table = report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings)
   print(table)
@@ -473,8 +479,9 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
   """The plant breaks, detection fires, diagnosis picks a hypothesis, recovery evolves a
   controller in the self-model built from it, and that controller runs on the plant."""
   from mjx_recover import report
-  res = ex.diagnose(robot, cfg, intact.genome, plan.faults, noise=plan.noise, fault_time=plan.fault_time,
-                    calibration=plan.episodes, holdout=plan.episodes, seed=cfg.seed, levels=("noise",))
+  res = ex.diagnose(robot, cfg, intact.genome, plan.faults, plan.diagnosis, noise=plan.noise,
+                    fault_time=plan.fault_time, calibration=plan.episodes, holdout=plan.episodes, seed=cfg.seed,
+                    levels=("noise",))
   seen = [r for r in res.rows if r["sensors"] == "all"]  # the robot uses every sensor it has
   for r in seen:
     delay = "-" if r["detection_delay_s"] is None else f"{r['detection_delay_s']:.2f} s"
@@ -712,8 +719,9 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   elif args.experiment == "closed-loop-table":
     detecting = detecting._replace(faults=[d.faults[0] for d in ex.amputations(robot)])
   elif detecting is None and any(getattr(args, f) is not None
-                                 for f in ("scenarios", "fault_time", "intact_episodes", *NOISE_FLAGS)):
-    raise ValueError("--scenarios, --fault-time, --intact-episodes and --noise-* go with --experiment detect "
+                                 for f in ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", *NOISE_FLAGS)):
+    raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window and --noise-* go with "
+                     "--experiment detect "
                      "or closed-loop")
   if args.intact and args.experiment == "intact":
     raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")

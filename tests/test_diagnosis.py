@@ -59,7 +59,8 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
   out = tmp_path / "detect"
   proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "detect", "--intact",
                          str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]), "--out", str(out),
-                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "10", "--fault-time", "0.5"],
+                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "10", "--fault-time", "0.5",
+                         "--diagnosis-window", "0.5"],
                         capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-2000:]
   result = json.loads((out / "summary.json").read_text())["fault_diagnosis"]
@@ -80,7 +81,8 @@ def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pi
   proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "closed-loop", "--damage",
                          "lost:1", "--intact", str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]),
                          "--population", "8", "--generations", "2", "--chunk", "1", "--recovery-runs", "2",
-                         "--intact-episodes", "10", "--fault-time", "0.5", "--out", str(out)],
+                         "--intact-episodes", "10", "--fault-time", "0.5", "--diagnosis-window", "0.5",
+                         "--out", str(out)],
                         capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-2000:]
   summary = json.loads((out / "summary.json").read_text())
