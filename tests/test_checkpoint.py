@@ -187,9 +187,9 @@ def test_foreign_or_wholly_unreadable_checkpoints_are_refused(tmp_path):
 
 
 def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path):
-  """Each phase's newest steps damaged four ways; the resumed run saves them again."""
-  cases = {"newest_arrays_and_metadata": {"intact": {4: "arrays"}, "recovery": {4: "metadata"}},
-           "commit_marker_and_middle": {"intact": {4: "commit"}, "recovery": {2: "arrays", 4: "commit"}}}
+  """The newest steps damaged every way (arrays; metadata and commit marker, the newest two);
+  the resumed run saves them again. Each way on its own: the test above."""
+  cases = {"arrays_metadata_commit": {"intact": {4: "arrays"}, "recovery": {2: "metadata", 4: "commit"}}}
   for name, damage in cases.items():
     out = tmp_path / name
     shutil.copytree(pipeline_run, out)
