@@ -57,9 +57,6 @@ class SensorNoise:
     if self.touch_flip > 0.5:
       raise ValueError(f"touch_flip is a probability of at most 0.5, got {self.touch_flip}")
 
-  def scaled(self, factor: float) -> SensorNoise:
-    return SensorNoise(**{f.name: getattr(self, f.name) * factor for f in dataclasses.fields(self)})
-
 
 NOISE_FREE = SensorNoise(0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -78,10 +75,6 @@ class Channels(NamedTuple):
     j, f = robot.num_joints, robot.num_feet
     return cls(slice(0, j), slice(j, j + 3), slice(j + 3, j + 7), slice(j + 7, j + 10),
                slice(j + 10, j + 10 + f))
-
-  @property
-  def size(self) -> int:
-    return self.touch.stop
 
 
 class PlantLog(NamedTuple):
