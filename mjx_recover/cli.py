@@ -42,6 +42,11 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "noise_touch": None}
 
 
+# The sensor-noise flags of --experiment detect -> plant.SensorNoise fields.
+NOISE_FLAGS = {"noise_encoder": "encoder_rad", "noise_position": "position_m",
+               "noise_orientation": "orientation_rad", "noise_gyro": "gyro_rad_s", "noise_touch": "touch_flip"}
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(
       prog="python -m mjx_recover.run",
@@ -68,11 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
   det.add_argument("--intact-episodes", type=int, metavar="N",
                    help="intact noisy episodes that calibrate, and as many that measure false alarms (default 100)")
   noise = plant.SensorNoise()
-  for name, unit in (("encoder", "rad"), ("position", "m"), ("orientation", "rad"), ("gyro", "rad/s")):
-    det.add_argument(f"--noise-{name}", type=float, metavar="SD",
-                     help=f"standard deviation ({unit}; default {getattr(noise, name + '_' + unit.replace('/', '_'))})")
-  det.add_argument("--noise-touch", type=float, metavar="P",
-                   help=f"probability that a touch reading flips (default {noise.touch_flip})")
+  for flag, field in NOISE_FLAGS.items():
+    what = ("probability that a touch reading flips" if field == "touch_flip"
+            else f"standard deviation ({field.split('_', 1)[1].replace('_', '/')})")
+    det.add_argument(f"--{flag.replace('_', '-')}", type=float, metavar="P" if field == "touch_flip" else "SD",
+                     help=f"{what}; default {getattr(noise, field)}")
   p.add_argument("--recovery-init", choices=ex.RECOVERY_INITS,
                  help="recovery starts from a random population (paper) or one seeded with the intact genome")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
@@ -413,10 +418,6 @@ def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: p
   """Detects, recovers and reports the damages; writes table, arrays, plots (and videos)."""
   with ex.make_evaluator(robot, cfg, "recovery") as ev:
     return _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work)
-
-
-NOISE_FLAGS = {"noise_encoder": "encoder_rad", "noise_position": "position_m",
-               "noise_orientation": "orientation_rad", "noise_gyro": "gyro_rad_s", "noise_touch": "touch_flip"}
 
 
 class DetectPlan(NamedTuple):
