@@ -263,7 +263,7 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
   vh = np.repeat(vs[:, None], h, axis=1)
   for k, joint in enumerate(bank.locked_joint):
     if joint:
-      vh[:, k, robot.mj_model.jnt_dofadr[robot.mj_model.joint(robot.spec.joints[joint - 1].name).id]] = 0.0
+      vh[:, k, robot.joint_dof[joint - 1]] = 0.0
   rep = functools.partial(np.repeat, repeats=h, axis=0)
   wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0 in jobs])
   wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0 in jobs])
