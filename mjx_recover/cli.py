@@ -22,6 +22,7 @@ from mjx_recover import damage as dmg
 from mjx_recover import experiment as ex
 from mjx_recover import plant
 from mjx_recover import results as rs
+from mjx_recover import rollout as ro
 from mjx_recover.detection import DetectionConfig
 from mjx_recover.diagnosis import DiagnosisConfig
 from mjx_recover.robot import RobotError, load_robot
@@ -92,8 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--episode-seconds", type=float)
   p.add_argument("--chunk", type=int, help="generations per compiled chunk (progress granularity)")
   p.add_argument("--backend", choices=ex.BACKENDS,
-                 help="mjx (batched MJX), mujoco (C MuJoCo over a process pool) or auto (default: "
-                      "MJX on a GPU/TPU, C MuJoCo on a CPU, where it is faster)")
+                 help="mjx (batched MJX, JAX implementation), mjx-warp (batched MJX, Warp "
+                      "implementation: NVIDIA GPUs, pip install -e '.[cuda]'), mujoco (C MuJoCo over "
+                      "a process pool) or auto (default: mjx-warp on an NVIDIA GPU with Warp, mjx on "
+                      "another accelerator, C MuJoCo on a CPU, where it is faster)")
   p.add_argument("--processes", type=int, help="C MuJoCo pool size (default: one per core)")
   p.add_argument("--checkpoint-every", type=int, metavar="N",
                  help=f"save a checkpoint every N generations (default {ck.DEFAULT_EVERY}; "
@@ -674,7 +677,10 @@ def backend_line(cfg: ex.Config) -> str:
   if backend == "mujoco":
     why = "no accelerator: C MuJoCo is faster on CPU" if cfg.backend == "auto" else "asked for"
     return f"backend: mujoco (C MuJoCo over {cfg.processes or os.cpu_count()} processes; {why})"
-  return "backend: mjx (batched MuJoCo MJX)"
+  if backend == "mjx-warp":
+    return (f"backend: mjx-warp (batched MuJoCo MJX, Warp implementation, solver at "
+            f"{ro.WARP_MIN_ITERATIONS} or more iterations)")
+  return "backend: mjx (batched MuJoCo MJX, JAX implementation)"
 
 
 def _main(args, stop: StopRequest, procs: Processes) -> int:

@@ -12,7 +12,7 @@ from mjx_recover import rollout as ro
 from mjx_recover.robot import DEFAULT_XML
 
 RECOVERY_INITS = ("random", "intact")
-BACKENDS = ("auto", "mjx", "mujoco")
+BACKENDS = ("auto", "mjx", "mjx-warp", "mujoco")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +40,9 @@ class Config:
   touch_encoding: str = "binary"
   chunk: int = 10  # generations per compiled chunk (progress and checkpoint granularity)
   recovery_init: str = "random"  # "random" (the paper) or "intact" (seeded with the intact genome)
-  backend: str = "auto"  # "mjx", "mujoco" (C MuJoCo process pool) or "auto" (see resolve_backend)
+  # "mjx" (MJX-JAX), "mjx-warp" (MJX's Warp implementation), "mujoco" (C MuJoCo process
+  # pool) or "auto" (see resolve_backend)
+  backend: str = "auto"
   processes: int = 0  # C MuJoCo pool size; 0: one per core
   unroll: int = 1  # MJX: control steps per compiled loop iteration (a speed knob)
 
@@ -114,15 +116,32 @@ class Config:
                   "chunk": 5, **changes})
 
 
-def resolve_backend(name: str) -> str:
-  """"mjx" or "mujoco" for ``name``; "auto" is MJX on an accelerator, C MuJoCo on a CPU.
+def warp_available() -> bool:
+  """Whether ``warp`` imports (MJX's Warp implementation needs it)."""
+  try:
+    import warp  # noqa: F401
+  except ImportError:
+    return False
+  return True
 
-  On a 2-core CPU the C MuJoCo pool runs about 16x more env-steps per second than MJX
-  (benchmarks/RESULTS.md), so without an accelerator "auto" picks it, unless the run
-  spans several processes (jax.distributed), which only the MJX programs do.
+
+def resolve_backend(name: str) -> str:
+  """"mjx", "mjx-warp" or "mujoco" for ``name``.
+
+  "auto" is MJX-Warp on an NVIDIA GPU where ``warp`` imports (about 3x MJX-JAX's
+  throughput there: benchmarks/RESULTS.md), MJX-JAX on another accelerator or across
+  several processes (jax.distributed), and C MuJoCo on a CPU: on a 2-core CPU the C
+  MuJoCo pool runs about 16x more env-steps per second than MJX-JAX.
   """
   if name not in BACKENDS:
     raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+  if name == "mjx-warp" and not warp_available():
+    raise ValueError("--backend mjx-warp needs NVIDIA Warp: pip install -e '.[cuda]' on a GPU "
+                     "(or pip install warp-lang for its CPU backend)")
   if name != "auto":
     return name
-  return "mjx" if jax.default_backend() != "cpu" or jax.process_count() > 1 else "mujoco"
+  if jax.process_count() > 1:
+    return "mjx"
+  if jax.default_backend() == "gpu" and warp_available():
+    return "mjx-warp"
+  return "mjx" if jax.default_backend() != "cpu" else "mujoco"

@@ -15,8 +15,6 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
-
 from mjx_recover import damage as dmg
 from mjx_recover import fitness as fit
 from mjx_recover import ga
@@ -123,15 +121,20 @@ class Evaluator(_Programs):
 
   backend = "mjx"
 
-  def __init__(self, robot: Robot, cfg: Config, kind: str, devices=None):
+  def __init__(self, robot: Robot, cfg: Config, kind: str, devices=None, impl: str = "jax"):
     super().__init__(robot, cfg, kind)
+    self.impl = impl
     devices = list(jax.devices() if devices is None else devices)
+    if impl == "warp":
+      self.backend = "mjx-warp"
+      if len(devices) > 1 or jax.process_count() > 1:
+        raise ValueError("--backend mjx-warp runs on one device; several devices need --backend mjx")
     self.mesh = jax.sharding.Mesh(np.array(devices), ("batch",)) if len(devices) > 1 else None
     if self.mesh is not None:
       self.replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
     # This process's device: MJX's default, jax.devices()[0], is another process's under
     # jax.distributed.
-    self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
+    self.model = ro.put_model(robot.mj_model, impl, device=jax.local_devices()[0])
     # Between programs the GA state is replicated; only the rollouts inside are sharded.
     out = {} if self.mesh is None else {"out_shardings": self.replicated}
     self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)
@@ -146,7 +149,8 @@ class Evaluator(_Programs):
 
   def _compile(self, fn, args, static):
     """From the program store when it is on and the program runs on one device."""
-    if fn in self._stored and self.mesh is None and jax.process_count() == 1:
+    # MJX-Warp programs call Warp kernels through the FFI, which jax.export does not store.
+    if fn in self._stored and self.mesh is None and jax.process_count() == 1 and self.impl == "jax":
       name, raw, donate = self._stored[fn]
       if self._identity is None:
         description = description_for(self.robot.xml_path).read_bytes()
@@ -171,12 +175,36 @@ class Evaluator(_Programs):
       flat = jax.lax.with_sharding_constraint(
           flat, jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(None, "batch")))
 
-    def one_scenario(sc: dmg.Scenario, x: jax.Array) -> ro.Trajectory:
-      m = dmg.apply(self.model, sc.fields)
-      return jax.vmap(lambda genome: run(m, sc.data0, genome, touch_mask=sc.touch_mask))(x)
+    if self.impl == "warp":
+      traj = self._warp_rollouts(run, scenarios, flat)
+    else:
+      def one_scenario(sc: dmg.Scenario, x: jax.Array) -> ro.Trajectory:
+        m = dmg.apply(self.model, sc.fields)
+        return jax.vmap(lambda genome: run(m, sc.data0, genome, touch_mask=sc.touch_mask))(x)
 
-    traj = jax.vmap(one_scenario)(scenarios, flat)
+      traj = jax.vmap(one_scenario)(scenarios, flat)
     return jax.tree.map(lambda a: a[:, :n].reshape((s,) + batch + a.shape[2:]), traj)
+
+  def _warp_rollouts(self, run, scenarios: dmg.Scenario, flat: jax.Array) -> ro.Trajectory:
+    """MJX-Warp: every (scenario, genome) pair is one world of a single vmap, each world
+    with its own copy of its scenario's fields and start state.
+
+    Not the nested vmap of the JAX path: under it (MJX 3.17) the Warp FFI gave world k of
+    the flattened batch the model of scenario k mod S instead of k // n (measured with two
+    scenarios of four genomes: half the rollouts 0.1-0.4 m off C MuJoCo after 2 s).
+    """
+    s, n = flat.shape[:2]
+    state = {k: getattr(scenarios.data0, k) for k in ro.START_FIELDS}
+    worlds = jax.tree.map(lambda a: jnp.repeat(a, n, axis=0),
+                          (scenarios.fields, state, scenarios.touch_mask))
+    template = ro.warp_template(ro.solver_model(self.robot.mj_model, "warp"), self.layout, s * n)
+
+    def one(fields, start, mask, genome):
+      m = dmg.apply(self.model, fields)
+      return run(m, ro.start_data(m, start, template), genome, touch_mask=mask)
+
+    traj = jax.vmap(one)(*worlds, flat.reshape(s * n, -1))
+    return jax.tree.map(lambda a: a.reshape((s, n) + a.shape[1:]), traj)
 
   def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array
                ) -> jax.Array:
@@ -282,6 +310,7 @@ class PoolEvaluator(_Programs):
 
 def make_evaluator(robot: Robot, cfg: Config, kind: str):
   """The evaluator of ``cfg.backend`` (resolved: see :func:`resolve_backend`)."""
-  if resolve_backend(cfg.backend) == "mujoco":
+  backend = resolve_backend(cfg.backend)
+  if backend == "mujoco":
     return PoolEvaluator(robot, cfg, kind, processes=cfg.processes or None)
-  return Evaluator(robot, cfg, kind)
+  return Evaluator(robot, cfg, kind, impl="warp" if backend == "mjx-warp" else "jax")

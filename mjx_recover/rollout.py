@@ -9,10 +9,16 @@ one sample interval); there is no Python loop over time or over genomes.
 
 Env-steps, wherever this package counts them, are physics steps (one ``mjx.step``,
 the unit of ``mujoco.mj_step``), so throughput compares directly with C MuJoCo.
+
+MJX has two implementations of the physics (:data:`IMPLS`): "jax" (MJX-JAX, the
+reference, any device) and "warp" (MuJoCo Warp kernels through JAX's FFI, NVIDIA GPUs,
+or CPUs with the full ``warp-lang`` wheel). :func:`put_model` and :func:`start_data`
+hide the difference from the episode below.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from typing import NamedTuple, Optional
@@ -25,6 +31,17 @@ from mujoco import mjx
 
 from mjx_recover import controller as ctl
 from mjx_recover.robot import Robot
+
+
+IMPLS = ("jax", "warp")
+# MuJoCo Warp's Newton solver, stopped at the MJCF's 4 iterations, stops somewhere else
+# than C MuJoCo's (0.43 m apart after 2 s of the open-loop test); from 8 iterations on
+# every engine converges on every step of it (C MuJoCo needs at most 7) and they agree
+# (Warp vs C 3e-6 m, JAX vs C 9e-5 m). So the Warp implementation runs at least this many.
+WARP_MIN_ITERATIONS = 8
+# Contact overflows print; the solver's iteration cap, which the episode hits by design
+# on a few steps, does not (mujoco_warp OverflowType.ITERATIONS | LS_ITERATIONS).
+_WARP_QUIET = (1 << 9) | (1 << 10)
 
 
 class EpisodeError(ValueError):
@@ -92,6 +109,70 @@ class Layout:
         collision_geoms=tuple(int(i) for i in robot.collision_geoms),
         collision_types=tuple(int(robot.mj_model.geom_type[g]) for g in robot.collision_geoms),
     )
+
+
+def solver_model(mj_model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
+  """The C model whose solver settings ``impl`` runs: the MJCF's for "jax", at least
+  :data:`WARP_MIN_ITERATIONS` Newton iterations for "warp" (a copy; the input is kept)."""
+  if impl not in IMPLS:
+    raise ValueError(f"MJX implementation must be one of {IMPLS}, got {impl!r}")
+  if impl == "jax" or mj_model.opt.iterations >= WARP_MIN_ITERATIONS:
+    return mj_model
+  m = copy.deepcopy(mj_model)
+  m.opt.iterations = WARP_MIN_ITERATIONS
+  return m
+
+
+def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.Model:
+  """The MJX model of ``impl`` (see :func:`solver_model`) on ``device``."""
+  mx = mjx.put_model(solver_model(mj_model, impl), impl=impl, device=device)
+  if impl == "warp":
+    import warp
+    warp.config.quiet = True  # no line per kernel module loaded
+    warp_opt = mx.opt._impl
+    mx = mx.replace(opt=mx.opt.replace(_impl=warp_opt.replace(
+        warn_overflow=warp_opt.warn_overflow & ~_WARP_QUIET)))
+  return mx
+
+
+def warp_capacity(mj_model: mujoco.MjModel, layout: Layout) -> tuple[int, int]:
+  """(contacts, constraint rows) one world can need: the most each collision geom makes
+  with a plane (box 4, capsule 2, sphere 1, other 4), and for each contact ``condim``
+  rows of the elliptic cone (6 at most), plus a limit row per joint."""
+  per_type = {int(mujoco.mjtGeom.mjGEOM_BOX): 4, int(mujoco.mjtGeom.mjGEOM_CAPSULE): 2,
+              int(mujoco.mjtGeom.mjGEOM_SPHERE): 1}
+  contacts = sum(per_type.get(t, 4) for t in layout.collision_types)
+  return contacts, 6 * contacts + 2 * mj_model.njnt
+
+
+def warp_template(mj_model: mujoco.MjModel, layout: Layout, worlds: int) -> mjx.Data:
+  """An MJX-Warp data for ``worlds`` rollouts in one program (call it while tracing).
+
+  MuJoCo Warp keeps one contact buffer for every world of a call (``naconmax``), so its
+  size follows the batch. Leaves that hold one value throughout (the big contact
+  buffers) are made with ``jnp.full`` in the program instead of baked in as constants.
+  """
+  contacts, rows = warp_capacity(mj_model, layout)
+  with jax.ensure_compile_time_eval():  # host values, even while tracing
+    dx = jax.tree.map(np.asarray, mjx.make_data(mj_model, impl="warp", naconmax=contacts * worlds,
+                                                njmax=rows))
+
+  def leaf(a):
+    if a.size and np.all(a == a.flat[0]):
+      return jnp.full(a.shape, a.flat[0], a.dtype)
+    return jnp.asarray(a)
+
+  return jax.tree.map(leaf, dx)
+
+
+START_FIELDS = ("qpos", "qvel", "act", "ctrl", "time")  # the state an episode starts from
+
+
+def start_data(model: mjx.Model, start: dict, template: mjx.Data) -> mjx.Data:
+  """MJX-Warp: the episode's first data, the ``start`` state ({name: array} of
+  :data:`START_FIELDS`) put into the Warp ``template`` and forward-computed on ``model``
+  (inside vmap: one world)."""
+  return mjx.forward(model, template.replace(**start))
 
 
 class Trajectory(NamedTuple):

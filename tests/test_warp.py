@@ -1,0 +1,111 @@
+"""MJX's Warp implementation (``--backend mjx-warp``) against C MuJoCo.
+
+Warp's CPU backend (the full ``warp-lang`` wheel, in the test extra) runs the small
+checks on any machine; the 1,000-genome check needs a CUDA GPU and skips elsewhere.
+On a GPU: ``python -m pytest tests/test_warp.py`` (benchmarks/RESULTS.md has its output).
+The tolerances are the JAX implementation's (tests/test_robot.py, tests/test_damage.py).
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mjx_recover import damage as dmg
+from mjx_recover import evaluators as ev
+from mjx_recover import mujoco_backend as mb
+from mjx_recover import rollout as ro
+from mjx_recover.config import warp_available
+
+pytestmark = pytest.mark.skipif(not warp_available(), reason="NVIDIA Warp is not installed "
+                                "(pip install -e '.[test]' brings its CPU build)")
+TORSO_TOL_M, JOINT_TOL_RAD, AMPUTATION_TOL_M = 1e-4, 1e-3, 1e-3
+
+
+def _gpu() -> bool:
+  return jax.default_backend() == "gpu"
+
+
+def _open_loop(robot, damages, ctrl):
+  """(len(damages), T, nq) qpos of Warp open-loop episodes, one world per damage."""
+  mx = ro.put_model(robot.mj_model, "warp")
+  layout = ro.Layout.of(robot)
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+  start = {k: getattr(sc.data0, k) for k in ro.START_FIELDS}
+
+  def episode(fields, start):
+    m = dmg.apply(mx, fields)
+    template = ro.warp_template(ro.solver_model(robot.mj_model, "warp"), layout, len(damages))
+
+    def step(d, c):
+      d = mjx.step(m, d.replace(ctrl=c))
+      return d, d.qpos
+
+    return jax.lax.scan(step, ro.start_data(m, start, template), jnp.asarray(ctrl, jnp.float32))[1]
+
+  return np.asarray(jax.jit(jax.vmap(episode))(sc.fields, start))
+
+
+
+def test_warp_matches_c_mujoco_open_loop_and_amputations(robot):
+  """2 s open loop on the intact body (the JAX check's controls), and 1 s on all 8
+  amputated bodies against MjSpec amputations, each world in one vmapped Warp program;
+  the C reference runs the same solver settings (rollout.solver_model)."""
+  m = robot.mj_model
+  rng = np.random.default_rng(3)
+  ctrl = np.repeat(rng.uniform(-0.8, 0.8, (20, m.nu)), 10, axis=0)  # 2 s at 10 ms
+  c_model = ro.solver_model(m, "warp")
+  d = mujoco.MjData(c_model)
+  mujoco.mj_forward(c_model, d)
+  ref = []
+  for c in ctrl:
+    d.ctrl[:] = c
+    mujoco.mj_step(c_model, d)
+    ref.append(d.qpos.copy())
+  ref = np.array(ref)
+  damages = [dmg.INTACT] + [dmg.parse(str(j.number), robot) for j in robot.spec.joints]
+  q = _open_loop(robot, damages, ctrl)
+  assert np.abs(q[0, :, :3] - ref[:, :3]).max() < TORSO_TOL_M
+  assert np.abs(q[0][:, robot.joint_qpos] - ref[:, robot.joint_qpos]).max() < JOINT_TOL_RAD
+  assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * TORSO_TOL_M  # it moved
+  for i, damage in enumerate(damages[1:], start=1):
+    amputated = dmg.amputated_open_loop(robot, damage, ctrl[:100], impl="warp")
+    err = np.abs(q[i, :100, :3] - amputated[:, :3]).max()
+    assert err < AMPUTATION_TOL_M, (damage.name, err)
+    # Not vacuous: the amputated body ends away from the intact one.
+    assert np.abs(amputated[-1, :3] - q[0, 99, :3]).max() > 10 * AMPUTATION_TOL_M, damage.name
+
+
+def test_warp_evaluator_gives_each_scenario_its_own_body(robot, tiny_cfg):
+  """Closed loop through the Evaluator: 2 scenarios x 3 genomes, each rollout against C
+  MuJoCo on its own damaged body (a world given another scenario's model is 0.1 m off)."""
+  cfg = tiny_cfg.replace(backend="mjx-warp")
+  e = ev.make_evaluator(robot, cfg, "distance_x")
+  assert e.backend == "mjx-warp"
+  damages = [dmg.INTACT, dmg.parse("lost:6", robot)]
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+  g = np.asarray(jax.random.uniform(jax.random.key(1), (2, 3, 32), minval=-1, maxval=1))
+  traj = e.simulate(sc, g)
+  layout = ro.Layout.of(robot)
+  for i, damage in enumerate(damages):
+    model = ro.solver_model(dmg.damaged_mj_model(robot, damage), "warp")
+    for j in range(3):
+      c = mb.rollout(model, g[i, j], layout=layout, controller=cfg.controller, episode=cfg.episode,
+                     touch_mask=dmg.touch_mask(robot, damage))
+      # 1 s: before the touch reflex's chaos has grown (the JAX implementation's bound).
+      np.testing.assert_allclose(traj.xy[i, j, :50], c.xy[:50], atol=1e-3, err_msg=f"{damage.name} {j}")
+  assert traj.finite.all()
+
+
+@pytest.mark.skipif(not _gpu(), reason="1,000 rollouts of 10 s need a CUDA GPU "
+                    "(python -m pytest tests/test_warp.py there)")
+def test_warp_random_genomes_stay_finite_and_above_the_floor(robot):
+  from mjx_recover import experiment as ex
+  e = ev.Evaluator(robot, ex.Config(), "distance_x", impl="warp")
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  g = jax.random.uniform(jax.random.key(0), (1, 1000, 32), minval=-1, maxval=1)
+  traj = e.simulate(sc, g)
+  assert traj.finite.all()
+  assert traj.min_height.min() > -0.03  # the JAX check's bound (the lower legs are 4 cm thick)
