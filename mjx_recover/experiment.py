@@ -67,7 +67,14 @@ def evolve_intact(robot: Robot, cfg: Config, progress=None, checkpoints=None, sh
   )
 
 
-# The paper's Table 2: joint -> (average distance, its std, performance recovery ratio).
+# The paper's Table 2: its joint -> (average distance, its std, performance recovery ratio).
+# Its joints 1-4 are lower and 5-8 upper joints (PAPER_SEGMENTS): the table's header says
+# the opposite, but the text ("upper joint failure (40%~57% recovered) ... lower joint
+# disconnection (55%~70% recovered)"; "When the lower joint 1~4 are broken, joint 3 (61.6 %)
+# ... joint 1 (69.2%)"), the numbers and Fig. 7 agree with each other, not with the header.
+# A robot's description pairs its joints with these (JointSpec.paper_joint).
+PAPER_SEGMENTS = {1: "lower", 2: "lower", 3: "lower", 4: "lower",
+                  5: "upper", 6: "upper", 7: "upper", 8: "upper"}
 PAPER_TABLE2 = {
     1: (29.388, 3.272, 0.692), 2: (30.722, 5.425, 0.723), 3: (26.182, 2.088, 0.616),
     4: (23.477, 4.133, 0.552), 5: (17.724, 2.086, 0.417), 6: (23.805, 4.388, 0.560),
@@ -168,7 +175,8 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
   rows = []
   for i, damage in enumerate(rec.damages):
     joint = robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
-    paper = PAPER_TABLE2.get(joint.number) if joint and damage.faults[0].kind == "lost" else None
+    paired = joint.paper_joint if joint and damage.faults[0].kind == "lost" else None
+    paper = PAPER_TABLE2.get(paired)
     d = rec.distance_x[i]
     rows.append({
         "joint": joint.number if joint else None,
@@ -181,6 +189,7 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
         "recovery_ratio": float(np.mean(d) / intact.distance_x),
         "run_distances_x": d.tolist(),
         "mean_trajectory_error": float(np.mean(rec.error[i])),
+        "paper_joint": paired if paper else None,
         "paper_mean_distance": paper[0] if paper else None,
         "paper_std_distance": paper[1] if paper else None,
         "paper_recovery_ratio": paper[2] if paper else None,

@@ -10,7 +10,7 @@ import numpy as np
 from mjx_recover.experiment import PAPER_INTACT_DISTANCE
 
 CSV_FIELDS = ("joint", "name", "segment", "damage", "unadapted_distance_x", "mean_distance_x",
-              "std_distance_x", "recovery_ratio", "mean_trajectory_error", "paper_mean_distance",
+              "std_distance_x", "recovery_ratio", "mean_trajectory_error", "paper_joint", "paper_mean_distance",
               "paper_std_distance", "paper_recovery_ratio")
 
 
@@ -24,8 +24,8 @@ def table2_markdown(rows: list[dict], intact_distance: float, runs: int) -> str:
       f"Recovery: {runs} runs per joint; distance = the recovered controller on the damaged body.",
       "",
       "| joint | name | segment | unadapted (m) | recovered (m) | recovery ratio "
-      "| paper distance | paper ratio |",
-      "| --- | --- | --- | --- | --- | --- | --- | --- |",
+      "| paper joint | paper distance | paper ratio |",
+      "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
   ]
   for r in rows:
     paper = "-" if r["paper_mean_distance"] is None else \
@@ -33,7 +33,7 @@ def table2_markdown(rows: list[dict], intact_distance: float, runs: int) -> str:
     lines.append(
         f"| {_num(r['joint'], '{}')} | {r['name']} | {r['segment'] or '-'} "
         f"| {r['unadapted_distance_x']:.3f} | {r['mean_distance_x']:.3f} ± {r['std_distance_x']:.3f} "
-        f"| {100 * r['recovery_ratio']:.1f} % | {paper} "
+        f"| {100 * r['recovery_ratio']:.1f} % | {_num(r.get('paper_joint'), '{}')} | {paper} "
         f"| {_num(r['paper_recovery_ratio'] and 100 * r['paper_recovery_ratio'], '{:.1f} %')} |")
   return "\n".join(lines) + "\n"
 

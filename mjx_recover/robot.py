@@ -15,6 +15,7 @@ import importlib.resources
 import json
 import os
 import pathlib
+from typing import Optional
 
 import mujoco
 import numpy as np
@@ -42,12 +43,14 @@ class JointSpec:
   """One actuated joint as the description names it.
 
   Attributes:
-    number: the paper's joint number (1-based, Table 2).
+    number: this package's joint number (1-based; ``--damage 5``).
     name: MJCF joint name.
     segment: "upper" (hip: losing it loses the whole leg) or "lower" (knee).
     body: the MJCF body this joint carries (lost with everything below it).
     actuator: the MJCF actuator driving this joint.
     foot: the foot site at the end of this joint's leg.
+    paper_joint: the joint of the paper's Table 2 that this one is (the same leg and
+      segment), or None where the robot has no counterpart there.
   """
 
   number: int
@@ -56,6 +59,7 @@ class JointSpec:
   body: str
   actuator: str
   foot: str
+  paper_joint: Optional[int] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +90,9 @@ class RobotSpec:
     numbers = [j.number for j in joints]
     if sorted(numbers) != list(range(1, len(joints) + 1)):
       raise RobotError(f"{path}: joint numbers must be 1..{len(joints)}, got {numbers}")
+    paper = [j.paper_joint for j in joints if j.paper_joint is not None]
+    if len(set(paper)) != len(paper):
+      raise RobotError(f"{path}: paper_joint numbers must be distinct, got {paper}")
     for j in joints:
       if j.segment not in SEGMENTS:
         raise RobotError(f"{path}: joint {j.name} has segment {j.segment!r}, not one of {SEGMENTS}")

@@ -35,7 +35,13 @@ def test_table2_is_computed_from_the_saved_controllers(intact_run, robot):
   rows = summary["table2"]
   assert [r["joint"] for r in rows] == list(range(1, 9))
   assert [r["segment"] for r in rows] == ["upper"] * 4 + ["lower"] * 4
-  assert rows[0]["paper_recovery_ratio"] == pytest.approx(0.692)
+  # Each loss is paired with the paper's joint of the same kind: our hips with its upper
+  # joints 5-8, our knees with its lower joints 1-4, the same leg order.
+  assert [r["paper_joint"] for r in rows] == [5, 6, 7, 8, 1, 2, 3, 4]
+  for r in rows:
+    assert ex.PAPER_SEGMENTS[r["paper_joint"]] == r["segment"], r["name"]
+    assert r["paper_recovery_ratio"] == ex.PAPER_TABLE2[r["paper_joint"]][2]
+  assert "| 1 | hip_front_left | upper |" in (intact_run / "table2.md").read_text()
   saved = np.load(intact_run / "recovery.npz")
   assert saved["genomes"].shape == (8, 2, 32)
   intact_distance = summary["intact"]["distance_x"]
