@@ -90,32 +90,37 @@ def time_rollouts(run, sc, n: int):
   return compile_s, min(times), out, exe
 
 
-def mjx_throughput(sizes, seconds: float):
+def mjx_throughput(sizes, seconds: float, impl: str = "jax"):
+  """One row per batch size: env-steps/s, ms per physics step, compile time, finite
+  fraction, of the MJX implementation ``impl`` ("jax" or "warp")."""
   import jax
   from mjx_recover import damage as dmg
   from mjx_recover import experiment as ex
   from mjx_recover.robot import load_robot
   robot = load_robot()
   cfg = ex.Config(episode_seconds=seconds)
-  ev = ex.Evaluator(robot, cfg, "distance_x")
+  ev = ex.Evaluator(robot, cfg, "distance_x", impl=impl)
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   run = jax.jit(ev._rollouts)
   rows = []
   for n in sizes:
-    compile_s, dt, _, _ = time_rollouts(run, sc, n)
+    compile_s, dt, out, _ = time_rollouts(run, sc, n)
     steps = n * ev.physics_steps
     stats = jax.devices()[0].memory_stats() or {}
-    rows.append({"batch": n, "compile_s": compile_s, "run_s": dt, "steps_per_s": steps / dt,
+    finite = float(np.asarray(out.finite).mean())
+    rows.append({"impl": impl, "batch": n, "compile_s": compile_s, "run_s": dt, "steps_per_s": steps / dt,
+                 "ms_per_step": 1e3 * dt / ev.physics_steps, "finite": finite,
                  "peak_bytes": stats.get("peak_bytes_in_use")})
-    print(f"batch {n:6d}: {steps / dt:14,.0f} env-steps/s  ({dt:.3f} s/episode, compile {compile_s:.1f} s)",
-          flush=True)
+    print(f"{impl} batch {n:6d}: {steps / dt:14,.0f} env-steps/s  ({1e3 * dt / ev.physics_steps:.3f} ms/step, "
+          f"compile {compile_s:.1f} s, finite {finite:.3f})", flush=True)
+    del out
   return rows
 
 
 def _pipeline(out: pathlib.Path, cache: str, *args: str) -> tuple[dict, float]:
   env = {**os.environ, "MJX_RECOVER_CACHE_DIR": cache}
   t = time.perf_counter()
-  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--out", str(out), "--backend", "mjx", *args],
+  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *args],
                         capture_output=True, text=True, env=env, cwd=ROOT)
   wall = time.perf_counter() - t
   if proc.returncode:
@@ -123,15 +128,16 @@ def _pipeline(out: pathlib.Path, cache: str, *args: str) -> tuple[dict, float]:
   return json.loads((out / "summary.json").read_text()), wall
 
 
-def table2_end_to_end(generations: int, chunk: int) -> dict:
+def table2_end_to_end(generations: int, chunk: int, backend: str = "mjx") -> dict:
   """Wall time of the Table 2 pipeline at ``generations``, extrapolated to 300."""
   root = pathlib.Path(tempfile.mkdtemp(prefix="bench_table2_"))
   cache = str(root / "cache")
-  summary, wall = _pipeline(root / "table2", cache, "--generations", str(generations), "--chunk", str(chunk))
+  summary, wall = _pipeline(root / "table2", cache, "--backend", backend, "--generations", str(generations),
+                            "--chunk", str(chunk))
   intact, rec = summary["timing"], summary["recovery"]
   per_gen = (intact["run_s"] + rec["run_s"]) / generations
-  warm, _ = _pipeline(root / "warm", cache, "--experiment", "intact", "--generations", str(generations),
-                      "--chunk", str(chunk))
+  warm, _ = _pipeline(root / "warm", cache, "--backend", backend, "--experiment", "intact",
+                      "--generations", str(generations), "--chunk", str(chunk))
   return {"generations": generations, "wall_s": wall, "run_s_per_generation": per_gen,
           "table2_wall_s": wall + per_gen * (300 - generations),
           "compile_total_s": intact["compile_s"] + rec["compile_s"],
@@ -153,7 +159,12 @@ def results_row(r: dict) -> str:
 
 def main():
   p = argparse.ArgumentParser()
-  p.add_argument("--sizes", type=int, nargs="+", default=[50, 2000, 8192, 32768])
+  p.add_argument("--sizes", type=int, nargs="+", default=[25, 1000, 2000, 8192, 32768, 131072])
+  p.add_argument("--impls", nargs="+", default=["jax"], choices=["jax", "warp"],
+                 help="MJX implementations to time, each at every --sizes batch")
+  p.add_argument("--jax-sizes", type=int, nargs="+",
+                 help="batches for the jax implementation (default: --sizes)")
+  p.add_argument("--table2-backend", default="mjx", help="--backend of the Table 2 pipeline")
   p.add_argument("--seconds", type=float, default=10.0)
   p.add_argument("--peer-rollouts", type=int, default=64)
   p.add_argument("--workers", type=int, default=os.cpu_count())
@@ -166,8 +177,12 @@ def main():
   args = p.parse_args()
   import jax
   import mujoco
-  e2e = table2_end_to_end(args.table2_generations, args.table2_chunk) if args.table2_generations else None
-  rows = mjx_throughput(args.sizes, args.seconds)
+  e2e = (table2_end_to_end(args.table2_generations, args.table2_chunk, args.table2_backend)
+         if args.table2_generations else None)
+  rows = []
+  for impl in args.impls:
+    sizes = args.jax_sizes if impl == "jax" and args.jax_sizes else args.sizes
+    rows += mjx_throughput(sizes, args.seconds, impl)
   peer_pool = peer(args.peer_rollouts, args.workers, args.seconds)
   peer_one = peer(max(4, args.peer_rollouts // args.workers), 1, args.seconds)
   best = max(rows, key=lambda r: r["steps_per_s"])
@@ -177,9 +192,10 @@ def main():
       "date": datetime.datetime.now().isoformat(timespec="seconds"),
       "device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
       "host_cores": os.cpu_count(), "jax": jax.__version__, "mujoco": mujoco.__version__,
-      "steps_per_s": {str(r["batch"]): r["steps_per_s"] for r in rows},
-      "compile_s": {str(r["batch"]): r["compile_s"] for r in rows},
-      "peak_bytes": {str(r["batch"]): r["peak_bytes"] for r in rows},
+      "impls": args.impls, "rows": rows,
+      "steps_per_s": {f"{r['impl']} {r['batch']}": r["steps_per_s"] for r in rows},
+      "compile_s": {f"{r['impl']} {r['batch']}": r["compile_s"] for r in rows},
+      "peak_bytes": {f"{r['impl']} {r['batch']}": r["peak_bytes"] for r in rows},
       "peer_steps_per_s": peer_pool, "peer_one_core_steps_per_s": peer_one,
       "peer_workers": args.workers,
       "peer_table2_wall_s_extrapolated": peer_table2_s,
@@ -195,12 +211,14 @@ def main():
   with open(args.results_md, "a") as f:
     f.write(results_row(record) + "\n")
   print()
-  print(f"| what | env-steps/s | ratio to C pool ({args.workers} procs) |")
-  print("| --- | --- | --- |")
+  print(f"| what | env-steps/s | ms per step | compile s | finite | peak MB | ratio to C pool ({args.workers} procs) |")
+  print("| --- | --- | --- | --- | --- | --- | --- |")
   for r in rows:
-    print(f"| MJX batch {r['batch']} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / peer_pool:.1f}x |")
-  print(f"| C MuJoCo pool, {args.workers} procs | {peer_pool:,.0f} | 1.0x |")
-  print(f"| C MuJoCo, 1 proc | {peer_one:,.0f} | {peer_one / peer_pool:.2f}x (pool speedup {peer_pool / peer_one:.1f}x) |")
+    mb = "-" if r["peak_bytes"] is None else f"{r['peak_bytes'] / 1e6:,.0f}"
+    print(f"| MJX-{r['impl']} batch {r['batch']} | {r['steps_per_s']:,.0f} | {r['ms_per_step']:.3f} | "
+          f"{r['compile_s']:.1f} | {r['finite']:.3f} | {mb} | {r['steps_per_s'] / peer_pool:.1f}x |")
+  print(f"| C MuJoCo pool, {args.workers} procs | {peer_pool:,.0f} | | | | | 1.0x |")
+  print(f"| C MuJoCo, 1 proc | {peer_one:,.0f} | | | | | {peer_one / peer_pool:.2f}x (pool speedup {peer_pool / peer_one:.1f}x) |")
   print(f"peer Table 2 workload ({ROLLOUTS_TABLE2} rollouts), extrapolated: {peer_table2_s:,.0f} s; "
         f"best MJX batch {best['batch']}")
   if e2e:
