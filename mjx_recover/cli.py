@@ -28,7 +28,8 @@ from mjx_recover.diagnosis import DiagnosisConfig
 from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
-EXPERIMENTS = ("pipeline", "intact", "table2", "recover", "detect", "closed-loop", "closed-loop-table")
+EXPERIMENTS = ("pipeline", "intact", "table2", "recover", "detect", "closed-loop", "closed-loop-table",
+               "upper-bound")
 USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ck.CheckpointError, ValueError,
                FileNotFoundError)
 RUN_FILE = "run.json"  # what was asked for; --resume reads it
@@ -61,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
                       "amputations so")
   p.add_argument("--intact", metavar="DIR",
                  help="load the intact gait from an earlier results folder instead of evolving it")
-  p.add_argument("--damage", help="for --experiment recover: e.g. 5, knee_front_left, limp:3,weak:2:0.5")
+  p.add_argument("--damage", help="for --experiment recover (or upper-bound, instead of the 8 amputations): "
+                                  "e.g. 5, knee_front_left, limp:3,weak:2:0.5")
   p.add_argument("--recovery-runs", type=int, help="independent recovery runs per scenario (paper: 5)")
   det = p.add_argument_group(
       "fault detection and diagnosis on the plant (--experiment detect)",
@@ -416,6 +418,29 @@ def load_intact(folder: str, cfg: ex.Config) -> tuple[ex.Intact, dict]:
   return intact, {"intact": {**summary["intact"], "loaded_from": str(path)}}
 
 
+def run_upper_bound(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: pathlib.Path,
+                    label: str, every=None, stop=None, work=None) -> dict:
+  """Evolves each damaged body for distance; writes upper_bound.md and its arrays."""
+  from mjx_recover import report
+  bar = ProgressBar(label, cfg.generations, work)
+  try:
+    ub = ex.upper_bound(robot, cfg, damages, progress=bar, should_stop=stop,
+                        checkpoints=checkpoints(out, "upper_bound", cfg, every, damages=[d.name for d in damages]))
+  finally:
+    bar.close()
+  rows = ex.upper_bound_rows(robot, ub, intact.distance_x)
+  table = report.upper_bound_markdown(rows, intact.distance_x, cfg.recovery_runs, cfg.generations,
+                                      cfg.population)
+  print(table)
+  if primary():
+    rs.write_text(out / "upper_bound.md", table)
+    rs.write_npz(out / "upper_bound.npz", genomes=ub.genomes, distance_x=ub.distance_x,
+                 best_fitness=ub.evolve.history.best, damages=np.array([d.name for d in damages]))
+  return {"upper_bound": rows,
+          "upper_bound_timing": {"compile_s": ub.compile_s, "run_s": ub.evolve.run_s,
+                                 "env_steps": ub.evolve.env_steps, "resumed_from": ub.evolve.resumed_from}}
+
+
 def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: pathlib.Path,
                  label: str, every=None, stop=None, video=False, work=None) -> dict:
   """Detects, recovers and reports the damages; writes table, arrays, plots (and videos)."""
@@ -705,14 +730,14 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   robot = load_robot(cfg.xml)
   cfg.episode.control_steps(robot.timestep)
   damages = None
-  if args.experiment == "recover":
+  if args.experiment == "recover" or (args.experiment == "upper-bound" and args.damage):
     if not args.damage:
       raise ValueError("--experiment recover needs --damage (e.g. --damage 5)")
     damages = [dmg.parse(args.damage, robot)]
     for d in damages:
       dmg.scenario(robot, d)  # refuses an out-of-range locked angle before any work
   elif args.damage and args.experiment != "closed-loop":
-    raise ValueError("--damage goes with --experiment recover or closed-loop")
+    raise ValueError("--damage goes with --experiment recover, upper-bound or closed-loop")
   detecting = None
   if args.experiment in ("detect", "closed-loop", "closed-loop-table"):
     detecting = detect_plan(args, robot)
@@ -749,9 +774,11 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
   closed = args.experiment in ("closed-loop", "closed-loop-table")
-  if args.experiment in ("pipeline", "table2", "recover"):
+  bound = args.experiment == "upper-bound"
+  if args.experiment in ("pipeline", "table2", "recover") or bound:
     damages = damages or ex.amputations(robot)
-    label = "table 2" if args.experiment in ("pipeline", "table2") else f"recover {damages[0].name}"
+    label = ("upper bound" if bound else "table 2" if args.experiment in ("pipeline", "table2")
+             else f"recover {damages[0].name}")
   elif closed:
     label = f"closed loop: recover {len(detecting.faults)} diagnosed"
   else:
@@ -774,7 +801,9 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     summary.update(run_closed_loop(robot, cfg, intact, detecting, out, label, args.checkpoint_every, stop, work))
   elif detecting is not None:
     summary.update(run_detect(robot, cfg, intact, detecting, out))
-  if label is not None and not closed:
+  if bound:
+    summary.update(run_upper_bound(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop, work))
+  elif label is not None and not closed:
     summary.update(run_recovery(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop,
                                 args.video, work))
   summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0

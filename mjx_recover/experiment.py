@@ -197,6 +197,59 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
   return rows
 
 
+class UpperBoundResult(NamedTuple):
+  """Each damaged body evolved directly for distance along +X: what it can do at all.
+
+  Attributes:
+    damages: the S scenarios.
+    genomes: (S, R, G) best controller of every run.
+    distance_x: (S, R) its re-simulated distance along +X on its damaged body.
+    evolve: the GA's result.
+    compile_s: all compilation of this experiment.
+  """
+
+  damages: list
+  genomes: np.ndarray
+  distance_x: np.ndarray
+  evolve: EvolveResult
+  compile_s: float
+
+
+def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluator=None,
+                checkpoints=None, should_stop=None) -> UpperBoundResult:
+  """Evolves ``cfg.recovery_runs`` runs per damage for distance along +X (the intact
+  gait's fitness) on the damaged body: the upper bound of any recovery's distance, which
+  the paper's trajectory-matching fitness only approaches. All scenarios in one program;
+  its own key stream (2), so it shares no random numbers with recovery (1)."""
+  ev = evaluator or make_evaluator(robot, cfg, "distance_x")
+  compile_before = ev.compile_s
+  try:
+    sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+    res = evolve(ev, sc, run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2),
+                 progress=progress, checkpoints=checkpoints, should_stop=should_stop)
+    genomes, _ = best_of(res.states)
+    distance = ev.simulate(sc, genomes).displacement[..., 0]
+  finally:
+    if evaluator is None:
+      ev.close()
+  return UpperBoundResult(damages=damages, genomes=np.asarray(genomes), distance_x=np.asarray(distance),
+                          evolve=res, compile_s=ev.compile_s - compile_before)
+
+
+def upper_bound_rows(robot: Robot, ub: UpperBoundResult, intact_distance: float) -> list[dict]:
+  """One row per scenario: the best distance its body reached when evolved for distance."""
+  rows = []
+  for i, damage in enumerate(ub.damages):
+    joint = robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
+    d = ub.distance_x[i]
+    rows.append({"joint": joint.number if joint else None, "name": joint.name if joint else damage.name,
+                 "segment": joint.segment if joint else None, "damage": damage.name,
+                 "mean_distance_x": float(np.mean(d)), "std_distance_x": float(np.std(d)),
+                 "max_distance_x": float(np.max(d)), "run_distances_x": d.tolist(),
+                 "upper_bound_ratio": float(np.max(d) / intact_distance)})
+  return rows
+
+
 class DetectionResult(NamedTuple):
   calibration: "object"  # detection.Calibration
   scenarios: list[dict]  # one verdict per damage

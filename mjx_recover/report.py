@@ -38,6 +38,23 @@ def table2_markdown(rows: list[dict], intact_distance: float, runs: int) -> str:
   return "\n".join(lines) + "\n"
 
 
+def upper_bound_markdown(rows: list[dict], intact_distance: float, runs: int, generations: int,
+                         population: int) -> str:
+  lines = [
+      f"Each damaged body evolved for distance along +X (population {population}, {generations} "
+      f"generations, {runs} runs): the most any recovery of it could travel. Intact gait: "
+      f"{intact_distance:.3f} m.",
+      "",
+      "| joint | name | segment | best of runs (m) | mean of runs (m) | upper bound / intact |",
+      "| --- | --- | --- | --- | --- | --- |",
+  ]
+  for r in rows:
+    lines.append(f"| {_num(r['joint'], '{}')} | {r['name']} | {r['segment'] or '-'} "
+                 f"| {r['max_distance_x']:.3f} | {r['mean_distance_x']:.3f} ± {r['std_distance_x']:.3f} "
+                 f"| {100 * r['upper_bound_ratio']:.1f} % |")
+  return "\n".join(lines) + "\n"
+
+
 def table2_csv(rows: list[dict]) -> str:
   buf = io.StringIO()
   w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore", lineterminator="\n")

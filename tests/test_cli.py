@@ -126,3 +126,20 @@ def test_the_start_up_work_line_counts_every_rollout_of_the_run():
   assert work.left("table 2", 1.0) == 0
   loaded = cli.Work.of(cfg, 200, evolve_intact=False, recovery="recover lost:5", scenarios=1, calibration=32)
   assert list(loaded.phases) == ["detection", "recover lost:5"]
+
+
+def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tmp_path):
+  """--experiment upper-bound at tiny size: its table's distance is the saved controller's,
+  re-simulated in C MuJoCo on the damaged body, and it is at least the GA's first best."""
+  out = tmp_path / "ub"
+  code = cli.main(["--experiment", "upper-bound", "--intact", str(intact_run), "--damage", "5",
+                   "--out", str(out), *TINY_ARGS, "--population", "4", "--generations", "2",
+                   "--recovery-runs", "1", "--backend", "mujoco", "--processes", "1"])
+  assert code == 0
+  summary = json.loads((out / "summary.json").read_text())
+  (row,) = summary["upper_bound"]
+  saved = np.load(out / "upper_bound.npz")
+  assert row["max_distance_x"] == pytest.approx(c_distance(robot, "5", saved["genomes"][0, 0]), abs=1e-4)
+  assert row["max_distance_x"] == pytest.approx(saved["best_fitness"][-1, 0, 0], abs=1e-4)
+  assert row["upper_bound_ratio"] == pytest.approx(row["max_distance_x"] / summary["intact"]["distance_x"])
+  assert "| 5 | knee_front_left | lower |" in (out / "upper_bound.md").read_text()
