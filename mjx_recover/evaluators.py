@@ -302,7 +302,7 @@ class PoolEvaluator(_Programs):
   def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
     traj = self.pool.rollouts(scenarios, np.asarray(genomes, np.float32), record_touch=True)
     return traj._replace(xy=traj.xy.astype(np.float32), start_xy=traj.start_xy.astype(np.float32),
-                         min_height=traj.min_height.astype(np.float32))
+                         min_height=traj.min_height.astype(np.float32), up=traj.up.astype(np.float32))
 
   def close(self):
     self.pool.close()

@@ -189,6 +189,9 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
         "recovery_ratio": float(np.mean(d) / intact.distance_x),
         "run_distances_x": d.tolist(),
         "mean_trajectory_error": float(np.mean(rec.error[i])),
+        # Is it still a gait: the paper's fitness sees only the torso's (x, y).
+        "upright_fraction": float(np.mean(rec.recovered.upright_fraction[i])),
+        "upside_down_runs": int(np.sum(rec.recovered.upside_down[i])),
         "paper_joint": paired if paper else None,
         "paper_mean_distance": paper[0] if paper else None,
         "paper_std_distance": paper[1] if paper else None,

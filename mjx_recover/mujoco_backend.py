@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from mjx_recover import controller as ctl
-from mjx_recover.rollout import EpisodeConfig, Layout, Trajectory, lowest_point
+from mjx_recover.rollout import EpisodeConfig, Layout, Trajectory, lowest_point, up_axis_z
 
 
 def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
@@ -59,6 +59,8 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
   low = low_now()
   bad_ctrl = False
   xy = np.empty((episode.samples, 2))
+  up = np.empty(episode.samples)
+  root_quat = np.array(layout.root_quat)
   touches = np.zeros((steps, len(touch_adr)), bool) if record_touch else None
   for k in range(steps):
     if on_control_step is not None:
@@ -77,6 +79,7 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
     low = min(low, low_now())
     if (k + 1) % per_sample == 0:
       xy[(k + 1) // per_sample - 1] = d.qpos[root_xy]
+      up[(k + 1) // per_sample - 1] = up_axis_z(d.qpos[root_quat])
   if on_control_step is not None and not bad_ctrl:
     on_control_step(steps, d)
   # C MuJoCo resets the state when it meets a bad acceleration; count that as diverged,
@@ -85,8 +88,9 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
   finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and not reset and not bad_ctrl)
   if bad_ctrl:
     xy[:] = np.nan
+    up[:] = np.nan
   return Trajectory(xy=xy, start_xy=start, touch=touches, min_height=np.float64(low),
-                    finite=np.bool_(finite))
+                    finite=np.bool_(finite), up=up)
 
 
 def scenario_model(base: mujoco.MjModel, fields: dict, qpos: np.ndarray) -> mujoco.MjModel:

@@ -10,7 +10,8 @@ import numpy as np
 from mjx_recover.experiment import PAPER_INTACT_DISTANCE
 
 CSV_FIELDS = ("joint", "name", "segment", "damage", "unadapted_distance_x", "mean_distance_x",
-              "std_distance_x", "recovery_ratio", "mean_trajectory_error", "paper_joint", "paper_mean_distance",
+              "std_distance_x", "recovery_ratio", "mean_trajectory_error", "upright_fraction",
+              "upside_down_runs", "paper_joint", "paper_mean_distance",
               "paper_std_distance", "paper_recovery_ratio")
 
 
@@ -21,11 +22,12 @@ def _num(x, fmt="{:.3f}"):
 def table2_markdown(rows: list[dict], intact_distance: float, runs: int) -> str:
   lines = [
       f"Intact gait: {intact_distance:.3f} m along +X (paper: {PAPER_INTACT_DISTANCE} units). "
-      f"Recovery: {runs} runs per joint; distance = the recovered controller on the damaged body.",
+      f"Recovery: {runs} runs per joint; distance = the recovered controller on the damaged body; "
+      f"upright = share of the 100 samples with the torso's up axis above the horizontal (mean of runs).",
       "",
-      "| joint | name | segment | unadapted (m) | recovered (m) | recovery ratio "
-      "| paper joint | paper distance | paper ratio |",
-      "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+      "| joint | name | segment | unadapted (m) | recovered (m) | recovery ratio | upright "
+      "| ended upside down | paper joint | paper distance | paper ratio |",
+      "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
   ]
   for r in rows:
     paper = "-" if r["paper_mean_distance"] is None else \
@@ -33,7 +35,8 @@ def table2_markdown(rows: list[dict], intact_distance: float, runs: int) -> str:
     lines.append(
         f"| {_num(r['joint'], '{}')} | {r['name']} | {r['segment'] or '-'} "
         f"| {r['unadapted_distance_x']:.3f} | {r['mean_distance_x']:.3f} ± {r['std_distance_x']:.3f} "
-        f"| {100 * r['recovery_ratio']:.1f} % | {_num(r.get('paper_joint'), '{}')} | {paper} "
+        f"| {100 * r['recovery_ratio']:.1f} % | {100 * r['upright_fraction']:.0f} % "
+        f"| {r['upside_down_runs']} of {runs} | {_num(r.get('paper_joint'), '{}')} | {paper} "
         f"| {_num(r['paper_recovery_ratio'] and 100 * r['paper_recovery_ratio'], '{:.1f} %')} |")
   return "\n".join(lines) + "\n"
 

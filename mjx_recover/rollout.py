@@ -95,6 +95,7 @@ class Layout:
   """Static index arrays the jitted episode gathers with (hashable, so jit-static)."""
 
   root_xy: tuple[int, ...]
+  root_quat: tuple[int, ...]
   actuators: tuple[int, ...]
   touch_adr: tuple[int, ...]
   collision_geoms: tuple[int, ...]
@@ -104,6 +105,7 @@ class Layout:
   def of(cls, robot: Robot) -> Layout:
     return cls(
         root_xy=tuple(int(i) for i in robot.root_qpos[:2]),
+        root_quat=tuple(int(i) for i in robot.root_qpos[3:7]),
         actuators=tuple(int(i) for i in robot.actuator_ids),
         touch_adr=tuple(int(i) for i in robot.touch_adr),
         collision_geoms=tuple(int(i) for i in robot.collision_geoms),
@@ -186,6 +188,8 @@ class Trajectory(NamedTuple):
     min_height: scalar, lowest point of any collision geom over the episode (m);
       clearly negative means a body part sank through the floor.
     finite: scalar bool, the state stayed finite to the end.
+    up: (samples,) world z of the torso's up axis at the samples' instants (1 upright,
+      0 on its side, -1 upside down).
   """
 
   xy: jax.Array
@@ -193,6 +197,7 @@ class Trajectory(NamedTuple):
   touch: Optional[jax.Array]
   min_height: jax.Array
   finite: jax.Array
+  up: jax.Array
 
   @property
   def displacement(self) -> jax.Array:
@@ -200,9 +205,24 @@ class Trajectory(NamedTuple):
     return self.xy[..., -1, :] - self.start_xy
 
   @property
+  def upright_fraction(self) -> jax.Array:
+    """Fraction of the samples with the torso's up axis above the horizontal."""
+    return (self.up > 0).mean(axis=-1)
+
+  @property
+  def upside_down(self) -> jax.Array:
+    """Whether the episode ended with the torso's up axis below the horizontal."""
+    return self.up[..., -1] < 0
+
+  @property
   def relative_xy(self) -> jax.Array:
     """(samples, 2) torso (x, y) relative to the start (how baselines are compared)."""
     return self.xy - self.start_xy[..., None, :]
+
+
+def up_axis_z(quat):
+  """World z of a body's up (local z) axis from its (w, x, y, z) orientation quaternion."""
+  return 1 - 2 * (quat[..., 1] ** 2 + quat[..., 2] ** 2)
 
 
 def lowest_point(geom_xpos, geom_xmat, geom_size, geom_rbound, layout: Layout, xp=jnp):
@@ -254,6 +274,7 @@ def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Lay
   actuators = np.array(layout.actuators)
   touch_adr = np.array(layout.touch_adr)
   root_xy = np.array(layout.root_xy)
+  root_quat = np.array(layout.root_quat)
   ctrl_range = model.actuator_ctrlrange[actuators]
   mask = jnp.ones(len(touch_adr)) if touch_mask is None else touch_mask
 
@@ -271,11 +292,12 @@ def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Lay
 
   def sample(carry, _):
     carry, touch = jax.lax.scan(control_step, carry, None, length=per_sample, unroll=unroll)
-    return carry, (carry[0].qpos[root_xy], touch)
+    return carry, (carry[0].qpos[root_xy], up_axis_z(carry[0].qpos[root_quat]), touch)
 
   low0 = lowest_point(data0.geom_xpos, data0.geom_xmat, model.geom_size, model.geom_rbound, layout)
-  (d, low), (xy, touch) = jax.lax.scan(sample, (data0, low0), None, length=episode.samples)
+  (d, low), (xy, up, touch) = jax.lax.scan(sample, (data0, low0), None, length=episode.samples)
   if record_touch:
     touch = touch.reshape(control_steps, len(touch_adr))
   finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-  return Trajectory(xy=xy, start_xy=data0.qpos[root_xy], touch=touch, min_height=low, finite=finite)
+  return Trajectory(xy=xy, start_xy=data0.qpos[root_xy], touch=touch, min_height=low, finite=finite,
+                    up=up)

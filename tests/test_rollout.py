@@ -43,15 +43,17 @@ def test_closed_loop_matches_c_mujoco_over_one_second(full_episode, robot):
   the open-loop test in test_robot.py checks the physics to 1e-4 m.
   """
   cfg, ev, genomes, traj = full_episode
-  errors, touch_agree = [], []
+  errors, touch_agree, tilt = [], [], []
   for i in range(6):
     c = mb.rollout(robot.mj_model, genomes[i], layout=ev.layout, controller=cfg.controller,
                    episode=cfg.episode, record_touch=True)
     errors.append(np.linalg.norm(c.xy[9] - traj.xy[i, 9]))  # sample 10 ends at t = 1 s
     touch_agree.append((c.touch[:50] == traj.touch[i, :50]).mean())
     np.testing.assert_allclose(c.start_xy, traj.start_xy[i], atol=1e-6)
+    tilt.append(abs(c.up[9] - traj.up[i, 9]))  # the torso's up axis, at 1 s too
   assert np.median(errors) < 1e-3, errors
   assert max(errors) < 1e-2, errors
+  assert np.median(tilt) < 1e-3 and max(tilt) < 5e-2, tilt
   assert min(touch_agree) > 0.95, touch_agree
 
 
@@ -61,3 +63,22 @@ def test_short_episode_is_refused(robot):
     EpisodeConfig(seconds=1.0).control_steps(robot.timestep)
   with pytest.raises(EpisodeError, match="multiple of 2 s"):
     EpisodeConfig(seconds=3.0).control_steps(robot.timestep)
+
+
+def test_uprightness_of_a_standing_and_an_upside_down_robot(robot):
+  """A still controller (all weights 0: every joint held mid-range) on its feet stays
+  upright on every sample; the same robot dropped on its back stays upside down."""
+  cfg = ex.Config(episode_seconds=2.0)
+  from mjx_recover.rollout import Layout
+  standing = mb.rollout(robot.mj_model, np.zeros(32), layout=Layout.of(robot), controller=cfg.controller,
+                        episode=cfg.episode)
+  assert standing.upright_fraction == 1.0 and not standing.upside_down
+  flipped = robot.mj_model.qpos0.copy()
+  flipped[robot.root_qpos[2]] = 0.3
+  flipped[robot.root_qpos[3:7]] = [0, 1, 0, 0]  # half a turn about the torso's x axis
+  sc = dmg.scenario(robot, dmg.INTACT, qpos=flipped)
+  m = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  upside_down = mb.rollout(m, np.zeros(32), layout=Layout.of(robot), controller=cfg.controller,
+                           episode=cfg.episode)
+  assert upside_down.upright_fraction == 0.0 and upside_down.upside_down
+  assert upside_down.up.max() < -0.9
