@@ -29,7 +29,7 @@ from mjx_recover.robot import RobotError, load_robot
 from mjx_recover.rollout import EpisodeError
 
 EXPERIMENTS = ("pipeline", "intact", "table2", "recover", "detect", "closed-loop", "closed-loop-table",
-               "upper-bound")
+               "upper-bound", "repertoire")
 USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ck.CheckpointError, ValueError,
                FileNotFoundError)
 RUN_FILE = "run.json"  # what was asked for; --resume reads it
@@ -41,7 +41,8 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "processes": "processes", "scenarios": None, "fault_time": None, "intact_episodes": None,
              "diagnosis_window": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
-             "noise_touch": None}
+             "noise_touch": None, "repertoire": None, "repertoire_bins": None, "repertoire_batch": None,
+             "repertoire_iterations": None}
 
 
 # The sensor-noise flags of --experiment detect -> plant.SensorNoise fields.
@@ -82,7 +83,17 @@ def build_parser() -> argparse.ArgumentParser:
     det.add_argument(f"--{flag.replace('_', '-')}", type=float, metavar="P" if field == "touch_flip" else "SD",
                      help=f"{what}; default {getattr(noise, field)}")
   p.add_argument("--recovery-init", choices=ex.RECOVERY_INITS,
-                 help="recovery starts from a random population (paper) or one seeded with the intact genome")
+                 help="recovery starts from a random population (paper), one seeded with the intact genome, "
+                      "or one seeded with the repertoire's best elites for each damage (needs --repertoire)")
+  rep = p.add_argument_group(
+      "behaviour repertoire (--experiment repertoire: MAP-Elites over each foot's duty factor, then recovery "
+      "by the best elite on each damaged body)")
+  rep.add_argument("--repertoire", metavar="DIR",
+                   help="an earlier repertoire folder (its repertoire.npz), for --recovery-init repertoire")
+  rep.add_argument("--repertoire-bins", type=int, metavar="N", help="cells per duty factor (default 5)")
+  rep.add_argument("--repertoire-batch", type=int, metavar="N", help="genomes per iteration (default 1024)")
+  rep.add_argument("--repertoire-iterations", type=int, metavar="N", help="iterations after the random one "
+                                                                          "(default 100)")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
   p.add_argument("--overwrite", action="store_true", help="allow --out to hold earlier results")
   p.add_argument("--quick", action="store_true",
@@ -441,11 +452,79 @@ def run_upper_bound(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out
                                  "env_steps": ub.evolve.env_steps, "resumed_from": ub.evolve.resumed_from}}
 
 
+def repertoire_config(args):
+  from mjx_recover.repertoire import RepertoireConfig
+  given = {k: getattr(args, f"repertoire_{k}") for k in ("bins", "batch", "iterations")}
+  return RepertoireConfig(**{k: v for k, v in given.items() if v is not None})
+
+
+def run_repertoire(robot, cfg: ex.Config, intact: ex.Intact, rcfg, intact_folder, out: pathlib.Path) -> dict:
+  """Builds the repertoire, recovers the 8 amputations from it, and compares with the GA
+  (the Table 2 of ``--intact DIR``, when that folder holds one)."""
+  from mjx_recover import plots
+  from mjx_recover import repertoire as rp
+  from mjx_recover import report
+  damages = ex.amputations(robot)
+  from tqdm import tqdm
+  bar = tqdm(total=rcfg.iterations + 1, desc="repertoire", unit="it", file=sys.stderr, dynamic_ncols=True,
+             disable=not primary())
+
+  def progress(done, total, coverage, best):
+    bar.n = done
+    bar.set_postfix_str(f"cells filled {100 * coverage:.0f} % best {best:.3f} m")
+    bar.refresh()
+
+  with ex.make_evaluator(robot, cfg, "distance_x") as ev:
+    try:
+      built = rp.build(robot, cfg, rcfg, ev, progress=progress)
+    finally:
+      bar.close()
+    rec = rp.recover(robot, intact, built.archive, damages, ev)
+  ga_rows, ga_wall = {}, None
+  if intact_folder is not None:
+    earlier = rs.read_json(pathlib.Path(intact_folder) / rs.SUMMARY)
+    ga_rows = {r["damage"]: r for r in earlier.get("table2", [])}
+    ga_wall = earlier.get("recovery", {}).get("run_s")
+  rows = []
+  for i, damage in enumerate(damages):
+    joint = robot.spec.joints[damage.faults[0].joint - 1]
+    ga_row = ga_rows.get(damage.name)
+    rows.append({"joint": joint.number, "name": joint.name, "segment": joint.segment, "damage": damage.name,
+                 "distance_x": float(rec.distance_x[i]), "error": float(rec.error[i]),
+                 "recovery_ratio": float(rec.distance_x[i] / intact.distance_x),
+                 "upright_fraction": float(rec.trajectory.upright_fraction[i]),
+                 "upside_down": bool(rec.trajectory.upside_down[i]),
+                 "ga_recovery_ratio": ga_row["recovery_ratio"] if ga_row else None})
+  part = {"cells": int(rcfg.bins ** robot.num_feet), "filled": int(np.isfinite(built.archive.fitness).sum()),
+          "bins": rcfg.bins, "batch": rcfg.batch, "iterations": rcfg.iterations, "rollouts": built.rollouts,
+          "build_wall_s": built.wall_s, "recovery_wall_s": rec.wall_s, "ga_recovery_wall_s": ga_wall,
+          "best_distance_x": float(np.max(built.archive.fitness)), "rows": rows, "file": "repertoire.npz"}
+  table = report.repertoire_markdown(part, intact.distance_x)
+  print(table)
+  if primary():
+    rp.save(out / "repertoire.npz", built, rcfg)
+    plots.repertoire_grid(built.archive.fitness, rcfg.bins, [f.site.replace("foot_", "") for f in robot.spec.feet],
+                          path=out / "repertoire.png")
+    rs.write_text(out / "repertoire.md", table)
+  return {"repertoire": part}
+
+
+def repertoire_seeds(robot, cfg: ex.Config, intact: ex.Intact, folder: str, damages: list, ev) -> np.ndarray:
+  """(S, P // 2, G): for each damage, the repertoire's best elites on that body."""
+  from mjx_recover import repertoire as rp
+  archive, _ = rp.load(pathlib.Path(folder) / "repertoire.npz")
+  ranked = rp.recover(robot, intact, archive, damages, ev).ranked
+  k = min(cfg.population // 2, ranked.shape[1])
+  print(f"recovery seeded with the repertoire's best {k} elites for each damage ({folder})")
+  return rp.seeds(archive, ranked, k)
+
+
 def run_recovery(robot, cfg: ex.Config, intact: ex.Intact, damages: list, out: pathlib.Path,
-                 label: str, every=None, stop=None, video=False, work=None) -> dict:
+                 label: str, every=None, stop=None, video=False, work=None, repertoire=None) -> dict:
   """Detects, recovers and reports the damages; writes table, arrays, plots (and videos)."""
   with ex.make_evaluator(robot, cfg, "recovery") as ev:
-    return _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work)
+    seeds = repertoire_seeds(robot, cfg, intact, repertoire, damages, ev) if repertoire else None
+    return _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work, seeds)
 
 
 class DetectPlan(NamedTuple):
@@ -584,7 +663,7 @@ def write_videos(robot, cfg: ex.Config, intact: ex.Intact, rec, out: pathlib.Pat
   print(f"videos: {out}/video_*.gif, fig8_frames_*.png")
 
 
-def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work) -> dict:
+def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, video, work, seeds=None) -> dict:
   from mjx_recover import report
   before = ex.detect(robot, cfg, intact, damages, evaluator=ev)
   detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,
@@ -596,7 +675,7 @@ def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, vide
   bar = ProgressBar(label, cfg.generations, work)
   try:
     rec = ex.recover(robot, cfg, intact, damages, progress=bar, evaluator=ev,
-                     unadapted=before.trajectories, should_stop=stop,
+                     unadapted=before.trajectories, should_stop=stop, seeds=seeds,
                      checkpoints=checkpoints(out, "recovery", cfg, every,
                                              damages=[d.name for d in damages]))
   finally:
@@ -755,6 +834,16 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window and --noise-* go with "
                      "--experiment detect "
                      "or closed-loop")
+  if args.experiment != "repertoire" and any(getattr(args, f"repertoire_{k}") is not None
+                                             for k in ("bins", "batch", "iterations")):
+    raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
+                     "--experiment repertoire")
+  rcfg = repertoire_config(args) if args.experiment == "repertoire" else None
+  if (cfg.recovery_init == "repertoire") != bool(args.repertoire):
+    raise ValueError("--recovery-init repertoire and --repertoire DIR go together")
+  if args.repertoire:
+    from mjx_recover import repertoire as rp
+    rp.load(pathlib.Path(args.repertoire) / "repertoire.npz")  # a missing or bad one fails before any work
   if args.intact and args.experiment == "intact":
     raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")
   summary = {"experiment": args.experiment, "device": device_info(), "versions": versions(),
@@ -801,11 +890,13 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     summary.update(run_closed_loop(robot, cfg, intact, detecting, out, label, args.checkpoint_every, stop, work))
   elif detecting is not None:
     summary.update(run_detect(robot, cfg, intact, detecting, out))
-  if bound:
+  if rcfg is not None:
+    summary.update(run_repertoire(robot, cfg, intact, rcfg, args.intact, out))
+  elif bound:
     summary.update(run_upper_bound(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop, work))
   elif label is not None and not closed:
     summary.update(run_recovery(robot, cfg, intact, damages, out, label, args.checkpoint_every, stop,
-                                args.video, work))
+                                args.video, work, repertoire=args.repertoire))
   summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0
   if primary():
     rs.write_json(out / rs.SUMMARY, summary)

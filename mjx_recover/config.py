@@ -11,7 +11,7 @@ from mjx_recover import ga
 from mjx_recover import rollout as ro
 from mjx_recover.robot import DEFAULT_XML
 
-RECOVERY_INITS = ("random", "intact")
+RECOVERY_INITS = ("random", "intact", "repertoire")
 BACKENDS = ("auto", "mjx", "mjx-warp", "mujoco")
 
 
@@ -39,7 +39,9 @@ class Config:
   oscillator_hz: float = 0.0
   touch_encoding: str = "binary"
   chunk: int = 10  # generations per compiled chunk (progress and checkpoint granularity)
-  recovery_init: str = "random"  # "random" (the paper) or "intact" (seeded with the intact genome)
+  # "random" (the paper), "intact" (seeded with the intact genome) or "repertoire" (seeded with
+  # the repertoire's best elites for each damage: mjx_recover.repertoire)
+  recovery_init: str = "random"
   # "mjx" (MJX-JAX), "mjx-warp" (MJX's Warp implementation), "mujoco" (C MuJoCo process
   # pool) or "auto" (see resolve_backend)
   backend: str = "auto"

@@ -47,11 +47,17 @@ def tell_all(states: ga.GAState, offspring: jax.Array, f: jax.Array) -> tuple[ga
 
 def initial_populations(keys: jax.Array, gcfg: ga.GAConfig, seed_genome: Optional[jax.Array]
                         ) -> tuple[jax.Array, jax.Array]:
-  """Random populations (S, R, P, G) from (S, R) keys, and the keys that follow."""
+  """Random populations (S, R, P, G) from (S, R) keys, and the keys that follow.
+
+  ``seed_genome`` (G,) takes slot 0 of every population; (S, K, G) the first K slots of
+  every run of scenario s.
+  """
   k_pop, k_next = jnp.moveaxis(jax.vmap(jax.vmap(jax.random.split))(keys), 2, 0)
   pop = jax.vmap(jax.vmap(lambda k: ga.init_population(k, gcfg)))(k_pop)
-  if seed_genome is not None:
+  if seed_genome is not None and seed_genome.ndim == 1:
     pop = pop.at[:, :, 0].set(seed_genome)
+  elif seed_genome is not None:
+    pop = pop.at[:, :, :seed_genome.shape[1]].set(seed_genome[:, None].astype(pop.dtype))
   return pop, k_next
 
 
@@ -140,7 +146,8 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
     scenarios: stacked scenarios, leading axis S.
     keys: (S, R) PRNG keys, one per run.
     baseline: (S, samples, 2) baseline per scenario, for recovery fitness.
-    seed_genome: (G,) genome placed in every initial population (recovery_init "intact").
+    seed_genome: (G,) genome placed in every initial population (recovery_init "intact"),
+      or (S, K, G) genomes in the first K slots of each scenario's ("repertoire").
     progress: called with a :class:`Progress` after each chunk.
     checkpoints: a :class:`mjx_recover.checkpoint.Checkpoints`; the run continues from
       its latest readable step, and saves after the initial evaluation, every

@@ -127,7 +127,7 @@ class RecoveryResult(NamedTuple):
 
 def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=None,
             evaluator=None, unadapted: Optional[ro.Trajectory] = None, checkpoints=None,
-            should_stop=None) -> RecoveryResult:
+            should_stop=None, seeds: Optional[np.ndarray] = None) -> RecoveryResult:
   """Evolves ``cfg.recovery_runs`` recoveries for each damage, all in one program.
 
   Fitness: minus the paper's summed 100-point distance to the intact baseline.
@@ -138,14 +138,18 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     unadapted: the intact controller's trajectories on these damages, if already
       simulated (detection does); simulated here otherwise.
     checkpoints, should_stop: passed to :func:`evolve`.
+    seeds: (S, K, G) genomes placed in the first K slots of every run's initial population
+      of each damage (``recovery_init="repertoire"``: its best elites for that body).
   """
+  if cfg.recovery_init == "repertoire" and seeds is None:
+    raise ValueError("--recovery-init repertoire needs a repertoire (--repertoire DIR)")
   ev = evaluator or make_evaluator(robot, cfg, "recovery")
   compile_before = ev.compile_s
   try:
     sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
     s = len(damages)
     baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
-    seed = intact.genome if cfg.recovery_init == "intact" else None
+    seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
     res = evolve(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
                  seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop)
     genomes, fitness = best_of(res.states)

@@ -121,3 +121,28 @@ def fitness_curves(curves: dict[str, np.ndarray], ylabel: str, title: str, path=
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7, ncol=2)
   return _finish(fig, path)
+
+
+def repertoire_grid(fitness: np.ndarray, bins: int, feet: Sequence[str], path=None):
+  """The filled grid of a 4-D duty-factor repertoire as a 2-D heat map: rows are the first
+  two feet's bins (nested), columns the last two's; colour = distance along +X."""
+  dims = len(feet)
+  if dims != 4:
+    raise ValueError(f"the grid picture is drawn for 4 feet, not {dims}")
+  grid = np.asarray(fitness, float).reshape((bins,) * 4).reshape(bins * bins, bins * bins)
+  fig, ax = plt.subplots(figsize=(7, 6))
+  im = ax.imshow(np.where(np.isfinite(grid), grid, np.nan), origin="lower", cmap="viridis",
+                 extent=(0, bins * bins, 0, bins * bins))
+  for k in range(1, bins):
+    ax.axhline(k * bins, color="0.6", lw=0.6)
+    ax.axvline(k * bins, color="0.6", lw=0.6)
+  ticks = np.arange(bins) * bins + bins / 2
+  labels = [f"{k / bins:.1f}-{(k + 1) / bins:.1f}" for k in range(bins)]
+  ax.set_xticks(ticks, labels, fontsize=7)
+  ax.set_yticks(ticks, labels, fontsize=7)
+  ax.set_xlabel(f"duty factor {feet[2]} (blocks), {feet[3]} (within)")
+  ax.set_ylabel(f"duty factor {feet[0]} (blocks), {feet[1]} (within)")
+  filled = np.isfinite(grid).mean()
+  ax.set_title(f"Repertoire: {int(np.isfinite(grid).sum())} of {grid.size} cells filled ({100 * filled:.0f} %)")
+  fig.colorbar(im, ax=ax, label="distance along +X (m)")
+  return _finish(fig, path)

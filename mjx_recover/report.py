@@ -58,6 +58,27 @@ def upper_bound_markdown(rows: list[dict], intact_distance: float, runs: int, ge
   return "\n".join(lines) + "\n"
 
 
+def repertoire_markdown(part: dict, intact_distance: float) -> str:
+  ga_wall = part["ga_recovery_wall_s"]
+  lines = [
+      f"Repertoire: {part['filled']} of {part['cells']} cells filled ({part['bins']} bins per foot's duty "
+      f"factor), {part['rollouts']:,} rollouts, built in {part['build_wall_s']:.1f} s; best "
+      f"{part['best_distance_x']:.3f} m. Recovery of the 8 amputations from it (every elite on every "
+      f"damaged body, one batched rollout): {part['recovery_wall_s']:.1f} s"
+      + (f", against the GA's {ga_wall:.1f} s." if ga_wall else " (no GA Table 2 in the --intact folder)."),
+      f"Intact gait: {intact_distance:.3f} m.",
+      "",
+      "| joint | name | segment | repertoire (m) | repertoire ratio | upright | ended upside down | GA ratio |",
+      "| --- | --- | --- | --- | --- | --- | --- | --- |",
+  ]
+  for r in part["rows"]:
+    lines.append(f"| {r['joint']} | {r['name']} | {r['segment']} | {r['distance_x']:.3f} "
+                 f"| {100 * r['recovery_ratio']:.1f} % | {100 * r['upright_fraction']:.0f} % "
+                 f"| {'yes' if r['upside_down'] else 'no'} "
+                 f"| {_num(r['ga_recovery_ratio'] and 100 * r['ga_recovery_ratio'], '{:.1f} %')} |")
+  return "\n".join(lines) + "\n"
+
+
 def table2_csv(rows: list[dict]) -> str:
   buf = io.StringIO()
   w = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore", lineterminator="\n")

@@ -1,0 +1,226 @@
+"""A behaviour repertoire (Intelligent Trial and Error, Cully et al. 2015) and recovery from it.
+
+MAP-Elites over a grid of each foot's **duty factor** (the fraction of control steps the
+foot is down; one dimension per foot of the robot's description), performance = distance
+along +X on the intact body. Each iteration mutates elites drawn uniformly from the filled
+cells and simulates the whole batch in one call of the experiment's evaluator (batched
+MJX, or the C MuJoCo pool). Recovery from the repertoire simulates every elite on the
+damaged body in one batched rollout and keeps the one with the best paper recovery
+fitness (smallest summed 100-point distance to the intact baseline); the GA can refine
+from the top elites (``recovery_init="repertoire"``).
+
+A grid archive of our own, not QDax's: QDax 0.3 pulls in brax, jumanji and
+tensorflow-probability and their own JAX pins for what is here about forty lines
+(``insert`` is its ``MapElitesRepertoire.add``: one best genome per cell).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_recover import damage as dmg
+from mjx_recover import fitness as fit
+from mjx_recover import ga
+from mjx_recover import rollout as ro
+
+
+@dataclasses.dataclass(frozen=True)
+class RepertoireConfig:
+  """MAP-Elites settings.
+
+  Attributes:
+    bins: cells per descriptor dimension (duty factor in [0, 1] cut into equal bins).
+    batch: genomes simulated per iteration (the first iteration's are random).
+    iterations: iterations after the random one.
+  """
+
+  bins: int = 5
+  batch: int = 1024
+  iterations: int = 100
+
+  def __post_init__(self):
+    for name in ("bins", "batch", "iterations"):
+      value = getattr(self, name)
+      if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"repertoire {name} must be a positive integer, got {value!r}")
+
+
+class Archive(NamedTuple):
+  """One elite per cell; empty cells have fitness -inf.
+
+  Attributes:
+    genomes: (C, G), C = bins ** D.
+    fitness: (C,) distance along +X of each elite.
+    descriptors: (C, D) each elite's duty factors.
+  """
+
+  genomes: jax.Array
+  fitness: jax.Array
+  descriptors: jax.Array
+
+  @property
+  def filled(self) -> jax.Array:
+    return jnp.isfinite(self.fitness)
+
+
+def empty(cells: int, genome_size: int, dims: int) -> Archive:
+  return Archive(jnp.zeros((cells, genome_size), jnp.float32), jnp.full((cells,), -jnp.inf, jnp.float32),
+                 jnp.zeros((cells, dims), jnp.float32))
+
+
+def duty_factors(touch: jax.Array) -> jax.Array:
+  """(..., F) fraction of control steps each foot is down, from (..., T, F) touch."""
+  return jnp.mean(jnp.asarray(touch, jnp.float32), axis=-2)
+
+
+def cell_index(descriptors: jax.Array, bins: int) -> jax.Array:
+  """(...,) flat cell of (..., D) descriptors in [0, 1] (1 falls in the last bin)."""
+  coords = jnp.clip(jnp.floor(descriptors * bins).astype(jnp.int32), 0, bins - 1)
+  return jnp.ravel_multi_index(tuple(jnp.moveaxis(coords, -1, 0)), (bins,) * descriptors.shape[-1],
+                               mode="clip")
+
+
+@jax.jit
+def _insert(archive: Archive, genomes, fitness, descriptors, cells) -> Archive:
+  n, c = fitness.shape[0], archive.fitness.shape[0]
+  fitness = jnp.where(jnp.isfinite(fitness), fitness, -jnp.inf)
+  best = jax.ops.segment_max(fitness, cells, num_segments=c)
+  # The first candidate reaching its cell's best is that cell's winner.
+  cand = jnp.where((fitness >= best[cells]) & jnp.isfinite(fitness), n - jnp.arange(n), 0)
+  winner = n - jax.ops.segment_max(cand, cells, num_segments=c)
+  better = (winner < n) & (best > archive.fitness)
+  w = jnp.minimum(winner, n - 1)
+  return Archive(jnp.where(better[:, None], genomes[w], archive.genomes),
+                 jnp.where(better, best, archive.fitness),
+                 jnp.where(better[:, None], descriptors[w], archive.descriptors))
+
+
+def insert(archive: Archive, genomes, fitness, descriptors, bins: int) -> Archive:
+  """``archive`` with each candidate (N, G) put in its cell where it beats the elite there
+  (of several candidates for one cell, the best; non-finite fitness never enters)."""
+  descriptors = jnp.asarray(descriptors, jnp.float32)
+  return _insert(archive, jnp.asarray(genomes, jnp.float32), jnp.asarray(fitness, jnp.float32),
+                 descriptors, cell_index(descriptors, bins))
+
+
+@functools.partial(jax.jit, static_argnames=("n", "gcfg"))
+def offspring(key: jax.Array, archive: Archive, n: int, params: ga.GAParams, gcfg: ga.GAConfig) -> jax.Array:
+  """(n, G) mutants of elites drawn uniformly from the filled cells (the GA's mutation)."""
+  k_pick, k_mut = jax.random.split(key)
+  p = archive.filled / jnp.maximum(archive.filled.sum(), 1)
+  parents = archive.genomes[jax.random.choice(k_pick, archive.fitness.shape[0], (n,), p=p)]
+  return jax.vmap(lambda k, g: ga.mutate(k, g, params, gcfg))(jax.random.split(k_mut, n), parents)
+
+
+class RepertoireResult(NamedTuple):
+  archive: Archive  # host arrays
+  coverage: np.ndarray  # (iterations + 1,) filled share of the cells after each iteration
+  best: np.ndarray  # (iterations + 1,) best distance after each iteration
+  rollouts: int
+  wall_s: float
+
+
+def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None) -> RepertoireResult:
+  """MAP-Elites on the intact body with ``evaluator`` (any kind: only ``simulate`` is used).
+
+  Host-side loop over iterations; each iteration is one batched simulation.
+  """
+  dims = robot.num_feet
+  gcfg, params = cfg.ga, cfg.ga_params
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  archive = empty(rcfg.bins ** dims, gcfg.genome_size, dims)
+  key = jax.random.fold_in(jax.random.key(cfg.seed), 3)  # stream 3: the repertoire
+  coverage, best = [], []
+  t = time.perf_counter()
+  for it in range(rcfg.iterations + 1):
+    key, k = jax.random.split(key)
+    if it == 0:
+      genomes = jax.random.uniform(k, (rcfg.batch, gcfg.genome_size), minval=gcfg.init_low,
+                                   maxval=gcfg.init_high)
+    else:
+      genomes = offspring(k, archive, rcfg.batch, params, gcfg)
+    traj = evaluator.simulate(sc, np.asarray(genomes)[None])
+    distance = np.where(traj.finite[0], traj.displacement[0, :, 0], -np.inf)
+    archive = insert(archive, genomes, distance, duty_factors(traj.touch[0]), rcfg.bins)
+    coverage.append(float(archive.filled.mean()))
+    best.append(float(archive.fitness.max()))
+    if progress is not None:
+      progress(it + 1, rcfg.iterations + 1, coverage[-1], best[-1])
+  archive = jax.tree.map(np.asarray, archive)
+  return RepertoireResult(archive, np.array(coverage), np.array(best), rcfg.batch * (rcfg.iterations + 1),
+                          time.perf_counter() - t)
+
+
+class RepertoireRecovery(NamedTuple):
+  """The best elite of the repertoire for each damage, by the paper's recovery fitness.
+
+  Attributes:
+    genomes: (S, G) chosen elite per damage.
+    error: (S,) its summed 100-point distance to the intact baseline (m).
+    trajectory: its trajectory on the damaged body, (S, ...) host arrays.
+    ranked: (S, E) elite indices (into the filled elites), best first.
+    wall_s: the wall time of the one batched evaluation (compilation included).
+  """
+
+  genomes: np.ndarray
+  error: np.ndarray
+  trajectory: ro.Trajectory
+  ranked: np.ndarray
+  wall_s: float
+
+  @property
+  def distance_x(self) -> np.ndarray:
+    return self.trajectory.displacement[..., 0]
+
+
+def elites(archive: Archive) -> np.ndarray:
+  """(E, G) the filled cells' genomes."""
+  return np.asarray(archive.genomes)[np.isfinite(np.asarray(archive.fitness))]
+
+
+def recover(robot, intact, archive: Archive, damages: list, evaluator) -> RepertoireRecovery:
+  """Every elite on every damaged body in one batched rollout; the best per damage."""
+  t = time.perf_counter()
+  genomes = elites(archive)
+  if not len(genomes):
+    raise ValueError("the repertoire has no elites")
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+  s = len(damages)
+  traj = evaluator.simulate(sc, np.broadcast_to(genomes, (s,) + genomes.shape))
+  error = np.asarray(jax.vmap(fit.trajectory_error, in_axes=(0, None))(traj, jnp.asarray(intact.baseline_xy)))
+  error = np.where(np.isfinite(error), error, np.inf)
+  ranked = np.argsort(error, axis=1, kind="stable")
+  pick = ranked[:, 0]
+  chosen = jax.tree.map(lambda a: None if a is None else a[np.arange(s), pick], traj)
+  return RepertoireRecovery(genomes[pick], error[np.arange(s), pick], chosen, ranked,
+                            time.perf_counter() - t)
+
+
+def seeds(archive: Archive, ranked: np.ndarray, k: int) -> np.ndarray:
+  """(S, k) top-k elites per damage, for a GA that refines from them."""
+  genomes = elites(archive)
+  top = ranked[:, :k]
+  return genomes[top]
+
+
+def save(path, result: RepertoireResult, rcfg: RepertoireConfig) -> None:
+  from mjx_recover import results as rs
+  a = result.archive
+  rs.write_npz(path, genomes=a.genomes, fitness=a.fitness, descriptors=a.descriptors,
+               coverage=result.coverage, best=result.best, bins=np.int32(rcfg.bins))
+
+
+def load(path) -> tuple[Archive, int]:
+  """The archive of a saved ``repertoire.npz`` and its bins per dimension."""
+  try:
+    raw = np.load(path)
+    return Archive(raw["genomes"], raw["fitness"], raw["descriptors"]), int(raw["bins"])
+  except (OSError, KeyError, ValueError) as e:
+    raise ValueError(f"no readable repertoire at {path} ({e})") from None

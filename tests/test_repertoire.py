@@ -1,0 +1,73 @@
+"""The behaviour repertoire: grid archive, duty factors, and recovery from it through the CLI."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_ARGS
+
+from mjx_recover import cli
+from mjx_recover import repertoire as rp
+
+
+def test_archive_keeps_the_best_genome_per_cell():
+  archive = rp.empty(25, 3, 2)
+  genomes = np.arange(12, dtype=np.float32).reshape(4, 3)
+  desc = np.array([[0.1, 0.1], [0.15, 0.1], [0.9, 0.9], [0.5, 0.5]])
+  archive = rp.insert(archive, genomes, np.array([1.0, 2.0, 0.5, np.nan]), desc, bins=5)
+  cells = np.asarray(rp.cell_index(jnp.asarray(desc), 5))
+  assert cells[0] == cells[1] == 0 and cells[2] == 24
+  # Of two candidates for one cell the better enters; a non-finite one never does.
+  assert int(np.isfinite(archive.fitness).sum()) == 2
+  np.testing.assert_array_equal(archive.genomes[0], genomes[1])
+  assert archive.fitness[0] == 2.0 and archive.fitness[24] == 0.5
+  assert not np.isfinite(archive.fitness[cells[3]])
+  # A worse insertion does not replace the elite; a better one does; a new cell is filled.
+  worse = rp.insert(archive, -np.ones((1, 3)), np.array([1.5]), desc[:1], bins=5)
+  np.testing.assert_array_equal(worse.genomes[0], genomes[1])
+  better = rp.insert(archive, -np.ones((2, 3)), np.array([3.0, 0.1]), np.array([[0.1, 0.1], [0.1, 0.9]]), bins=5)
+  np.testing.assert_array_equal(better.genomes[0], -np.ones(3))
+  assert better.fitness[0] == 3.0
+  assert int(np.isfinite(better.fitness).sum()) == 3
+  np.testing.assert_allclose(better.descriptors[int(rp.cell_index(jnp.array([0.1, 0.9]), 5))], [0.1, 0.9])
+
+
+def test_duty_factors_of_a_hand_made_touch_sequence():
+  touch = np.array([[1, 0, 0, 1], [1, 1, 0, 1], [0, 0, 0, 1], [1, 0, 0, 1]], bool)  # 4 steps, 4 feet
+  np.testing.assert_allclose(rp.duty_factors(touch), [0.75, 0.25, 0.0, 1.0])
+  assert rp.cell_index(rp.duty_factors(touch), 5) == np.ravel_multi_index((3, 1, 0, 4), (5,) * 4)
+
+
+def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path):
+  """Build a tiny repertoire on the intact gait's folder, recover from it, then refine
+  with the GA seeded by the best elites: the refined recovery is never worse than the
+  elite it started from (the GA keeps its best half)."""
+  rep = tmp_path / "rep"
+  assert cli.main(["--experiment", "repertoire", "--intact", str(pipeline_run), "--out", str(rep), *TINY_ARGS,
+                   "--repertoire-batch", "16", "--repertoire-iterations", "1", "--processes", "1"]) == 0
+  part = json.loads((rep / "summary.json").read_text())["repertoire"]
+  saved = np.load(rep / "repertoire.npz")
+  assert part["filled"] == int(np.isfinite(saved["fitness"]).sum()) > 0
+  assert part["rollouts"] == 32 and len(part["rows"]) == 8
+  assert part["best_distance_x"] == pytest.approx(float(saved["fitness"].max()))
+  assert all(r["ga_recovery_ratio"] is not None for r in part["rows"])  # the folder's Table 2
+  assert (rep / "repertoire.png").stat().st_size > 0
+  refined = tmp_path / "refined"
+  assert cli.main(["--experiment", "recover", "--damage", "5", "--intact", str(pipeline_run), "--out", str(refined),
+                   *TINY_ARGS, "--generations", "2", "--recovery-init", "repertoire", "--repertoire", str(rep),
+                   "--processes", "1"]) == 0
+  (row,) = json.loads((refined / "summary.json").read_text())["table2"]
+  elite = next(r for r in part["rows"] if r["damage"] == "lost:5")
+  assert row["mean_trajectory_error"] <= elite["error"] + 1e-3
+
+
+def test_repertoire_flags_are_checked(tmp_path, capsys):
+  assert cli.main(["--experiment", "table2", "--recovery-init", "repertoire", "--out", str(tmp_path / "a")]) == 2
+  assert "--repertoire DIR" in capsys.readouterr().err
+  assert cli.main(["--repertoire-bins", "4", "--out", str(tmp_path / "b")]) == 2
+  assert "go with --experiment repertoire" in capsys.readouterr().err
+  assert cli.main(["--experiment", "recover", "--damage", "5", "--recovery-init", "repertoire",
+                   "--repertoire", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
+  assert "no readable repertoire" in capsys.readouterr().err
+  assert not (tmp_path / "c").exists()
