@@ -16,9 +16,29 @@ for stage in $stages; do
     setup) nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
            python3 -c "import warp, jax, mujoco; print('warp', warp.__version__, 'jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" 2>&1 | grep -v "^ " ;;
     test) timeout 300 python3 -m pytest -q -rs tests/test_warp.py 2>&1 | tee "$out/test_warp.txt" | tail -6 ;;
-    bench) timeout 330 python3 benchmarks/bench.py --impls warp jax --sizes 25 1000 2000 8192 32768 131072 \
-             --jax-sizes 25 1000 2000 --seconds 2 --peer-rollouts 512 --jsonl "$out/results.jsonl" \
+    bench) timeout 420 python3 benchmarks/bench.py --impls warp jax --sizes 25 1000 2000 8192 32768 131072 \
+             --jax-sizes 25 1000 --seconds 2 --peer-rollouts 512 --table2-generations 10 --table2-chunk 5 \
+             --table2-backend mjx-warp --jsonl "$out/results.jsonl" \
              --results-md "$out/row.md" 2>&1 | tee "$out/bench.txt" | grep -v "^Module" | tail -16 ;;
+    launch) # the paper's whole experiment, then the upper bound, in the background (setsid: they outlive
+            # this call while the machine stays warm); `wait` stages collect them.
+            cat > /tmp/paper.sh <<EOS
+cd $PWD
+export PYTHONPATH=$PYTHONPATH PYTHONUNBUFFERED=1 LD_LIBRARY_PATH=$LD_LIBRARY_PATH
+s=\$(date +%s); python3 -m mjx_recover.run --backend mjx-warp --out /tmp/paper/pipeline > /tmp/paper/pipeline.log 2>&1
+echo "pipeline rc \$? wall \$(( \$(date +%s) - s )) s" >> /tmp/paper/done
+s=\$(date +%s); python3 -m mjx_recover.run --experiment upper-bound --backend mjx-warp --intact /tmp/paper/pipeline \
+  --out /tmp/paper/upper > /tmp/paper/upper.log 2>&1
+echo "upper rc \$? wall \$(( \$(date +%s) - s )) s" >> /tmp/paper/done
+EOS
+            rm -rf /tmp/paper; mkdir -p /tmp/paper; setsid nohup bash /tmp/paper.sh > /tmp/paper/sh.log 2>&1 < /dev/null &
+            sleep 5; cat /tmp/paper/sh.log ;;
+    wait) t=$(date +%s)
+          while [ $(( $(date +%s) - t )) -lt ${WAIT_S:-560} ] && [ "$(wc -l < /tmp/paper/done 2>/dev/null || echo 0)" -lt "${WAIT_FOR:-2}" ]; do sleep 10; done
+          cat /tmp/paper/done 2>/dev/null
+          for f in pipeline upper; do tr '\r' '\n' < /tmp/paper/$f.log 2>/dev/null | grep -v "gen/s\]$" | tail -4; done
+          for f in pipeline upper; do [ -d /tmp/paper/$f ] && mkdir -p "$out/$f" && cp /tmp/paper/$f/*.md /tmp/paper/$f/summary.json "$out/$f/" 2>/dev/null; done
+          cp /tmp/paper/pipeline.log "$out/" 2>/dev/null; true ;;
     intact) timeout 560 python3 -m mjx_recover.run --experiment intact --backend mjx-warp --out "$out/intact" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/intact.txt" | tail -8
             rm -rf "$out/intact/checkpoints" ;;
