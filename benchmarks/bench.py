@@ -175,6 +175,9 @@ def main():
                  help="also run the Table 2 pipeline at this many generations (0: skip)")
   p.add_argument("--table2-chunk", type=int, default=10)
   args = p.parse_args()
+  if "warp" in args.impls:
+    from mjx_recover.config import warp_available
+    warp_available()  # Warp's runtime first, then JAX's GPU client
   import jax
   import mujoco
   e2e = (table2_end_to_end(args.table2_generations, args.table2_chunk, args.table2_backend)

@@ -119,11 +119,17 @@ class Config:
 
 
 def warp_available() -> bool:
-  """Whether ``warp`` imports (MJX's Warp implementation needs it)."""
+  """Whether ``warp`` imports (MJX's Warp implementation needs it); initialises it.
+
+  Warp's runtime starts here, before JAX's GPU client where this is called first: started
+  after it, Warp's FFI calls failed on an H200 with "Warp error: unknown stream".
+  """
   try:
-    import warp  # noqa: F401
+    import warp
   except ImportError:
     return False
+  warp.config.quiet = True
+  warp.init()
   return True
 
 
@@ -142,8 +148,9 @@ def resolve_backend(name: str) -> str:
                      "(or pip install warp-lang for its CPU backend)")
   if name != "auto":
     return name
+  warp = warp_available()  # before JAX starts its backends (see warp_available)
   if jax.process_count() > 1:
     return "mjx"
-  if jax.default_backend() == "gpu" and warp_available():
+  if jax.default_backend() == "gpu" and warp:
     return "mjx-warp"
   return "mjx" if jax.default_backend() != "cpu" else "mujoco"

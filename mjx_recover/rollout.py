@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 from typing import NamedTuple, Optional
 
 import jax
@@ -127,13 +128,27 @@ def solver_model(mj_model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
 
 def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.Model:
   """The MJX model of ``impl`` (see :func:`solver_model`) on ``device``."""
-  mx = mjx.put_model(solver_model(mj_model, impl), impl=impl, device=device)
+  graph = {}
   if impl == "warp":
     import warp
     warp.config.quiet = True  # no line per kernel module loaded
+    # Who captures the CUDA graphs of Warp's kernels: MJX's default on a GPU is "warp";
+    # MJX_RECOVER_WARP_GRAPH=jax|none picks another (on an H200, Warp's own capture failed
+    # with "unknown stream" for the second program of a process; benchmarks/RESULTS.md).
+    mode = os.environ.get("MJX_RECOVER_WARP_GRAPH")
+    if mode:
+      graph["graph_mode"] = getattr(warp.JaxCallableGraphMode, mode.upper())
+  mx = mjx.put_model(solver_model(mj_model, impl), impl=impl, device=device, **graph)
+  if impl == "warp":
     warp_opt = mx.opt._impl
     mx = mx.replace(opt=mx.opt.replace(_impl=warp_opt.replace(
         warn_overflow=warp_opt.warn_overflow & ~_WARP_QUIET)))
+    # One step through jax.jit's own dispatch before any ahead-of-time compiled program:
+    # on an H200 an AOT executable's first Warp call failed ("Warp error: unknown stream")
+    # unless a jitted Warp call had run first in the process.
+    m = solver_model(mj_model, impl)
+    d = mjx.make_data(m, impl="warp", naconmax=8, njmax=8, device=device)
+    jax.block_until_ready(jax.jit(mjx.step)(mx, d))
   return mx
 
 
