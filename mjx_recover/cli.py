@@ -108,8 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--backend", choices=ex.BACKENDS,
                  help="mjx (batched MJX, JAX implementation), mjx-warp (batched MJX, Warp "
                       "implementation: NVIDIA GPUs, pip install -e '.[cuda]'), mujoco (C MuJoCo over "
-                      "a process pool) or auto (default: mjx-warp on an NVIDIA GPU with Warp, mjx on "
-                      "another accelerator, C MuJoCo on a CPU, where it is faster)")
+                      "a process pool) or auto (default: mjx on a GPU/TPU, C MuJoCo on a CPU, where it is "
+                      "faster)")
   p.add_argument("--processes", type=int, help="C MuJoCo pool size (default: one per core)")
   p.add_argument("--checkpoint-every", type=int, metavar="N",
                  help=f"save a checkpoint every N generations (default {ck.DEFAULT_EVERY}; "

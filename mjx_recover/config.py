@@ -136,10 +136,11 @@ def warp_available() -> bool:
 def resolve_backend(name: str) -> str:
   """"mjx", "mjx-warp" or "mujoco" for ``name``.
 
-  "auto" is MJX-Warp on an NVIDIA GPU where ``warp`` imports (about 3x MJX-JAX's
-  throughput there: benchmarks/RESULTS.md), MJX-JAX on another accelerator or across
-  several processes (jax.distributed), and C MuJoCo on a CPU: on a 2-core CPU the C
-  MuJoCo pool runs about 16x more env-steps per second than MJX-JAX.
+  "auto" is MJX-JAX on an accelerator or across several processes (jax.distributed), and
+  C MuJoCo on a CPU: on a 2-core CPU the C MuJoCo pool runs about 16x more env-steps per
+  second than MJX-JAX. MJX-Warp is asked for by name: on an H200 its tests passed, but a
+  benchmark's second program failed inside Warp's graph capture, and the pipeline has
+  not yet run end to end there (benchmarks/RESULTS.md); "auto" moves to it once it has.
   """
   if name not in BACKENDS:
     raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
@@ -148,9 +149,4 @@ def resolve_backend(name: str) -> str:
                      "(or pip install warp-lang for its CPU backend)")
   if name != "auto":
     return name
-  warp = warp_available()  # before JAX starts its backends (see warp_available)
-  if jax.process_count() > 1:
-    return "mjx"
-  if jax.default_backend() == "gpu" and warp:
-    return "mjx-warp"
-  return "mjx" if jax.default_backend() != "cpu" else "mujoco"
+  return "mjx" if jax.default_backend() != "cpu" or jax.process_count() > 1 else "mujoco"
