@@ -198,7 +198,7 @@ def recover(robot, intact, archive: Archive, damages: list, evaluator) -> Repert
   error = np.where(np.isfinite(error), error, np.inf)
   ranked = np.argsort(error, axis=1, kind="stable")
   pick = ranked[:, 0]
-  chosen = jax.tree.map(lambda a: None if a is None else a[np.arange(s), pick], traj)
+  chosen = jax.tree.map(lambda a: a[np.arange(s), pick], traj)
   return RepertoireRecovery(genomes[pick], error[np.arange(s), pick], chosen, ranked,
                             time.perf_counter() - t)
 

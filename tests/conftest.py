@@ -73,3 +73,17 @@ class CompileCounter:
 @pytest.fixture(scope="session")
 def compile_counter():
   return CompileCounter()
+
+
+def c_open_loop(model, ctrl):
+  """(T, nq) qpos of C MuJoCo (``mujoco.mj_step``) from rest under open-loop controls (T, nu)."""
+  import mujoco
+  import numpy as np
+  d = mujoco.MjData(model)
+  mujoco.mj_forward(model, d)
+  out = []
+  for c in ctrl:
+    d.ctrl[:] = c
+    mujoco.mj_step(model, d)
+    out.append(d.qpos.copy())
+  return np.array(out)

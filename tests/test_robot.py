@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import c_open_loop
 from mujoco import mjx
 
 from mjx_recover import damage as dmg
@@ -68,14 +69,7 @@ def test_mjx_matches_c_mujoco_open_loop(robot):
   steps = 200  # 2 s at 10 ms
   rng = np.random.default_rng(3)
   ctrl = np.repeat(rng.uniform(-0.8, 0.8, (steps // 10, m.nu)), 10, axis=0)
-  d = mujoco.MjData(m)
-  mujoco.mj_forward(m, d)
-  ref = []
-  for c in ctrl:
-    d.ctrl[:] = c
-    mujoco.mj_step(m, d)
-    ref.append(d.qpos.copy())
-  ref = np.array(ref)
+  ref = c_open_loop(m, ctrl)
 
   mx = mjx.put_model(m)
   d0 = dmg.scenario(robot, dmg.INTACT).data0

@@ -8,9 +8,9 @@ The tolerances are the JAX implementation's (tests/test_robot.py, tests/test_dam
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
+from conftest import c_open_loop
 from mujoco import mjx
 
 from mjx_recover import damage as dmg
@@ -56,15 +56,7 @@ def test_warp_matches_c_mujoco_open_loop_and_amputations(robot):
   m = robot.mj_model
   rng = np.random.default_rng(3)
   ctrl = np.repeat(rng.uniform(-0.8, 0.8, (20, m.nu)), 10, axis=0)  # 2 s at 10 ms
-  c_model = ro.solver_model(m, "warp")
-  d = mujoco.MjData(c_model)
-  mujoco.mj_forward(c_model, d)
-  ref = []
-  for c in ctrl:
-    d.ctrl[:] = c
-    mujoco.mj_step(c_model, d)
-    ref.append(d.qpos.copy())
-  ref = np.array(ref)
+  ref = c_open_loop(ro.solver_model(m, "warp"), ctrl)
   damages = [dmg.INTACT] + [dmg.parse(str(j.number), robot) for j in robot.spec.joints]
   q = _open_loop(robot, damages, ctrl)
   assert np.abs(q[0, :, :3] - ref[:, :3]).max() < TORSO_TOL_M
