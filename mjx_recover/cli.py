@@ -875,7 +875,7 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   det = DetectionConfig()
   work = Work.of(cfg, cfg.episode.physics_steps(robot.timestep), not args.intact, label,
                  len(detecting.faults) if closed else len(damages or []),
-                 None if closed else det.calibration + det.holdout)
+                 None if closed or bound else det.calibration + det.holdout)  # upper bound: no detection
   print(work.text())
   if args.intact:
     intact, part = load_intact(args.intact, cfg)
