@@ -487,10 +487,8 @@ def run_repertoire(robot, cfg: ex.Config, intact: ex.Intact, rcfg, intact_folder
     ga_wall = earlier.get("recovery", {}).get("run_s")
   rows = []
   for i, damage in enumerate(damages):
-    joint = robot.spec.joints[damage.faults[0].joint - 1]
     ga_row = ga_rows.get(damage.name)
-    rows.append({"joint": joint.number, "name": joint.name, "segment": joint.segment, "damage": damage.name,
-                 "distance_x": float(rec.distance_x[i]), "error": float(rec.error[i]),
+    rows.append({**ex.scenario_columns(robot, damage), "distance_x": float(rec.distance_x[i]), "error": float(rec.error[i]),
                  "recovery_ratio": float(rec.distance_x[i] / intact.distance_x),
                  "upright_fraction": float(rec.trajectory.upright_fraction[i]),
                  "upside_down": bool(rec.trajectory.upside_down[i]),

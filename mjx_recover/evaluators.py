@@ -15,6 +15,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from mjx_recover import damage as dmg
 from mjx_recover import fitness as fit
 from mjx_recover import ga

@@ -174,19 +174,28 @@ def amputations(robot: Robot) -> list:
   return [dmg.Damage((dmg.Fault("lost", j.number),)) for j in robot.spec.joints]
 
 
+def _joint_of(robot: Robot, damage: dmg.Damage):
+  """The joint of a single-fault damage (None for several faults)."""
+  return robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
+
+
+def scenario_columns(robot: Robot, damage: dmg.Damage) -> dict:
+  """The columns that name a scenario in every table: joint, name, segment, damage."""
+  joint = _joint_of(robot, damage)
+  return {"joint": joint.number if joint else None, "name": joint.name if joint else damage.name,
+          "segment": joint.segment if joint else None, "damage": damage.name}
+
+
 def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]:
   """One row per scenario, computed from the re-simulated recovered controllers."""
   rows = []
   for i, damage in enumerate(rec.damages):
-    joint = robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
+    joint = _joint_of(robot, damage)
     paired = joint.paper_joint if joint and damage.faults[0].kind == "lost" else None
     paper = PAPER_TABLE2.get(paired)
     d = rec.distance_x[i]
     rows.append({
-        "joint": joint.number if joint else None,
-        "name": joint.name if joint else damage.name,
-        "segment": joint.segment if joint else None,
-        "damage": damage.name,
+        **scenario_columns(robot, damage),
         "unadapted_distance_x": float(rec.unadapted_distance_x[i]),
         "mean_distance_x": float(np.mean(d)),
         "std_distance_x": float(np.std(d)),
@@ -247,11 +256,8 @@ def upper_bound_rows(robot: Robot, ub: UpperBoundResult, intact_distance: float)
   """One row per scenario: the best distance its body reached when evolved for distance."""
   rows = []
   for i, damage in enumerate(ub.damages):
-    joint = robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
     d = ub.distance_x[i]
-    rows.append({"joint": joint.number if joint else None, "name": joint.name if joint else damage.name,
-                 "segment": joint.segment if joint else None, "damage": damage.name,
-                 "mean_distance_x": float(np.mean(d)), "std_distance_x": float(np.std(d)),
+    rows.append({**scenario_columns(robot, damage), "mean_distance_x": float(np.mean(d)), "std_distance_x": float(np.std(d)),
                  "max_distance_x": float(np.max(d)), "run_distances_x": d.tolist(),
                  "upper_bound_ratio": float(np.max(d) / intact_distance)})
   return rows
