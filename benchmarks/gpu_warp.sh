@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench intact table2 (default: setup test bench).
+# with STAGE in: setup test bench lite e2e launch wait intact table2 (default: setup test bench).
 set -o pipefail
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 stages=${*:-setup test bench}
@@ -19,31 +19,28 @@ for stage in $stages; do
     bench) timeout 300 python3 benchmarks/bench.py --impls warp jax --sizes 25 1000 2000 8192 32768 131072 \
              --jax-sizes 25 1000 --seconds 2 --peer-rollouts 512 --jsonl "$out/results.jsonl" \
              --results-md "$out/row.md" 2>&1 | tee "$out/bench.txt" | grep -v "^Module" | tail -16 ;;
-    lite) timeout 200 python3 benchmarks/bench.py --impls warp jax --sizes ${SIZES:-25 1000 8192 131072} \
+    lite) lite() { timeout 240 python3 benchmarks/bench.py --impls warp jax --sizes ${SIZES:-25 1000 8192 131072} \
             --jax-sizes 1000 --seconds 2 --peer-rollouts 256 --jsonl "$out/results.jsonl" \
-            --results-md "$out/row.md" 2>&1 | tee "$out/bench.txt" | grep -v "^Module" | tail -12 ;;
+            --results-md "$out/row.md" 2>&1 | tee "$out/bench.txt" | grep -v "^Module" | tail -12; }
+          lite
+          if grep -q "unknown stream" "$out/bench.txt"; then  # Warp's own graph capture failed: JAX's
+            echo "Warp's graph capture failed; again with MJX_RECOVER_WARP_GRAPH=jax"
+            export MJX_RECOVER_WARP_GRAPH=jax; lite
+          fi ;;
     e2e) timeout 400 python3 benchmarks/bench.py --impls warp --sizes 1000 --seconds 2 --peer-rollouts 256 \
            --table2-generations 10 --table2-chunk 5 --table2-backend mjx-warp --jsonl "$out/results_e2e.jsonl" \
            --results-md "$out/row_e2e.md" 2>&1 | tee "$out/e2e.txt" | grep -v "^Module" | tail -8 ;;
-    launch) # the paper's whole experiment, then the upper bound, in the background (setsid: they outlive
-            # this call while the machine stays warm); `wait` stages collect them.
-            cat > /tmp/paper.sh <<EOS
-cd $PWD
-export PYTHONPATH=$PYTHONPATH PYTHONUNBUFFERED=1 LD_LIBRARY_PATH=$LD_LIBRARY_PATH
-s=\$(date +%s); python3 -m mjx_recover.run --backend mjx-warp --out /tmp/paper/pipeline > /tmp/paper/pipeline.log 2>&1
-echo "pipeline rc \$? wall \$(( \$(date +%s) - s )) s" >> /tmp/paper/done
-s=\$(date +%s); python3 -m mjx_recover.run --experiment upper-bound --backend mjx-warp --intact /tmp/paper/pipeline \
-  --out /tmp/paper/upper > /tmp/paper/upper.log 2>&1
-echo "upper rc \$? wall \$(( \$(date +%s) - s )) s" >> /tmp/paper/done
-EOS
-            rm -rf /tmp/paper; mkdir -p /tmp/paper; setsid nohup bash /tmp/paper.sh > /tmp/paper/sh.log 2>&1 < /dev/null &
+    launch) # benchmarks/gpu_paper.sh in the background (setsid: it outlives this call while the
+            # machine stays warm); `wait` stages collect what it has written so far.
+            rm -rf /tmp/paper; mkdir -p /tmp/paper
+            setsid nohup bash benchmarks/gpu_paper.sh /tmp/paper > /tmp/paper/sh.log 2>&1 < /dev/null &
             sleep 5; cat /tmp/paper/sh.log ;;
-    wait) t=$(date +%s)
-          while [ $(( $(date +%s) - t )) -lt ${WAIT_S:-560} ] && [ "$(wc -l < /tmp/paper/done 2>/dev/null || echo 0)" -lt "${WAIT_FOR:-2}" ]; do sleep 10; done
+    wait) deadline=${DEADLINE:-$(( $(date +%s) + 540 ))}  # epoch s; until then or the chain's end
+          while [ "$(date +%s)" -lt "$deadline" ] && ! grep -q finished /tmp/paper/done 2>/dev/null; do sleep 10; done
           cat /tmp/paper/done 2>/dev/null
-          for f in pipeline upper; do tr '\r' '\n' < /tmp/paper/$f.log 2>/dev/null | grep -v "gen/s\]$" | tail -4; done
-          for f in pipeline upper; do [ -d /tmp/paper/$f ] && mkdir -p "$out/$f" && cp /tmp/paper/$f/*.md /tmp/paper/$f/summary.json "$out/$f/" 2>/dev/null; done
-          cp /tmp/paper/pipeline.log "$out/" 2>/dev/null; true ;;
+          for f in /tmp/paper/*.log; do echo "== $f"; tr '\r' '\n' < $f | grep -v "gen/s\]$\|it/s\]$" | tail -n 3; done
+          (cd /tmp/paper && tar czf "$out/paper.tgz" --exclude=checkpoints --exclude=cache --exclude='*.gif' \
+             $(ls -d */ 2>/dev/null) *.log done 2>/dev/null); ls -la "$out" ;;
     intact) timeout 560 python3 -m mjx_recover.run --experiment intact --backend mjx-warp --out "$out/intact" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/intact.txt" | tail -8
             rm -rf "$out/intact/checkpoints" ;;

@@ -126,15 +126,40 @@ def solver_model(mj_model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
   return m
 
 
+def keep_jax_streams_registered() -> None:
+  """Stop Warp from forgetting JAX's CUDA streams (idempotent).
+
+  Each FFI call that captures a graph wraps JAX's stream in a new ``warp.Stream``, which
+  registers the stream pointer in Warp's native table, and its ``__del__`` removes the
+  pointer again: the table is not reference-counted. When an older wrapper of the same
+  stream is collected late (a reference cycle, freed by the garbage collector at any
+  allocation), it unregisters the stream under a newer wrapper, and that one's
+  ``capture_begin`` fails with "Warp error: unknown stream" (seen on an H200 on the
+  first call of a process's second program). JAX's streams live as long as the process,
+  so wrappers that do not own their stream leave it registered.
+  """
+  from warp._src import context
+  if getattr(context.Stream, "_keeps_external", False):
+    return
+  release = context.Stream.__del__
+
+  def __del__(self):
+    if self.owner:
+      release(self)
+
+  context.Stream.__del__ = __del__
+  context.Stream._keeps_external = True
+
+
 def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.Model:
   """The MJX model of ``impl`` (see :func:`solver_model`) on ``device``."""
   graph = {}
   if impl == "warp":
     import warp
     warp.config.quiet = True  # no line per kernel module loaded
+    keep_jax_streams_registered()
     # Who captures the CUDA graphs of Warp's kernels: MJX's default on a GPU is "warp";
-    # MJX_RECOVER_WARP_GRAPH=jax|none picks another (on an H200, Warp's own capture failed
-    # with "unknown stream" for the second program of a process; benchmarks/RESULTS.md).
+    # MJX_RECOVER_WARP_GRAPH=jax|none picks another (for measuring, benchmarks/RESULTS.md).
     mode = os.environ.get("MJX_RECOVER_WARP_GRAPH")
     if mode:
       graph["graph_mode"] = getattr(warp.JaxCallableGraphMode, mode.upper())
