@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite e2e launch wait intact table2 (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait intact table2 (default: setup test bench).
 set -o pipefail
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 stages=${*:-setup test bench}
@@ -27,6 +27,8 @@ for stage in $stages; do
             echo "Warp's graph capture failed; again with MJX_RECOVER_WARP_GRAPH=jax"
             export MJX_RECOVER_WARP_GRAPH=jax; lite
           fi ;;
+    levers) timeout 240 python3 benchmarks/warp_levers.py --sizes 25 1000 8192 2>&1 | grep -v "^Module" \
+              | tee "$out/levers.txt" | tail -20 ;;
     e2e) timeout 400 python3 benchmarks/bench.py --impls warp --sizes 1000 --seconds 2 --peer-rollouts 256 \
            --table2-generations 10 --table2-chunk 5 --table2-backend mjx-warp --jsonl "$out/results_e2e.jsonl" \
            --results-md "$out/row_e2e.md" 2>&1 | tee "$out/e2e.txt" | grep -v "^Module" | tail -8 ;;
