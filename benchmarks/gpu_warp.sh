@@ -27,7 +27,7 @@ for stage in $stages; do
             echo "Warp's graph capture failed; again with MJX_RECOVER_WARP_GRAPH=jax"
             export MJX_RECOVER_WARP_GRAPH=jax; lite
           fi ;;
-    levers) timeout 240 python3 benchmarks/warp_levers.py --sizes 25 1000 8192 2>&1 | grep -v "^Module" \
+    levers) timeout 240 python3 benchmarks/warp_levers.py --sizes ${LEVER_SIZES:-25 1000 8192} 2>&1 | grep -v "^Module" \
               | tee "$out/levers.txt" | tail -20 ;;
     e2e) timeout 400 python3 benchmarks/bench.py --impls warp --sizes 1000 --seconds 2 --peer-rollouts 256 \
            --table2-generations 10 --table2-chunk 5 --table2-backend mjx-warp --jsonl "$out/results_e2e.jsonl" \

@@ -780,8 +780,9 @@ def backend_line(cfg: ex.Config) -> str:
     why = "no accelerator: C MuJoCo is faster on CPU" if cfg.backend == "auto" else "asked for"
     return f"backend: mujoco (C MuJoCo over {cfg.processes or os.cpu_count()} processes; {why})"
   if backend == "mjx-warp":
+    why = "; one NVIDIA GPU with warp" if cfg.backend == "auto" else ""
     return (f"backend: mjx-warp (batched MuJoCo MJX, Warp implementation, solver at "
-            f"{ro.WARP_MIN_ITERATIONS} or more iterations)")
+            f"{ro.WARP_MIN_ITERATIONS} or more iterations{why})")
   return "backend: mjx (batched MuJoCo MJX, JAX implementation)"
 
 

@@ -136,11 +136,11 @@ def warp_available() -> bool:
 def resolve_backend(name: str) -> str:
   """"mjx", "mjx-warp" or "mujoco" for ``name``.
 
-  "auto" is MJX-JAX on an accelerator or across several processes (jax.distributed), and
-  C MuJoCo on a CPU: on a 2-core CPU the C MuJoCo pool runs about 16x more env-steps per
-  second than MJX-JAX. MJX-Warp is asked for by name: on an H200 its tests passed, but a
-  benchmark's second program failed inside Warp's graph capture, and the pipeline has
-  not yet run end to end there (benchmarks/RESULTS.md); "auto" moves to it once it has.
+  "auto" is MJX-Warp on one NVIDIA GPU where ``warp`` imports (the paper's whole
+  experiment in 539 s on an H200, 3.4x the 16-process C MuJoCo pool; MJX-JAX about 1,750 s
+  on an H100; benchmarks/RESULTS.md), MJX-JAX on other accelerators, several GPUs or
+  several processes (the Warp path runs on one device), and C MuJoCo on a CPU: on a 2-core
+  CPU the C MuJoCo pool runs about 16x more env-steps per second than MJX-JAX.
   """
   if name not in BACKENDS:
     raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
@@ -149,4 +149,7 @@ def resolve_backend(name: str) -> str:
                      "(or pip install warp-lang for its CPU backend)")
   if name != "auto":
     return name
-  return "mjx" if jax.default_backend() != "cpu" or jax.process_count() > 1 else "mujoco"
+  if jax.default_backend() == "cpu" and jax.process_count() == 1:
+    return "mujoco"
+  one_gpu = jax.default_backend() == "gpu" and jax.device_count() == 1
+  return "mjx-warp" if one_gpu and warp_available() else "mjx"
