@@ -37,7 +37,7 @@ RUN_FILE = "run.json"  # what was asked for; --resume reads it
 RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_every": None, "video": None,
              "xml": "xml", "seed": "seed", "population": "population", "generations": "generations",
              "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
-             "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "backend": "backend",
+             "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "upright": "upright", "backend": "backend",
              "processes": "processes", "scenarios": None, "fault_time": None, "intact_episodes": None,
              "diagnosis_window": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--recovery-init", choices=ex.RECOVERY_INITS,
                  help="recovery starts from a random population (paper), one seeded with the intact genome, "
                       "or one seeded with the repertoire's best elites for each damage (needs --repertoire)")
+  p.add_argument("--upright", action="store_true", default=None,
+                 help="recovery fitness term (not the paper's): a sample with the torso upside down costs at "
+                      "least what standing still would")
   rep = p.add_argument_group(
       "behaviour repertoire (--experiment repertoire: MAP-Elites over each foot's duty factor, then recovery "
       "by the best elite on each damaged body)")
@@ -683,7 +686,7 @@ def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, vide
   after = ex.detect(robot, cfg, intact, damages, evaluator=ev, genomes=rec.genomes[:, 0])
   detection["after_recovery"] = after.scenarios
   rows = ex.table2_rows(robot, rec, intact)
-  table = report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs)
+  table = report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs, cfg.upright)
   print(table)
   if primary():
     rs.write_text(out / "table2.md", table)
@@ -700,7 +703,8 @@ def _run_recovery(robot, cfg, intact, damages, out, label, ev, every, stop, vide
   return {
       "table2": rows,
       "detection": detection,
-      "recovery": {"runs": cfg.recovery_runs, "init": cfg.recovery_init, "file": "recovery.npz",
+      "recovery": {"runs": cfg.recovery_runs, "init": cfg.recovery_init, "upright": cfg.upright,
+                   "file": "recovery.npz",
                    "resumed_from": rec.evolve.resumed_from,
                    "compile_s": ev.compile_s, "run_s": ev_res.run_s, "env_steps": ev_res.env_steps,
                    "env_steps_per_s": ev_res.env_steps / ev_res.run_s},

@@ -42,6 +42,9 @@ class Config:
   # "random" (the paper), "intact" (seeded with the intact genome) or "repertoire" (seeded with
   # the repertoire's best elites for each damage: mjx_recover.repertoire)
   recovery_init: str = "random"
+  # recovery fitness: an upside-down sample costs at least what standing still would
+  # (fitness.trajectory_error); off, as in the paper
+  upright: bool = False
   # "mjx" (MJX-JAX), "mjx-warp" (MJX's Warp implementation), "mujoco" (C MuJoCo process
   # pool) or "auto" (see resolve_backend)
   backend: str = "auto"

@@ -26,11 +26,12 @@ from mjx_recover.evolve import Stats, ask_all, initial_populations, tell_all
 from mjx_recover.robot import Robot, description_for
 
 
-def score(kind: str, traj: ro.Trajectory, baseline: Optional[jax.Array]) -> jax.Array:
+def score(kind: str, traj: ro.Trajectory, baseline: Optional[jax.Array], upright: bool = False
+          ) -> jax.Array:
   """Fitness (S, ...) of trajectories (S, ...); baseline (S, samples, 2) for recovery."""
   if baseline is None:
     return fit.fitness(kind, traj)
-  return jax.vmap(functools.partial(fit.fitness, kind))(traj, baseline)
+  return jax.vmap(functools.partial(fit.fitness, kind, upright=upright))(traj, baseline)
 
 
 class _Programs:
@@ -209,7 +210,7 @@ class Evaluator(_Programs):
 
   def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array
                ) -> jax.Array:
-    return score(self.kind, self._rollouts(scenarios, genomes), baseline)
+    return score(self.kind, self._rollouts(scenarios, genomes), baseline, self.cfg.upright)
 
   def _init_states(self, keys: jax.Array, scenarios: dmg.Scenario, baseline: Optional[jax.Array],
                    seed_genome: Optional[jax.Array]) -> tuple[ga.GAState, jax.Array]:
@@ -270,7 +271,7 @@ class PoolEvaluator(_Programs):
     self._initial = jax.jit(lambda keys, seed: initial_populations(keys, gcfg, seed))
     self._ask = jax.jit(lambda states, params: ask_all(states, params, gcfg))
     self._tell = jax.jit(tell_all)
-    self._score = jax.jit(functools.partial(score, kind))
+    self._score = jax.jit(functools.partial(score, kind, upright=cfg.upright))
 
   def _fitness(self, scenarios, baseline, genomes) -> jax.Array:
     traj = self.pool.rollouts(scenarios, np.asarray(genomes))

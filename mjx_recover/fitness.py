@@ -4,6 +4,10 @@
 * Recovery (3.3): ``sum_i |ct_i - bt_i|``, the summed Euclidean distance between the
   100 sampled torso positions of the current trajectory and of the intact baseline,
   both taken relative to their start. The GA maximises its negative.
+* Recovery with the optional upright term (``upright=True``; not the paper's): a sample
+  at which the torso is upside down (its up axis below the horizontal) costs at least
+  ``|bt_i|``, what it would cost had the robot not moved at all. A controller that flips
+  the robot and slides on its back then scores no better than standing still.
 
 A trajectory whose state went non-finite scores NaN here; the GA maps that to -inf.
 """
@@ -23,23 +27,28 @@ def distance_x(traj: Trajectory) -> jax.Array:
   return jnp.where(traj.finite, traj.displacement[..., 0], jnp.nan)
 
 
-def trajectory_error(traj: Trajectory, baseline_xy: jax.Array) -> jax.Array:
+def trajectory_error(traj: Trajectory, baseline_xy: jax.Array, upright: bool = False) -> jax.Array:
   """The paper's summed 100-point distance to the baseline (m); lower is closer.
 
   Args:
     traj: trajectory with ``xy`` of shape (..., samples, 2).
     baseline_xy: (samples, 2) baseline, relative to its own start.
+    upright: an upside-down sample costs at least the baseline's distance from its start.
   """
-  err = jnp.sum(jnp.linalg.norm(traj.relative_xy - baseline_xy, axis=-1), axis=-1)
-  return jnp.where(traj.finite, err, jnp.nan)
+  err = jnp.linalg.norm(traj.relative_xy - baseline_xy, axis=-1)
+  if upright:
+    err = jnp.where(traj.up < 0, jnp.maximum(err, jnp.linalg.norm(baseline_xy, axis=-1)), err)
+  return jnp.where(traj.finite, jnp.sum(err, axis=-1), jnp.nan)
 
 
-def fitness(kind: str, traj: Trajectory, baseline_xy: jax.Array | None = None) -> jax.Array:
-  """The GA's fitness (maximised) of kind "distance_x" or "recovery"."""
+def fitness(kind: str, traj: Trajectory, baseline_xy: jax.Array | None = None, upright: bool = False
+            ) -> jax.Array:
+  """The GA's fitness (maximised) of kind "distance_x" or "recovery" (``upright``: with
+  the upright term; recovery only)."""
   if kind == "distance_x":
     return distance_x(traj)
   if kind == "recovery":
     if baseline_xy is None:
       raise ValueError("recovery fitness needs the intact baseline trajectory")
-    return -trajectory_error(traj, baseline_xy)
+    return -trajectory_error(traj, baseline_xy, upright)
   raise ValueError(f"unknown fitness {kind!r}; known: {KINDS}")

@@ -19,10 +19,11 @@ def _num(x, fmt="{:.3f}"):
   return "-" if x is None else fmt.format(x)
 
 
-def table2_markdown(rows: list[dict], intact_distance: float, runs: int) -> str:
+def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright: bool = False) -> str:
+  term = " (fitness with the upright term: an upside-down sample costs at least standing still)" if upright else ""
   lines = [
       f"Intact gait: {intact_distance:.3f} m along +X (paper: {PAPER_INTACT_DISTANCE} units). "
-      f"Recovery: {runs} runs per joint; distance = the recovered controller on the damaged body; "
+      f"Recovery: {runs} runs per joint{term}; distance = the recovered controller on the damaged body; "
       f"upright = share of the 100 samples with the torso's up axis above the horizontal (mean of runs).",
       "",
       "| joint | name | segment | unadapted (m) | recovered (m) | recovery ratio | upright "

@@ -143,3 +143,35 @@ def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tm
   assert row["max_distance_x"] == pytest.approx(saved["best_fitness"][-1, 0, 0], abs=1e-4)
   assert row["upper_bound_ratio"] == pytest.approx(row["max_distance_x"] / summary["intact"]["distance_x"])
   assert "| 5 | knee_front_left | lower |" in (out / "upper_bound.md").read_text()
+
+
+def test_recovery_with_the_upright_term(intact_run, robot, tmp_path):
+  """--upright reaches the GA: of the same controllers, those on a robot sliding on its back
+  score worse with the term, those on the upright robot the same; the CLI stores the choice."""
+  from mjx_recover import fitness as fit
+  baseline = np.load(intact_run / "intact.npz")["baseline_xy"]
+  flipped = robot.mj_model.qpos0.copy()
+  flipped[robot.root_qpos[2]] = 0.3
+  # pitched 120 deg: it lands on its back and slides about 13 cm along +X, towards the baseline
+  flipped[robot.root_qpos[3:7]] = [np.cos(np.pi / 3), 0, np.sin(np.pi / 3), 0]
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT), dmg.scenario(robot, dmg.INTACT, qpos=flipped)])
+  genomes = np.repeat(np.random.default_rng(0).uniform(-1, 1, (1, 4, 32)), 2, 0).astype(np.float32)
+  scores = {}
+  for upright in (False, True):
+    ev = ex.make_evaluator(robot, ex.Config(**TINY, upright=upright, processes=1), "recovery")
+    try:
+      scores[upright] = np.asarray(ev._fitness(sc, np.stack([baseline, baseline]), genomes))
+      traj = ev.pool.rollouts(sc, genomes)
+    finally:
+      ev.close()
+  assert np.all(np.asarray(traj.up[0]) > 0) and np.all(np.asarray(traj.up[1]) < 0)
+  np.testing.assert_array_equal(scores[True][0], scores[False][0])
+  assert np.all(scores[True][1] < scores[False][1])
+  expected = -np.asarray(fit.trajectory_error(traj, baseline, upright=True))
+  np.testing.assert_allclose(scores[True], expected, rtol=1e-5)
+  out = tmp_path / "upright"
+  assert cli.main(["--experiment", "recover", "--damage", "5", "--intact", str(intact_run), "--out", str(out),
+                   *TINY_ARGS, "--generations", "1", "--upright", "--processes", "1"]) == 0
+  summary = json.loads((out / "summary.json").read_text())
+  assert summary["config"]["upright"] is True and summary["recovery"]["upright"] is True
+  assert "upright term" in (out / "table2.md").read_text()

@@ -106,3 +106,22 @@ def test_recovery_through_mjx(robot, tiny_cfg, intact_evaluator):
   rows = ex.table2_rows(robot, rec, intact)
   assert [r["joint"] for r in rows] == [2, 7]
   assert rows[0]["mean_distance_x"] == pytest.approx(float(np.mean(rec.distance_x[0])))
+
+
+def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():
+  """A hand-made trajectory: the robot keeps pace with the baseline but is upside down on
+  its last two samples. Without the term (the paper's fitness) it matches the baseline
+  exactly; with it, those two samples cost what a robot that never moved would."""
+  import jax.numpy as jnp
+  from mjx_recover import fitness as fit
+  from mjx_recover.rollout import Trajectory
+  baseline = jnp.stack([jnp.linspace(0.1, 1.0, 10), jnp.zeros(10)], -1)
+  up = jnp.ones(10).at[-2:].set(-1.0)
+  traj = Trajectory(xy=baseline + 5.0, start_xy=jnp.full(2, 5.0), touch=None, min_height=jnp.float32(0),
+                    finite=jnp.bool_(True), up=up)
+  assert float(fit.fitness("recovery", traj, baseline)) == pytest.approx(0.0, abs=1e-5)
+  assert float(fit.fitness("recovery", traj, baseline, upright=True)) == pytest.approx(-(0.9 + 1.0), abs=1e-5)
+  # a flipped sample that is already further off than standing still keeps its own cost
+  far = traj._replace(xy=traj.xy.at[-1].add(jnp.array([0.0, 3.0])))
+  assert float(fit.fitness("recovery", far, baseline, upright=True)) == pytest.approx(-(0.9 + 3.0), abs=1e-5)
+  assert float(fit.fitness("distance_x", traj)) == float(fit.fitness("distance_x", traj, upright=True))
