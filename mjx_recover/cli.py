@@ -280,25 +280,37 @@ def versions() -> dict:
 
 class Work:
   """The run's work per phase (rollouts, env-steps), printed at start-up, and the
-  estimate of when the whole run ends, from the rate of the chunk just done."""
+  estimate of when the whole run ends, from the rate of the chunk just done.
 
-  def __init__(self, phases: dict[str, tuple[int, int]]):
+  On a CPU the time follows the env-steps. On an accelerator a batched program costs
+  about the same at any batch (the step's latency bounds it: MJX-Warp on an H200 runs a
+  step at batch 50 in 0.66 ms and at 2,000 in 1.1 ms), so there (``latency_bound``) the
+  estimate counts batched episodes, ``rounds``, instead: one a generation, plus the
+  initial population and the re-simulations.
+  """
+
+  def __init__(self, phases: dict[str, tuple[int, int]], rounds: dict[str, int] | None = None,
+               latency_bound: bool = False):
     self.phases = phases  # label -> (rollouts, env-steps), in the order they run
+    self.rounds = rounds or {k: 1 for k in phases}  # label -> batched episodes, one after another
+    self.latency_bound = latency_bound
 
   @classmethod
   def of(cls, cfg: ex.Config, physics_steps: int, evolve_intact: bool, recovery: str | None,
-         scenarios: int, calibration: int | None) -> Work:
+         scenarios: int, calibration: int | None, latency_bound: bool = False) -> Work:
     """Intact gait (if evolved), the paper's detection before and after recovery (unless
     ``calibration`` is None), and recovery."""
-    phases = {}
+    phases, rounds = {}, {}
     if evolve_intact:
       phases["intact gait"] = ex.evolution_rollouts(cfg, 1, cfg.runs) + 1  # + the best's re-simulation
+      rounds["intact gait"] = cfg.generations + 2
     if recovery is not None and calibration is not None:
-      phases["detection"] = 2 * (scenarios + calibration)
+      phases["detection"], rounds["detection"] = 2 * (scenarios + calibration), 2
     if recovery is not None:
       phases[recovery] = ex.evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * (
           cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations
-    return cls({k: (n, n * physics_steps) for k, n in phases.items()})
+      rounds[recovery] = cfg.generations + 3
+    return cls({k: (n, n * physics_steps) for k, n in phases.items()}, rounds, latency_bound)
 
   def text(self) -> str:
     def steps(n):
@@ -315,6 +327,16 @@ class Work:
       return 0.0
     i = labels.index(label)
     return self.phases[label][1] * (1 - fraction) + sum(self.phases[k][1] for k in labels[i + 1:])
+
+  def seconds_left(self, label: str, fraction: float, steps_per_s: float) -> float:
+    """Seconds the run still needs, phase ``label`` being ``fraction`` done at
+    ``steps_per_s`` (env-steps; or, latency-bound, that phase's seconds per round)."""
+    if not self.latency_bound or label not in self.phases:
+      return self.left(label, fraction) / steps_per_s
+    labels = list(self.phases)
+    per_round = self.phases[label][1] / self.rounds[label] / steps_per_s
+    later = sum(self.rounds[k] for k in labels[labels.index(label) + 1:])
+    return per_round * (self.rounds[label] * (1 - fraction) + later)
 
 
 def duration(seconds: float) -> str:
@@ -337,14 +359,15 @@ class ProgressBar:
     self.bar.n = p.generation
     eta = ""
     if self.work is not None and p.steps_per_s > 0:
-      seconds = self.work.left(self.label, p.generation / p.generations) / p.steps_per_s
+      seconds = self.work.seconds_left(self.label, p.generation / p.generations, p.steps_per_s)
       eta = f" run left ~{duration(seconds)}"
       if not self.told and primary():
         self.told = True
         end = time.strftime("%H:%M", time.localtime(time.time() + seconds))
+        rate = ("this chunk's seconds a generation, for every batched episode left" if self.work.latency_bound
+                else f"this chunk's {p.steps_per_s:,.0f} env-steps/s")
         self.tqdm.write(f"{self.label}: the whole run should end at about {end} (in {duration(seconds)}, "
-                        f"at this chunk's {p.steps_per_s:,.0f} env-steps/s; compilation not counted)",
-                        file=sys.stderr)
+                        f"at {rate}; compilation not counted)", file=sys.stderr)
     self.bar.set_postfix_str(f"best {p.best:.3f} mean {p.mean:.3f} steps/s {p.steps_per_s:,.0f}"
                              + (f" diverged {p.diverged}" if p.diverged else "") + eta)
     self.bar.refresh()
@@ -876,9 +899,12 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   else:
     label = None
   det = DetectionConfig()
+  import jax  # started by now (jax.distributed, where used, came first)
+  latency_bound = ex.resolve_backend(cfg.backend) != "mujoco" and jax.default_backend() != "cpu"
   work = Work.of(cfg, cfg.episode.physics_steps(robot.timestep), not args.intact, label,
                  len(detecting.faults) if closed else len(damages or []),
-                 None if closed or bound else det.calibration + det.holdout)  # upper bound: no detection
+                 None if closed or bound else det.calibration + det.holdout,  # upper bound: no detection
+                 latency_bound)
   print(work.text())
   if args.intact:
     intact, part = load_intact(args.intact, cfg)

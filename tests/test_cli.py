@@ -124,8 +124,17 @@ def test_the_start_up_work_line_counts_every_rollout_of_the_run():
   # Half-way through the intact gait: half of it and everything after it are left.
   assert work.left("intact gait", 0.5) == (intact / 2 + detection + table2) * 200
   assert work.left("table 2", 1.0) == 0
+  assert work.seconds_left("intact gait", 0.5, 1000.0) == work.left("intact gait", 0.5) / 1000.0
   loaded = cli.Work.of(cfg, 200, evolve_intact=False, recovery="recover lost:5", scenarios=1, calibration=32)
   assert list(loaded.phases) == ["detection", "recover lost:5"]
+  # On an accelerator: batched episodes left (the intact gait's 4 generations, its initial
+  # population and re-simulation; detection's 2; recovery's 4 + 3), each at the current
+  # phase's seconds per episode.
+  gpu = cli.Work.of(cfg, 200, evolve_intact=True, recovery="table 2", scenarios=8, calibration=32,
+                    latency_bound=True)
+  assert gpu.rounds == {"intact gait": 6, "detection": 2, "table 2": 7}
+  per_round = intact * 200 / 6 / 1000.0
+  assert gpu.seconds_left("intact gait", 0.5, 1000.0) == pytest.approx(per_round * (3 + 2 + 7))
 
 
 def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tmp_path):
