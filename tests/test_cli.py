@@ -165,19 +165,17 @@ def test_recovery_with_the_upright_term(intact_run, robot, tmp_path):
   flipped[robot.root_qpos[3:7]] = [np.cos(np.pi / 3), 0, np.sin(np.pi / 3), 0]
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT), dmg.scenario(robot, dmg.INTACT, qpos=flipped)])
   genomes = np.repeat(np.random.default_rng(0).uniform(-1, 1, (1, 4, 32)), 2, 0).astype(np.float32)
-  scores = {}
-  for upright in (False, True):
-    ev = ex.make_evaluator(robot, ex.Config(**TINY, upright=upright, processes=1), "recovery")
-    try:
-      scores[upright] = np.asarray(ev._fitness(sc, np.stack([baseline, baseline]), genomes))
-      traj = ev.pool.rollouts(sc, genomes)
-    finally:
-      ev.close()
+  ev = ex.make_evaluator(robot, ex.Config(**TINY, upright=True, processes=1), "recovery")
+  try:
+    with_term = np.asarray(ev._fitness(sc, np.stack([baseline, baseline]), genomes))  # the GA's fitness
+    traj = ev.pool.rollouts(sc, genomes)
+  finally:
+    ev.close()
+  paper = -np.asarray(fit.trajectory_error(traj, baseline))
   assert np.all(np.asarray(traj.up[0]) > 0) and np.all(np.asarray(traj.up[1]) < 0)
-  np.testing.assert_array_equal(scores[True][0], scores[False][0])
-  assert np.all(scores[True][1] < scores[False][1])
-  expected = -np.asarray(fit.trajectory_error(traj, baseline, upright=True))
-  np.testing.assert_allclose(scores[True], expected, rtol=1e-5)
+  np.testing.assert_allclose(with_term[0], paper[0], rtol=1e-6)
+  assert np.all(with_term[1] < paper[1] - 1.0)  # sliding 13 cm towards the baseline no longer pays
+  np.testing.assert_allclose(with_term, -np.asarray(fit.trajectory_error(traj, baseline, upright=True)), rtol=1e-5)
   out = tmp_path / "upright"
   assert cli.main(["--experiment", "recover", "--damage", "5", "--intact", str(intact_run), "--out", str(out),
                    *TINY_ARGS, "--generations", "1", "--upright", "--processes", "1"]) == 0
