@@ -593,7 +593,7 @@ def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: 
   from mjx_recover import report
   t = time.perf_counter()
   print(f"fault diagnosis: {len(plan.faults)} faults x (noise, noise-free) on the plant, "
-        f"{plan.episodes} + {plan.episodes} intact noisy episodes")
+        f"{plan.episodes} + {plan.episodes} intact episodes at each noise level")
   res = ex.diagnose(robot, cfg, intact.genome, plan.faults, plan.diagnosis, noise=plan.noise,
                     fault_time=plan.fault_time, calibration=plan.episodes, holdout=plan.episodes, seed=cfg.seed)
   summary = report.diagnosis_summary(res.rows)

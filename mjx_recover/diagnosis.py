@@ -236,13 +236,13 @@ def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray
 
 
 def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
-               cal: dict, window: int) -> tuple[np.ndarray, np.ndarray]:
+               window: int) -> tuple[np.ndarray, np.ndarray]:
   """Every hypothesis over ``window`` control steps of each job, in one batched program.
 
   Args:
-    jobs: (sequence index, sensor set, window start) each; the hypotheses start from
-      the intact self-model's state (``tracked``, from :func:`track_intact`) there.
-    cal: {sensor set: Calibration}, whose scales normalise the residuals.
+    jobs: (sequence index, sensor set, window start, Calibration) each; the hypotheses
+      start from the intact self-model's state (``tracked``, from :func:`track_intact`)
+      there, and the calibration's scales normalise their residuals.
 
   Returns:
     Scores (B, H), the summed statistic (lower is likelier), and the joint angles (B, J)
@@ -253,10 +253,10 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
   ch = Channels.of(robot)
   if not jobs:
     return np.zeros((0, h)), np.zeros((0, robot.num_joints))
-  qs = np.stack([tracked[s][1][i, t0 - 1] for i, s, t0 in jobs])
-  vs = np.stack([tracked[s][2][i, t0 - 1] for i, s, t0 in jobs])
+  qs = np.stack([tracked[s][1][i, t0 - 1] for i, s, t0, _ in jobs])
+  vs = np.stack([tracked[s][2][i, t0 - 1] for i, s, t0, _ in jobs])
   angles = np.stack([obs[i, t0, ch.encoders] if s == "all" else q[robot.joint_qpos]
-                     for (i, s, t0), q in zip(jobs, qs)])
+                     for (i, s, t0, _), q in zip(jobs, qs)])
   fields = {k: v.reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
   # A locked hypothesis starts with its joint still (the intact self-model's estimate of
   # that joint's velocity would throw it against its own lock).
@@ -265,13 +265,13 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
     if joint:
       vh[:, k, robot.joint_dof[joint - 1]] = 0.0
   rep = functools.partial(np.repeat, repeats=h, axis=0)
-  wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0 in jobs])
-  wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0 in jobs])
+  wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0, _ in jobs])
+  wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0, _ in jobs])
   b = len(jobs)
   pred = tracker(fields, np.tile(bank.encoder_mask, (b, 1)), np.tile(bank.touch_mask, (b, 1)), rep(qs),
-                 vh.reshape(b * h, -1), rep(wctrl), rep(wobs), rep(np.array([s == "all" for _, s, _ in jobs])))[0]
+                 vh.reshape(b * h, -1), rep(wctrl), rep(wobs), rep(np.array([s == "all" for _, s, _, _ in jobs])))[0]
   r = residuals(rep(wobs), pred, ch).reshape(b, h, window, -1)
-  scores = np.stack([statistic(r[k], cal[s].scale, cal[s].use).sum(-1) for k, (_, s, _) in enumerate(jobs)])
+  scores = np.stack([statistic(r[k], c.scale, c.use).sum(-1) for k, (*_, c) in enumerate(jobs)])
   return scores, angles
 
 

@@ -314,8 +314,9 @@ class DiagnosisResult(NamedTuple):
   """Detection and diagnosis on the plant; see :func:`diagnose`."""
 
   rows: list[dict]  # one per fault x noise x sensor set
-  false_alarms: dict  # sensor set -> {"rate", "episodes", "alarms"} on the intact hold-out
-  calibration: dict  # sensor set -> diagnosis.Calibration
+  # "all", "torso" (noisy), "all, noise-free", "torso, noise-free" ->
+  false_alarms: dict  # {"rate", "episodes", "alarms"} on that level's intact hold-out
+  calibration: dict  # the same keys -> diagnosis.Calibration
   settings: dict
 
 
@@ -325,8 +326,10 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
   """Residual detection and hypothesis-bank diagnosis of ``faults`` on the plant.
 
   Each fault strikes a plant episode at ``fault_time``, once with the sensors' noise and
-  once without (``levels``); intact noisy episodes calibrate (``calibration``) and measure false
-  alarms (``holdout``). Every start is randomised (hinges and torso yaw, as the paper's
+  once without (``levels``); intact episodes at the same noise level calibrate
+  (``calibration``) and measure false alarms (``holdout``): a robot calibrates its detector
+  with the sensors it has, so the noise-free faults are judged against noise-free intact
+  runs (a noisy calibration would hide their residuals under the noise's share). Every start is randomised (hinges and torso yaw, as the paper's
   detector's perturbed starts). Each episode is tracked by the intact self-model with
   every sensor and with the torso and touch sensors only; each detected fault is then
   diagnosed by every hypothesis of :func:`diagnosis.hypotheses` over
@@ -353,34 +356,47 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
     q0 = detection.perturbed_pose(robot, rng, starts)
     return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0)
 
-  intact_logs = [plant_run(None, noise) for _ in range(calibration + holdout)]
+  sensor_noise = {"noise": noise, "noise-free": pl.NOISE_FREE}
+  episodes = calibration + holdout
+  intact_logs = [plant_run(None, noise) for _ in range(episodes)]
   trials = [(f, level) for f in faults for level in levels]
-  fault_logs = [plant_run(f, noise if level == "noise" else pl.NOISE_FREE) for f, level in trials]
-  logs = intact_logs + fault_logs
+  fault_logs = [plant_run(f, sensor_noise[level]) for f, level in trials]
+  # Noise-free intact episodes last, so that the noisy ones and the faults' starts are
+  # those of a run without them.
+  free = "noise-free" in levels and "noise" in levels
+  free_logs = [plant_run(None, pl.NOISE_FREE) for _ in range(episodes)] if free else []
+  logs = intact_logs + fault_logs + free_logs
+  first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs) if free else 0}  # its intact episodes
   ch = pl.Channels.of(robot)
   tracker = dg.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
   tracked = dg.track_intact(tracker, bank, obs, ctrl)
-  cal, false_alarms, alarms = {}, {}, {}
-  for sensors in dg.SENSOR_SETS:
-    r = dg.residuals(obs, tracked[sensors][0], ch)
-    cal[sensors] = c = dg.calibrate(r[:calibration], robot, sensors, dcfg)
-    alarms[sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift), c.threshold)
-    held = alarms[sensors][calibration:calibration + holdout] >= 0
-    false_alarms[sensors] = {"rate": float(np.mean(held)), "episodes": holdout, "alarms": int(held.sum())}
+  cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
+  for level in sorted(set(levels) | {"noise"}):
+    if level == "noise-free" and not free:
+      continue
+    for sensors in dg.SENSOR_SETS:
+      r = dg.residuals(obs, tracked[sensors][0], ch)
+      i = first[level]
+      cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg)
+      alarms[level, sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift), c.threshold)
+      held = alarms[level, sensors][i + calibration:i + episodes] >= 0
+      name = sensors if level == "noise" else f"{sensors}, noise-free"
+      false_alarms[name] = {"rate": float(np.mean(held)), "episodes": holdout, "alarms": int(held.sum())}
+  judged = {level: level if (level, "all") in cal else "noise" for level in levels}  # whose calibration
 
   # The bank, from each detected fault's alarm on.
-  jobs = []  # (sequence, sensor set, window start), trials in order
-  for t, log in enumerate(fault_logs):
+  jobs = []  # (sequence, sensor set, window start, calibration), trials in order
+  for t, (log, (_, level)) in enumerate(zip(fault_logs, trials)):
     for sensors in dg.SENSOR_SETS:
-      a = alarms[sensors][len(intact_logs) + t]
+      a = alarms[judged[level], sensors][len(intact_logs) + t]
       if a >= log.fault_step - 1:
-        jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window)))
-  scores, angles = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, cal, window)
-  locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, _), a in zip(jobs, angles)}
-  ranked = {(i - len(intact_logs), s): dg.rank(scores[b], bank.names) for b, (i, s, _) in enumerate(jobs)}
+        jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
+  scores, angles = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window)
+  locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, *_), a in zip(jobs, angles)}
+  ranked = {(i - len(intact_logs), s): dg.rank(scores[b], bank.names) for b, (i, s, *_) in enumerate(jobs)}
   hyps = dict(zip(bank.names, dg.hypotheses(robot, dcfg.weak_factor)))
 
   def as_damage(name, t, sensors) -> str:
@@ -396,7 +412,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
     truth = dg.hypothesis_name(dmg.Damage((fault,)))
     log = fault_logs[t]
     for sensors in dg.SENSOR_SETS:
-      a = alarms[sensors][len(intact_logs) + t]
+      a = alarms[judged[level], sensors][len(intact_logs) + t]
       top = ranked.get((t, sensors), [])
       names = [name for name, _ in top]
       rows.append({
@@ -417,7 +433,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
               "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
               "calibration_episodes": calibration, "holdout_episodes": holdout,
               "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
-  return DiagnosisResult(rows=rows, false_alarms=false_alarms, calibration=cal, settings=settings)
+  named = {(s if level == "noise" else f"{s}, noise-free"): c for (level, s), c in cal.items()}
+  return DiagnosisResult(rows=rows, false_alarms=false_alarms, calibration=named, settings=settings)
 
 
 def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: list, noise, seed: int = 0

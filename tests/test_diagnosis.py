@@ -66,6 +66,9 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
   result = json.loads((out / "summary.json").read_text())["fault_diagnosis"]
   assert len(result["settings"]["hypotheses"]) == 33
   assert result["false_alarms"]["all"]["rate"] == 0.0  # the seeded intact hold-out stays below threshold
+  # The noise-free faults are judged against noise-free intact runs: a calibration of their own.
+  assert result["false_alarms"]["all, noise-free"]["episodes"] == 10
+  assert 0 < result["thresholds"]["all, noise-free"] != result["thresholds"]["all"]
   rows = {(r["fault"], r["noise"], r["sensors"]): r for r in result["rows"]}
   assert len(rows) == 8  # 2 faults x (noise, noise-free) x (all, torso)
   for fault in ("lost:1", "lost:5"):
