@@ -37,9 +37,9 @@ RUN_FILE = "run.json"  # what was asked for; --resume reads it
 RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_every": None, "video": None,
              "xml": "xml", "seed": "seed", "population": "population", "generations": "generations",
              "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
-             "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "upright": "upright", "backend": "backend",
-             "processes": "processes", "scenarios": None, "fault_time": None, "intact_episodes": None,
-             "diagnosis_window": None,
+             "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "upright": "upright",
+             "backend": "backend", "processes": "processes", "scenarios": None, "fault_time": None,
+             "intact_episodes": None, "diagnosis_window": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
              "noise_touch": None, "repertoire": None, "repertoire_bins": None, "repertoire_batch": None,
              "repertoire_iterations": None}

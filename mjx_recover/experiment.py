@@ -329,8 +329,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
   once without (``levels``); intact episodes at the same noise level calibrate
   (``calibration``) and measure false alarms (``holdout``): a robot calibrates its detector
   with the sensors it has, so the noise-free faults are judged against noise-free intact
-  runs (a noisy calibration would hide their residuals under the noise's share). Every start is randomised (hinges and torso yaw, as the paper's
-  detector's perturbed starts). Each episode is tracked by the intact self-model with
+  runs (a noisy calibration would hide their residuals under the noise's share). Every
+  start is randomised (hinges and torso yaw, as the paper's detector's perturbed starts). Each episode is tracked by the intact self-model with
   every sensor and with the torso and touch sensors only; each detected fault is then
   diagnosed by every hypothesis of :func:`diagnosis.hypotheses` over
   ``dcfg.window_s`` from the alarm. Impure: C MuJoCo plant runs, two MJX programs.
@@ -363,29 +363,27 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
   fault_logs = [plant_run(f, sensor_noise[level]) for f, level in trials]
   # Noise-free intact episodes last, so that the noisy ones and the faults' starts are
   # those of a run without them.
-  free = "noise-free" in levels and "noise" in levels
-  free_logs = [plant_run(None, pl.NOISE_FREE) for _ in range(episodes)] if free else []
+  calibrated = ["noise", "noise-free"] if "noise-free" in levels and "noise" in levels else ["noise"]
+  free_logs = [plant_run(None, pl.NOISE_FREE) for _ in range(episodes)] if len(calibrated) == 2 else []
   logs = intact_logs + fault_logs + free_logs
-  first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs) if free else 0}  # its intact episodes
+  first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs)}  # each level's intact episodes
   ch = pl.Channels.of(robot)
   tracker = dg.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
   tracked = dg.track_intact(tracker, bank, obs, ctrl)
+  resid = {sensors: dg.residuals(obs, tracked[sensors][0], ch) for sensors in dg.SENSOR_SETS}
   cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
-  for level in sorted(set(levels) | {"noise"}):
-    if level == "noise-free" and not free:
-      continue
-    for sensors in dg.SENSOR_SETS:
-      r = dg.residuals(obs, tracked[sensors][0], ch)
+  for level in calibrated:
+    for sensors, r in resid.items():
       i = first[level]
       cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg)
       alarms[level, sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift), c.threshold)
       held = alarms[level, sensors][i + calibration:i + episodes] >= 0
-      name = sensors if level == "noise" else f"{sensors}, noise-free"
-      false_alarms[name] = {"rate": float(np.mean(held)), "episodes": holdout, "alarms": int(held.sum())}
-  judged = {level: level if (level, "all") in cal else "noise" for level in levels}  # whose calibration
+      false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
+                                                         "alarms": int(held.sum())}
+  judged = {level: level if level in calibrated else "noise" for level in levels}  # whose calibration
 
   # The bank, from each detected fault's alarm on.
   jobs = []  # (sequence, sensor set, window start, calibration), trials in order
@@ -433,8 +431,13 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
               "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
               "calibration_episodes": calibration, "holdout_episodes": holdout,
               "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
-  named = {(s if level == "noise" else f"{s}, noise-free"): c for (level, s), c in cal.items()}
-  return DiagnosisResult(rows=rows, false_alarms=false_alarms, calibration=named, settings=settings)
+  return DiagnosisResult(rows=rows, false_alarms=false_alarms, settings=settings,
+                         calibration={_calibration_name(*key): c for key, c in cal.items()})
+
+
+def _calibration_name(level: str, sensors: str) -> str:
+  """"all", "torso" (noisy), "all, noise-free", "torso, noise-free"."""
+  return sensors if level == "noise" else f"{sensors}, {level}"
 
 
 def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: list, noise, seed: int = 0
