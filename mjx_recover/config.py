@@ -124,8 +124,9 @@ class Config:
 def warp_available() -> bool:
   """Whether ``warp`` imports (MJX's Warp implementation needs it); initialises it.
 
-  Warp's runtime starts here, before JAX's GPU client where this is called first: started
-  after it, Warp's FFI calls failed on an H200 with "Warp error: unknown stream".
+  Warp's runtime starts here, before JAX's GPU client where this is called first (tried
+  against "Warp error: unknown stream", whose cause turned out to be Warp's stream table:
+  rollout.keep_jax_streams_registered).
   """
   try:
     import warp

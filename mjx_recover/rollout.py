@@ -168,9 +168,10 @@ def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.M
     warp_opt = mx.opt._impl
     mx = mx.replace(opt=mx.opt.replace(_impl=warp_opt.replace(
         warn_overflow=warp_opt.warn_overflow & ~_WARP_QUIET)))
-    # One step through jax.jit's own dispatch before any ahead-of-time compiled program:
-    # on an H200 an AOT executable's first Warp call failed ("Warp error: unknown stream")
-    # unless a jitted Warp call had run first in the process.
+    # One step through jax.jit's own dispatch before any ahead-of-time compiled program: a
+    # guess at the "unknown stream" failure from before its cause was found (see
+    # keep_jax_streams_registered); the H200 runs since went through with both, so it is
+    # kept until a GPU run without it says it is not needed (about a second a model).
     m = solver_model(mj_model, impl)
     d = mjx.make_data(m, impl="warp", naconmax=8, njmax=8, device=device)
     jax.block_until_ready(jax.jit(mjx.step)(mx, d))
