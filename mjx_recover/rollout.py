@@ -163,7 +163,8 @@ def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.M
     mode = os.environ.get("MJX_RECOVER_WARP_GRAPH")
     if mode:
       graph["graph_mode"] = getattr(warp.JaxCallableGraphMode, mode.upper())
-  mx = mjx.put_model(solver_model(mj_model, impl), impl=impl, device=device, **graph)
+  solved = solver_model(mj_model, impl)
+  mx = mjx.put_model(solved, impl=impl, device=device, **graph)
   if impl == "warp":
     warp_opt = mx.opt._impl
     mx = mx.replace(opt=mx.opt.replace(_impl=warp_opt.replace(
@@ -172,8 +173,7 @@ def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.M
     # guess at the "unknown stream" failure from before its cause was found (see
     # keep_jax_streams_registered); the H200 runs since went through with both, so it is
     # kept until a GPU run without it says it is not needed (about a second a model).
-    m = solver_model(mj_model, impl)
-    d = mjx.make_data(m, impl="warp", naconmax=8, njmax=8, device=device)
+    d = mjx.make_data(solved, impl="warp", naconmax=8, njmax=8, device=device)
     jax.block_until_ready(jax.jit(mjx.step)(mx, d))
   return mx
 
