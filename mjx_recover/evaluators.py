@@ -113,7 +113,7 @@ class Evaluator(_Programs):
   rollout batch is sharded over them (a 1-D ``Mesh``, axis "batch"; padded to a
   multiple of the device count). The physics agrees with one device to float
   rounding; it is not bit-identical (XLA:CPU compiles per batch shape, and the gait
-  is chaotic: see tests/test_sharding.py).
+  is chaotic: see tests/test_devices.py).
 
   Attributes:
     robot, cfg: what it was built from.

@@ -1,0 +1,122 @@
+"""Several devices and several processes, on CPU devices.
+
+One process with two forced CPU devices (``sharded_run.py``, run once for the module)
+runs the tiny intact job of the CLI, then resumes a gait checkpointed on one device and
+scores fixed genomes with the rollout batch sharded over its 2-device mesh. Against it:
+
+* two processes through ``jax.distributed`` (localhost, gloo collectives, one CPU device
+  each) run the same CLI job. Both shard the batch over a 2-device mesh and so compile
+  the same per-device program: the results must agree bit for bit. A 2-process recovery
+  (``--experiment recover --damage 5``) was checked the same way by hand, bit-identical
+  too, but takes three minutes on two cores, so the suite runs the intact gait only.
+* the one-device run and the one-device evaluator of this process. Results are not
+  bit-identical across device counts on XLA:CPU: the compiler emits different code for
+  a different batch shape, and even an SPMD-partitioned program differs in the last bits
+  from a one-device program of the same per-device size (checked with 4 devices: all 28
+  distances differ, median by ~4e-6 m). The reflex gait is chaotic, so a few rollouts
+  part by millimetres (up to ~9 mm over 2 s), and a GA run's selection, hence the whole
+  evolution, then differs. Within one device count runs are bit-reproducible
+  (test_experiment.py, test_checkpoint.py). So the check is that sharded rollouts
+  compute the same physics for the same genomes: a sharding bug (genomes or scenarios
+  mixed up across devices) moves distances by tenths of metres.
+"""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from sharded_run import CLI_ARGS, GENOMES, PER_DEVICE, TINY, fitness, genomes, intact
+
+from mjx_recover import checkpoint as ck
+from mjx_recover import cli
+from mjx_recover import experiment as ex
+
+
+def free_port() -> int:
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    return s.getsockname()[1]
+
+
+def clean_env(**extra) -> dict:
+  env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") and k != "XLA_FLAGS"}
+  return {**env, **extra}
+
+
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+  """The 2-device process: its CLI results folder, the one-device run it resumed, and
+  its numbers (JSON)."""
+  tmp = tmp_path_factory.mktemp("devices")
+  one = tmp / "one_device"
+  reference = intact(one, ex.Config(**TINY))  # this process: one CPU device
+  resumed = tmp / "resumed"
+  shutil.copytree(one, resumed)
+  shutil.rmtree(resumed / ck.FOLDER / "intact" / str(TINY["generations"]))  # resume from generation 2
+  out = tmp / "one_process"
+  proc = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "sharded_run.py"), str(out),
+                         str(resumed)], capture_output=True, text=True, timeout=900,
+                        env=clean_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  return out, reference, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path, two_devices):
+  ref, _, _ = two_devices
+  out = tmp_path / "two_processes"
+  hosts = ["--out", str(out), "--coordinator", f"localhost:{free_port()}", "--num-processes", "2"]
+  procs = [subprocess.Popen([sys.executable, *CLI_ARGS, *hosts, "--process-id", str(i)], env=clean_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (1, 0)]
+  try:
+    outputs = [p.communicate(timeout=600) for p in procs]
+  finally:
+    for p in procs:
+      p.kill()
+  for p, (stdout, stderr) in zip(procs, outputs):
+    assert p.returncode == 0, stderr[-3000:]
+  worker, coordinator = outputs[0][0], outputs[1][0]
+  assert "intact gait:" in coordinator and "x2 over 2 processes" in coordinator
+  assert "intact gait:" not in worker  # process 0 reports, the other only computes
+
+  two, one = (json.loads((d / "summary.json").read_text()) for d in (out, ref))
+  assert two["device"]["processes"] == 2 and one["device"]["processes"] == 1
+  assert two["device"]["count"] == one["device"]["count"] == 2
+  for key in set(one) - {"timing", "device"}:
+    assert two[key] == one[key], key
+  with np.load(out / "intact.npz") as a, np.load(ref / "intact.npz") as b:
+    assert sorted(a.files) == sorted(b.files)
+    for name in a.files:
+      np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+  assert sorted(p.name for p in (out / "checkpoints" / "intact").iterdir()) == ["0", "2"]
+
+
+def test_two_devices_shard_exactly_and_resume_a_one_device_checkpoint(robot, two_devices):
+  _, reference, sharded = two_devices
+  assert sharded["devices"] == 2 and sharded["mesh"] == 2 and sharded["resumed_from"] == 2
+  # The restored generations are the one-device run's; the best never gets worse after.
+  best = np.array(sharded["best"])
+  np.testing.assert_array_equal(best[:2], reference.evolve.history.best[:2, 0, 0])
+  assert np.all(np.diff(best) >= 0)
+  # Sharded rollouts compute the per-device batches' physics, up to float rounding.
+  ev = ex.Evaluator(robot, ex.Config(**TINY), "distance_x")
+  x = genomes()
+  blocks = np.concatenate([fitness(ev, x[:, i:i + PER_DEVICE]) for i in range(0, GENOMES, PER_DEVICE)], axis=1)
+  diff = np.abs(np.array(sharded["fitness"]) - blocks)
+  assert np.median(diff) < 1e-4 and diff.max() < 0.02, diff
+  assert np.abs(blocks - np.roll(blocks, 1)).min() > 1e-3  # a mix-up of genomes would show
+
+
+def test_processes_refuse_an_existing_results_folder_before_connecting(tmp_path, capsys):
+  (tmp_path / "old.txt").write_text("earlier results")
+  # No process 1 ever starts: were the folder checked after jax.distributed.initialize,
+  # this would wait for it until the connection timeout instead of answering at once.
+  code = cli.main(["--experiment", "intact", "--out", str(tmp_path), "--backend", "mjx",
+                   "--coordinator", f"localhost:{free_port()}", "--num-processes", "2", "--process-id", "0"])
+  assert code == 2
+  assert "already holds results" in capsys.readouterr().err
+  assert [p.name for p in tmp_path.iterdir()] == ["old.txt"]
