@@ -2,7 +2,10 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait intact table2 (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait intact table2 closed (default: setup test bench).
+# closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
+# on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
+# that mjx-warp runs, so plant, self-model and recovery simulate one physics).
 set -o pipefail
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 stages=${*:-setup test bench}
@@ -49,6 +52,12 @@ for stage in $stages; do
     table2) timeout 580 python3 -m mjx_recover.run --backend mjx-warp --intact .whl/intact --out "$out/table2" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/table2.txt" | tail -22
             rm -rf "$out/table2/checkpoints" ;;
+    closed) mkdir -p /tmp/q8 && cp .whl/q8/* /tmp/q8/  # the gait's summary names /tmp/q8/quadruped.xml
+            what=${CLOSED:+--experiment closed-loop --damage $CLOSED}
+            timeout ${CLOSED_S:-580} python3 -m mjx_recover.run ${what:---experiment closed-loop-table} \
+              --backend mjx-warp --xml /tmp/q8/quadruped.xml --intact .whl/intact8 --out "$out/closed${TAG:-}" \
+              ${CLOSED_EXTRA:-} 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/closed${TAG:-}.txt" | tail -40
+            rm -rf "$out/closed${TAG:-}/checkpoints" ;;
   esac
   echo "stage $stage: $(( $(date +%s) - t0 )) s"
 done

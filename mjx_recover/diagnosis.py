@@ -3,26 +3,34 @@
 The self-model (batched MJX) follows the plant (:mod:`mjx_recover.plant`) through its
 observations. Every ``resync_every`` control steps it is re-synchronised to the
 observed state: the torso pose from motion capture and the IMU, the torso's angular
-velocity from the gyro, and (with every sensor) the joint angles from the encoders;
-what is not observed (the torso's linear velocity, the joint velocities, and with the
-torso-only sensor set the joint angles) it carries over from its own prediction, as
-an observer does. Between re-synchronisations it predicts every observation from the
-motor targets the robot really sent. The default re-synchronises every 5 control steps
-(0.1 s): over one 20 ms step the torso of a robot that has lost a segment moves about
-as far from the intact prediction as the motion-capture noise, over 0.1 s several
-times that, while the reflex gait's chaos has no time to grow (each window starts from
-the observed state again).
+velocity from the gyro, and (with every sensor) the joint angles from the encoders.
+What is not observed (the torso's linear velocity, the joint velocities, and with the
+torso-only sensor set the joint angles) it carries over from its own prediction,
+corrected as an observer can: each velocity gains ``gain`` x (observed - predicted
+position) / the interval since the last re-synchronisation (detection: none, the
+hypothesis bank: 1, a finite-difference estimate). Between
+re-synchronisations it predicts every observation from the motor targets the robot
+really sent. The default re-synchronises every 5 control steps (0.1 s): over one 20 ms
+step the torso of a robot that has lost a segment moves about as far from the intact
+prediction as the motion-capture noise, over 0.1 s several times that, while the reflex
+gait's chaos has no time to grow (each window starts from the observed state again).
 
 A residual is observation minus prediction, per sensor component (a quaternion's as a
-rotation vector), divided by that component's residual spread on intact noisy runs
-(the sensor noise carried through the re-synchronisation plus what remains of the
+rotation vector), divided by that component's residual spread on intact runs (the
+sensor noise carried through the re-synchronisation plus what remains of the
 self-model's error), so that its square is 1 on average for the intact robot.
 Detection accumulates each component's square with a one-sided CUSUM,
 ``g = max(0, g + z^2 - 1 - drift)``, and raises an alarm when the largest of them
-passes a threshold calibrated on intact noisy episodes. Diagnosis runs every hypothesis (intact, each
-joint lost, limp, locked at its observed angle and weak) from the alarm on, in one
-batched program, and ranks them by the summed statistic over a window: the negative
-log-likelihood of the observations under Gaussian residuals, up to a constant.
+passes a threshold calibrated on intact episodes. Diagnosis runs every hypothesis
+(intact, each joint lost, limp, locked and weak) from the alarm on, in one batched
+program, and ranks them by the summed statistic over a window: the negative
+log-likelihood of the observations under Gaussian residuals, up to a constant. A
+locked hypothesis locks its joint at the mean of that joint's encoder readings over the
+window (the likeliest angle), does not re-synchronise it (a noisy reading would throw
+it against its own lock) and predicts its encoder to within the encoder's noise and the
+lock's slack, not the intact spread. Between the kinds of fault of the best
+hypothesis' joint, that joint's own encoder decides: one that did not move over the
+window is locked (:func:`rank`).
 """
 
 from __future__ import annotations
@@ -52,6 +60,22 @@ class DiagnosisConfig:
 
   Attributes:
     resync_every: control steps between re-synchronisations to the observed state.
+    detector_gain, bank_gain: how much of a re-synchronisation's position correction
+      (observed - predicted, over the interval since the last one) is added to the
+      velocities the sensors do not see (the torso's linear velocity and the joints'),
+      while detecting and while ranking hypotheses. 0 carries them over from the
+      prediction unchanged; 1 is a finite-difference estimate. The correction carries
+      the position noise into the velocities: it widens the intact residual spread that
+      detection is calibrated on (with the default noise it missed two more limp faults
+      of 48) while the bank, whose right hypothesis it brings closer to the plant,
+      ranks better with it.
+    lock_slack_rad: how far a locked joint's encoder may stray from the locked
+      hypothesis' prediction beyond the encoder's noise (the joint bends against its
+      soft lock under load): with the noise, the residual spread a locked hypothesis
+      scores its own joint's encoder with.
+    still_factor: an encoder whose readings over the ranking window spread less than
+      this x the lock's residual spread reads a still joint, which :func:`rank` takes as
+      locked (or, on its stop, limp).
     drift: CUSUM drift ``k``: how far above its intact mean the statistic must sit to
       accumulate.
     margin: threshold = margin x the largest detector value of the calibration episodes.
@@ -60,6 +84,10 @@ class DiagnosisConfig:
   """
 
   resync_every: int = 5
+  detector_gain: float = 0.0
+  bank_gain: float = 1.0
+  lock_slack_rad: float = 0.005
+  still_factor: float = 3.0
   drift: float = 1.0
   margin: float = 1.2
   window_s: float = 2.0
@@ -68,8 +96,11 @@ class DiagnosisConfig:
   def __post_init__(self):
     if not isinstance(self.resync_every, int) or self.resync_every < 1:
       raise ValueError(f"resync_every must be a whole number >= 1, got {self.resync_every!r}")
-    if not (self.drift >= 0 and self.margin >= 1 and self.window_s > 0 and self.weak_factor >= 0):
-      raise ValueError("drift must be >= 0, margin >= 1, window_s > 0 and weak_factor >= 0")
+    if not (self.drift >= 0 and self.margin >= 1 and self.window_s > 0 and self.weak_factor >= 0
+            and min(self.detector_gain, self.bank_gain) >= 0 and self.lock_slack_rad > 0
+            and self.still_factor >= 0):
+      raise ValueError("drift must be >= 0, margin >= 1, window_s > 0, weak_factor >= 0, the gains >= 0, "
+                       "lock_slack_rad > 0 and still_factor >= 0")
 
 
 def hypotheses(robot: Robot, weak_factor: float = 0.5) -> list[dmg.Damage]:
@@ -134,42 +165,54 @@ class _Index:
   root_qpos: tuple[int, ...]
   root_dof: int
   joint_qpos: tuple[int, ...]
+  joint_dof: tuple[int, ...]
   actuators: tuple[int, ...]
   touch_adr: tuple[int, ...]
   channels: Channels
   substeps: int
   resync_every: int
   touch_threshold: float
+  interval: float  # s between re-synchronisations
 
   @classmethod
   def of(cls, robot: Robot, substeps: int, resync_every: int, touch_threshold: float) -> _Index:
     m = robot.mj_model
     root = int(np.flatnonzero(m.jnt_qposadr == robot.root_qpos[0])[0])
+    interval = resync_every * substeps * float(m.opt.timestep)
     return cls(tuple(int(i) for i in robot.root_qpos), int(m.jnt_dofadr[root]),
-               tuple(int(i) for i in robot.joint_qpos), tuple(int(i) for i in robot.actuator_ids),
-               tuple(int(i) for i in robot.touch_adr), Channels.of(robot), substeps, resync_every,
-               touch_threshold)
+               tuple(int(i) for i in robot.joint_qpos), tuple(int(i) for i in robot.joint_dof),
+               tuple(int(i) for i in robot.actuator_ids), tuple(int(i) for i in robot.touch_adr),
+               Channels.of(robot), substeps, resync_every, touch_threshold, interval)
 
 
 def _track(model: mjx.Model, data0: mjx.Data, fields: dict, encoder_mask, touch_mask, qpos0, qvel0,
-           ctrl, obs, sync_joints, idx: _Index) -> tuple[jax.Array, jax.Array, jax.Array]:
+           ctrl, obs, sync_joints, velocity_gain, idx: _Index) -> tuple[jax.Array, jax.Array, jax.Array]:
   """One hypothesis following one observation sequence: predictions (L, D), and the
   self-model's qpos (L, nq) and qvel (L, nv) after each control step."""
   m = dmg.apply(model, fields)
   ch = idx.channels
   root, joints, act = np.array(idx.root_qpos), np.array(idx.joint_qpos), np.array(idx.actuators)
+  linear = np.arange(idx.root_dof, idx.root_dof + 3)
   gyro = np.arange(idx.root_dof + 3, idx.root_dof + 6)
+  joint_dof = np.array(idx.joint_dof)
 
-  def sync(d, o):
+  def sync(d, o, gain):
+    # The observed pose replaces the predicted one; the unobserved velocities (torso
+    # linear, joints) are corrected by what the prediction missed since the last
+    # synchronisation, gain x (observed - predicted) / interval (none at the start).
     quat = o[ch.quaternion] / jnp.linalg.norm(o[ch.quaternion])
+    missed_xyz = o[ch.position] - d.qpos[root[:3]]
+    missed_joints = jnp.where(sync_joints, o[ch.encoders] - d.qpos[joints], 0.0)
     qpos = d.qpos.at[root].set(jnp.concatenate([o[ch.position], quat]))
-    qpos = qpos.at[joints].set(jnp.where(sync_joints, o[ch.encoders], qpos[joints]))
-    return d.replace(qpos=qpos, qvel=d.qvel.at[gyro].set(o[ch.gyro]))
+    qpos = qpos.at[joints].add(missed_joints)
+    qvel = d.qvel.at[gyro].set(o[ch.gyro]).at[linear].add(gain * missed_xyz)
+    return d.replace(qpos=qpos, qvel=qvel.at[joint_dof].add(gain * missed_joints))
 
   def step(carry, x):
     d, k = carry
     u, o = x
-    d = jax.lax.cond(k % idx.resync_every == 0, sync, lambda d, o: d, d, o)
+    gain = jnp.where(k > 0, velocity_gain / idx.interval, 0.0)
+    d = jax.lax.cond(k % idx.resync_every == 0, sync, lambda d, o, g: d, d, o, gain)
     d = d.replace(ctrl=d.ctrl.at[act].set(u))
     d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=idx.substeps)
     touch = (d.sensordata[np.array(idx.touch_adr)] * touch_mask > idx.touch_threshold).astype(jnp.float32)
@@ -195,16 +238,19 @@ class Tracker:
     self.idx = _Index.of(robot, substeps, resync_every, touch_threshold)
     self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
     self.data0 = dmg.scenario(robot, dmg.INTACT).data0
-    batched = jax.vmap(functools.partial(_track, idx=self.idx), in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0))
+    batched = jax.vmap(functools.partial(_track, idx=self.idx), in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0, None))
     self._run = jax.jit(batched)
 
-  def __call__(self, fields: dict, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints):
+  def __call__(self, fields: dict, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints,
+               gain: float = 0.0):
     """Predictions (N, L, D), qpos (N, L, nq), qvel (N, L, nv) for N pairs; every
     argument has a leading N axis.
 
     ``obs`` (N, L + 1, D) are the observations from the window's start; ``ctrl``
-    (N, L, nu) the motor targets sent; ``sync_joints`` (N,) whether the encoders
-    re-synchronise the joints (the "all" sensor set).
+    (N, L, nu) the motor targets sent; ``sync_joints`` (N, J) which joints the
+    encoders re-synchronise (every joint with the "all" sensor set, none with "torso";
+    a locked hypothesis keeps its locked joint at the lock angle); ``gain`` the
+    observer's velocity correction (:class:`DiagnosisConfig`), one for every pair.
     """
     args = (fields, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints)
     n = len(sync_joints)
@@ -213,12 +259,12 @@ class Tracker:
       idx = np.minimum(np.arange(start, start + self.batch), n - 1)
       *floats, sync = jax.tree.map(lambda a: np.asarray(a)[idx], args)
       floats = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), floats)
-      out = self._run(self.model, self.data0, *floats, jnp.asarray(sync, bool))
+      out = self._run(self.model, self.data0, *floats, jnp.asarray(sync, bool), jnp.float32(gain))
       outs.append(jax.tree.map(lambda a: np.asarray(a)[:n - start], out))
     return tuple(np.concatenate(x) for x in zip(*outs))
 
 
-def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray) -> dict:
+def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, gain: float = 0.0) -> dict:
   """The intact hypothesis (``bank``'s first) following every sequence, with each sensor set.
 
   Both sets run in one program (whether the encoders re-synchronise is an input).
@@ -231,48 +277,71 @@ def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray
   both = tracker({k: np.repeat(v[:1], 2 * n, 0) for k, v in bank.fields.items()},
                  np.repeat(bank.encoder_mask[:1], 2 * n, 0), np.repeat(bank.touch_mask[:1], 2 * n, 0),
                  np.broadcast_to(m.qpos0, (2 * n, m.nq)), np.zeros((2 * n, m.nv)),
-                 np.concatenate([ctrl, ctrl]), np.concatenate([obs, obs]), np.repeat([True, False], n))
+                 np.concatenate([ctrl, ctrl]), np.concatenate([obs, obs]),
+                 np.repeat([[True], [False]], n, 0) & np.ones(tracker.robot.num_joints, bool), gain)
   return {sensors: tuple(a[i * n:(i + 1) * n] for a in both) for i, sensors in enumerate(SENSOR_SETS)}
 
 
 def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
-               window: int) -> tuple[np.ndarray, np.ndarray]:
+               window: int, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Every hypothesis over ``window`` control steps of each job, in one batched program.
 
   Args:
     jobs: (sequence index, sensor set, window start, Calibration) each; the hypotheses
       start from the intact self-model's state (``tracked``, from :func:`track_intact`)
-      there, and the calibration's scales normalise their residuals.
+      there, and the calibration's scales normalise their residuals (a locked
+      hypothesis' own joint encoder: the calibration's ``lock_scale``).
+    gain: the observer's velocity correction while the hypotheses follow the window.
 
   Returns:
-    Scores (B, H), the summed statistic (lower is likelier), and the joint angles (B, J)
+    Scores (B, H), the summed statistic (lower is likelier); the joint angles (B, J)
     rad that the locked hypotheses were locked at (encoders, or with the torso-only
-    set the self-model's estimate).
+    set the self-model's estimate); and the spread (B, J) of each encoder's readings
+    over the window in units of the calibration's ``lock_scale`` (inf without encoders).
   """
   robot, h = tracker.robot, len(bank.names)
   ch = Channels.of(robot)
   if not jobs:
-    return np.zeros((0, h)), np.zeros((0, robot.num_joints))
+    return np.zeros((0, h)), np.zeros((0, robot.num_joints)), np.zeros((0, robot.num_joints))
   qs = np.stack([tracked[s][1][i, t0 - 1] for i, s, t0, _ in jobs])
   vs = np.stack([tracked[s][2][i, t0 - 1] for i, s, t0, _ in jobs])
-  angles = np.stack([obs[i, t0, ch.encoders] if s == "all" else q[robot.joint_qpos]
+  # A locked joint's angle: with encoders, the mean of its readings over the window (the
+  # likeliest angle of a joint that does not move, a nuisance parameter fitted to the
+  # same data it is scored on); without, the self-model's estimate at the window's start.
+  angles = np.stack([obs[i, t0:t0 + window + 1, ch.encoders].mean(0) if s == "all" else q[robot.joint_qpos]
                      for (i, s, t0, _), q in zip(jobs, qs)])
   fields = {k: v.reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
-  # A locked hypothesis starts with its joint still (the intact self-model's estimate of
-  # that joint's velocity would throw it against its own lock).
+  b = len(jobs)
+  qh = np.repeat(qs[:, None], h, axis=1)
   vh = np.repeat(vs[:, None], h, axis=1)
+  sync = np.repeat(np.array([s == "all" for _, s, _, _ in jobs])[:, None, None], h, 1) & np.ones(
+      (1, h, robot.num_joints), bool)
   for k, joint in enumerate(bank.locked_joint):
     if joint:
+      # A locked hypothesis starts with its joint still at the lock angle, and the
+      # encoders do not re-synchronise that joint (a noisy reading would throw it
+      # against its own lock, about a millimetre-radian wide).
+      qh[:, k, robot.joint_qpos[joint - 1]] = angles[:, joint - 1]
       vh[:, k, robot.joint_dof[joint - 1]] = 0.0
+      sync[:, k, joint - 1] = False
   rep = functools.partial(np.repeat, repeats=h, axis=0)
   wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0, _ in jobs])
   wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0, _ in jobs])
-  b = len(jobs)
-  pred = tracker(fields, np.tile(bank.encoder_mask, (b, 1)), np.tile(bank.touch_mask, (b, 1)), rep(qs),
-                 vh.reshape(b * h, -1), rep(wctrl), rep(wobs), rep(np.array([s == "all" for _, s, _, _ in jobs])))[0]
+  pred = tracker(fields, np.tile(bank.encoder_mask, (b, 1)), np.tile(bank.touch_mask, (b, 1)),
+                 qh.reshape(b * h, -1), vh.reshape(b * h, -1), rep(wctrl), rep(wobs),
+                 sync.reshape(b * h, -1), gain)[0]
   r = residuals(rep(wobs), pred, ch).reshape(b, h, window, -1)
-  scores = np.stack([statistic(r[k], c.scale, c.use).sum(-1) for k, (*_, c) in enumerate(jobs)])
-  return scores, angles
+  scores = []
+  for k, (_, sensors, _, c) in enumerate(jobs):
+    scale = np.repeat(c.scale[None], h, 0)
+    if sensors == "all":
+      for i, joint in enumerate(bank.locked_joint):
+        if joint:
+          scale[i, ch.encoders.start + joint - 1] = c.lock_scale
+    scores.append(statistic(r[k], scale[:, None], c.use, log_scale=c.scale).sum(-1))
+  spread = np.stack([wobs[k, :, ch.encoders].std(0) / c.lock_scale if s == "all" else np.full(robot.num_joints, np.inf)
+                     for k, (_, s, _, c) in enumerate(jobs)])
+  return np.stack(scores), angles, spread
 
 
 def _quat_error(q_obs: np.ndarray, q_pred: np.ndarray) -> np.ndarray:
@@ -306,11 +375,20 @@ def components(robot: Robot, sensors: str) -> np.ndarray:
   return np.arange(n) if sensors == "all" else np.arange(j, n)
 
 
-def statistic(r: np.ndarray, scale: np.ndarray, use: np.ndarray) -> np.ndarray:
+def statistic(r: np.ndarray, scale: np.ndarray, use: np.ndarray, log_scale: np.ndarray | None = None
+              ) -> np.ndarray:
   """Per-step statistic (..., L): the mean squared normalised residual of ``use``
-  (summed over a window, the negative log-likelihood that ranks hypotheses)."""
-  z = r[..., use] / scale[use]
-  return np.mean(z * z, -1)
+  (summed over a window, the negative log-likelihood that ranks hypotheses).
+
+  With ``log_scale`` (the calibration's scales), a component whose ``scale`` differs
+  from it adds ``log(scale^2 / log_scale^2)``: the Gaussian likelihood's normaliser, so
+  that hypotheses predicting a component with different confidence stay comparable.
+  """
+  z = r[..., use] / scale[..., use]
+  cost = z * z
+  if log_scale is not None:
+    cost = cost + 2 * np.log(scale[..., use] / log_scale[use])
+  return np.mean(cost, -1)
 
 
 def cusum(s: np.ndarray, drift: float) -> np.ndarray:
@@ -324,11 +402,14 @@ def cusum(s: np.ndarray, drift: float) -> np.ndarray:
 
 
 class Calibration(NamedTuple):
-  """What intact noisy episodes set, for one sensor set."""
+  """What intact episodes set, for one sensor set and noise level."""
 
   scale: np.ndarray  # (components,) residual spread
   threshold: float  # CUSUM alarm threshold
   use: np.ndarray  # the residual components of this sensor set
+  # A locked hypothesis' own joint encoder is predicted to within the encoder's noise and
+  # the lock's slack (DiagnosisConfig.lock_slack_rad), not the intact spread.
+  lock_scale: float
 
 
 def detector(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float) -> np.ndarray:
@@ -341,13 +422,15 @@ def detector(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float) ->
   return np.max(cusum(np.moveaxis(z * z, -1, -2), drift), axis=-2)
 
 
-def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisConfig) -> Calibration:
-  """Scales and threshold from intact-hypothesis residuals (E, L, C) of intact episodes."""
+def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisConfig,
+              encoder_noise_rad: float) -> Calibration:
+  """Scales and threshold from intact-hypothesis residuals (E, L, C) of intact episodes
+  whose encoders had noise ``encoder_noise_rad`` (the sensor's specification)."""
   flat = r_intact.reshape(-1, r_intact.shape[-1])
   scale = np.maximum(np.sqrt(np.mean(flat * flat, 0)), SCALE_FLOOR)
   use = components(robot, sensors)
   g = detector(r_intact, scale, use, cfg.drift)
-  return Calibration(scale, float(cfg.margin * np.max(g)), use)
+  return Calibration(scale, float(cfg.margin * np.max(g)), use, math.hypot(encoder_noise_rad, cfg.lock_slack_rad))
 
 
 def first_alarm(g: np.ndarray, threshold: float) -> np.ndarray:
@@ -356,10 +439,49 @@ def first_alarm(g: np.ndarray, threshold: float) -> np.ndarray:
   return np.where(above.any(-1), np.argmax(above, -1), -1)
 
 
-def rank(scores: np.ndarray, names: list[str]) -> list[tuple[str, float]]:
-  """Hypotheses best first: (name, summed statistic) in ascending score."""
-  order = np.argsort(scores, kind="stable")
+def rank(scores: np.ndarray, names: list[str], still: np.ndarray | None = None,
+         at_stop: np.ndarray | None = None) -> list[tuple[str, float]]:
+  """Hypotheses best first: (name, summed statistic) in ascending score, then what the
+  encoders say of stillness.
+
+  ``still`` (J,) marks the joints whose encoder did not move over the window (None: no
+  encoders), ``at_stop`` (J,) those resting against an end of their range. A locked
+  hypothesis whose joint moved is ruled out: it goes after every other. Unless the best
+  hypothesis is then an amputation (a cut wire reads a still 0), a still joint off its
+  stop is locked: the likeliest of those locked hypotheses goes first. A joint still on its stop is as much
+  a limp joint that fell there as one that seized there, and the two predict alike; a
+  joint seizes wherever it is, so the limp one goes first. (The torso's residuals cannot
+  tell these apart: the observer drags a limp joint along its encoder, and what is left of
+  the self-model's error in the torso's prediction is larger than a limp and a locked
+  joint differ by; at the default noise, ranking by score alone made half of the
+  locked joints limp.)
+  """
+  order = list(np.argsort(scores, kind="stable"))
+  if still is not None:
+    moved = {names.index(f"locked:{j + 1}") for j in np.flatnonzero(~still)}
+    order = [i for i in order if i not in moved] + [i for i in order if i in moved]
+
+  def first(name):
+    order.remove(names.index(name))
+    order.insert(0, names.index(name))
+
+  kind, _, rest = names[order[0]].partition(":")
+  if still is not None and kind != "lost":
+    at_stop = np.zeros_like(still) if at_stop is None else at_stop
+    seized = [f"locked:{j + 1}" for j in np.flatnonzero(still & ~at_stop)]
+    if seized:
+      first(min(seized, key=lambda name: scores[names.index(name)]))
+    elif kind == "locked" and still[int(rest) - 1]:
+      first(f"limp:{rest}")
   return [(names[i], float(scores[i])) for i in order]
+
+
+def at_stop(robot: Robot, angles: np.ndarray, margin_rad: float = math.radians(1.0)) -> np.ndarray:
+  """(..., J) whether each joint angle (..., J) is within ``margin_rad`` of an end of its range."""
+  m = robot.mj_model
+  ids = [m.joint(j.name).id for j in robot.spec.joints]
+  lo, hi = m.jnt_range[ids, 0], m.jnt_range[ids, 1]
+  return (angles < lo + margin_rad) | (angles > hi - margin_rad)
 
 
 def window_steps(cfg: DiagnosisConfig, control_dt: float) -> int:

@@ -372,13 +372,14 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
-  tracked = dg.track_intact(tracker, bank, obs, ctrl)
+  tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain)
   resid = {sensors: dg.residuals(obs, tracked[sensors][0], ch) for sensors in dg.SENSOR_SETS}
   cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
   for level in calibrated:
     for sensors, r in resid.items():
       i = first[level]
-      cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg)
+      cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg,
+                                             sensor_noise[level].encoder_rad)
       alarms[level, sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift), c.threshold)
       held = alarms[level, sensors][i + calibration:i + episodes] >= 0
       false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
@@ -392,9 +393,12 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
       a = alarms[judged[level], sensors][len(intact_logs) + t]
       if a >= log.fault_step - 1:
         jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
-  scores, angles = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window)
+  scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain)
   locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, *_), a in zip(jobs, angles)}
-  ranked = {(i - len(intact_logs), s): dg.rank(scores[b], bank.names) for b, (i, s, *_) in enumerate(jobs)}
+  still = {(i - len(intact_logs), s): spread[b] < dcfg.still_factor if s == "all" else None
+           for b, (i, s, *_) in enumerate(jobs)}
+  stops = dg.at_stop(robot, angles)
+  ranked = {key: dg.rank(scores[b], bank.names, still[key], stops[b]) for b, key in enumerate(still)}
   hyps = dict(zip(bank.names, dg.hypotheses(robot, dcfg.weak_factor)))
 
   def as_damage(name, t, sensors) -> str:
@@ -404,6 +408,9 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
       joint = d.faults[0].joint
       return f"locked:{joint}:{locked_deg[(t, sensors)][joint - 1]:.3f}"
     return d.name
+
+  def still_joints(mask) -> list[int]:
+    return [] if mask is None else [int(j) + 1 for j in np.flatnonzero(mask)]
 
   rows = []
   for t, (fault, level) in enumerate(trials):
@@ -426,6 +433,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
           "diagnosed_correctly": bool(names and names[0] == truth),
           "in_top3": truth in names[:3],
           "scores": {name: value for name, value in top[:5]},
+          "still_encoders": still_joints(still.get((t, sensors))),
       })
   settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
               "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from conftest import TINY
 
 from mjx_recover import controller as ctl
@@ -25,7 +26,7 @@ def test_plant_and_self_model_agree_on_an_intact_rollout(robot):
   n = 1
   pred = tracker({k: v[:1] for k, v in bank.fields.items()}, bank.encoder_mask, bank.touch_mask,
                  robot.mj_model.qpos0[None], np.zeros((n, robot.mj_model.nv)), log.ctrl[None], log.obs[None],
-                 np.array([True]))[0][0]
+                 np.ones((n, robot.num_joints), bool))[0][0]
   ch = pl.Channels.of(robot)
   moved = np.linalg.norm(log.obs[-1, ch.position][:2] - log.obs[0, ch.position][:2])
   assert moved > 0.01  # the robot did move: the agreement below means something
@@ -53,6 +54,53 @@ def test_cusum_accumulates_only_above_the_intact_mean():
   g = dg.cusum(s, drift=1.0)
   np.testing.assert_allclose(g, [0, 0, 2, 4, 2, 0, 0])
   assert dg.first_alarm(g, 3.0) == 3 and dg.first_alarm(g, 5.0) == -1
+
+
+def test_a_still_encoder_decides_between_the_kinds_of_fault(robot):
+  """The bank's order, then the encoders: a still joint off its stop is locked, one on its
+  stop limp; an amputation's cut wires (still zeros) change nothing."""
+  names = dg.Bank.of(robot, dg.hypotheses(robot)).names
+  scores = np.arange(len(names), dtype=float)
+
+  def scored(*best):  # the named hypotheses score best, in this order
+    s = scores.copy()
+    for k, name in enumerate(best):
+      s[names.index(name)] = -10.0 + k
+    return s
+
+  def top(ranking):
+    return [name for name, _ in ranking[:2]]
+
+  still = np.zeros(robot.num_joints, bool)
+  still[3] = True  # joint 4
+  stop = np.zeros(robot.num_joints, bool)
+  assert top(dg.rank(scored("limp:4", "locked:4"), names)) == ["limp:4", "locked:4"]  # scores alone
+  assert top(dg.rank(scored("limp:4", "locked:4"), names, still, stop)) == ["locked:4", "limp:4"]
+  assert top(dg.rank(scored("weak:1:0.5", "locked:1"), names, still, stop))[0] == "locked:4"
+  assert top(dg.rank(scored("lost:4", "lost:8"), names, still, stop)) == ["lost:4", "lost:8"]
+  assert top(dg.rank(scored("locked:4", "limp:4"), names, still, stop | still)) == ["limp:4", "locked:4"]
+  # A locked hypothesis whose joint moved goes last; without encoders nothing is ruled out.
+  moving = np.zeros(robot.num_joints, bool)
+  assert top(dg.rank(scored("locked:2", "limp:2"), names, moving, stop)) == ["limp:2", "intact"]
+  assert all(name.startswith("locked:") for name, _ in dg.rank(scores, names, moving, stop)[-robot.num_joints:])
+  assert top(dg.rank(scored("locked:2", "limp:2"), names, None, None)) == ["locked:2", "limp:2"]
+  # The returned scores are the statistics, whatever the order.
+  ranking = dg.rank(scored("limp:4"), names, still, stop)
+  assert dict(ranking)["limp:4"] == -10.0 and dict(ranking)["locked:4"] == scores[names.index("locked:4")]
+  lo, hi = robot.mj_model.jnt_range[robot.mj_model.joint(robot.spec.joints[4].name).id]
+  angles = np.zeros((3, robot.num_joints))
+  angles[:, 4] = [lo - 0.001, 0.5 * (lo + hi), hi - 0.01]
+  np.testing.assert_array_equal(dg.at_stop(robot, angles)[:, 4], [True, False, True])
+  assert not dg.at_stop(robot, angles)[:, :4].any()
+
+
+def test_a_hypothesis_that_predicts_a_component_closer_pays_its_normaliser():
+  r = np.array([[0.1, 2.0]])  # one step, two components
+  scale = np.array([1.0, 1.0])
+  use = np.arange(2)
+  assert dg.statistic(r, scale, use) == pytest.approx((0.01 + 4.0) / 2)
+  tight = np.array([0.1, 1.0])  # the first component predicted to within 0.1
+  assert dg.statistic(r, tight, use, log_scale=scale) == pytest.approx((1.0 + 2 * np.log(0.1) + 4.0) / 2)
 
 
 def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipeline_run, tmp_path):
