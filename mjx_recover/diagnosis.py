@@ -28,9 +28,9 @@ log-likelihood of the observations under Gaussian residuals, up to a constant. A
 locked hypothesis locks its joint at the mean of that joint's encoder readings over the
 window (the likeliest angle), does not re-synchronise it (a noisy reading would throw
 it against its own lock) and predicts its encoder to within the encoder's noise and the
-lock's slack, not the intact spread. Between the kinds of fault of the best
-hypothesis' joint, that joint's own encoder decides: one that did not move over the
-window is locked (:func:`rank`).
+lock's slack, not the intact spread. Then the encoders decide between the kinds of
+fault of a joint: one that did not move over the window is locked (on its stop, limp),
+and a locked hypothesis whose encoder moved is ruled out (:func:`rank`).
 """
 
 from __future__ import annotations

@@ -437,6 +437,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
       })
   settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
               "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
+              "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
+              "lock_slack_rad": dcfg.lock_slack_rad, "still_factor": dcfg.still_factor,
               "calibration_episodes": calibration, "holdout_episodes": holdout,
               "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
   return DiagnosisResult(rows=rows, false_alarms=false_alarms, settings=settings,

@@ -98,7 +98,8 @@ def detection_text(detection: dict) -> str:
 
 
 def diagnosis_summary(rows: list[dict]) -> list[dict]:
-  """Per (noise, sensor set): detection rate, worst and mean delay, top-1 and top-3 accuracy."""
+  """Per (noise, sensor set): detection rate, how many within 1 s of the fault (the
+  issue's target), worst and mean delay, top-1 and top-3 accuracy."""
   out = []
   for noise in dict.fromkeys(r["noise"] for r in rows):
     for sensors in dict.fromkeys(r["sensors"] for r in rows):
@@ -106,6 +107,7 @@ def diagnosis_summary(rows: list[dict]) -> list[dict]:
       delays = [r["detection_delay_s"] for r in part if r["detected"]]
       out.append({"noise": noise, "sensors": sensors, "faults": len(part),
                   "detected": sum(r["detected"] for r in part),
+                  "within_1s": sum(d <= 1.0 for d in delays),
                   "max_delay_s": max(delays) if delays else None,
                   "mean_delay_s": sum(delays) / len(delays) if delays else None,
                   "top1": sum(r["diagnosed_correctly"] for r in part) / len(part),
@@ -122,12 +124,12 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
            f"fault at {settings['fault_time_s']:g} s; {len(settings['hypotheses'])} hypotheses ranked over "
            f"{settings['window_s']:g} s after the alarm; re-synchronised every {settings['resync_every']} "
            f"control steps).", "",
-           "False alarms on intact noisy episodes: " + "; ".join(
+           "False alarms on intact episodes: " + "; ".join(
                f"{s}: {v['alarms']} of {v['episodes']} ({100 * v['rate']:.1f} %)" for s, v in false_alarms.items()),
-           "", "| noise | sensors | detected | worst delay (s) | mean delay (s) | top-1 | top-3 |",
-           "| --- | --- | --- | --- | --- | --- | --- |"]
+           "", "| noise | sensors | detected | within 1 s | worst delay (s) | mean delay (s) | top-1 | top-3 |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
   for s in summary:
-    lines.append(f"| {s['noise']} | {s['sensors']} | {s['detected']} / {s['faults']} | "
+    lines.append(f"| {s['noise']} | {s['sensors']} | {s['detected']} / {s['faults']} | {s['within_1s']} | "
                  f"{delay(s['max_delay_s'])} | {delay(s['mean_delay_s'])} | {100 * s['top1']:.0f} % | "
                  f"{100 * s['top3']:.0f} % |")
   lines += ["", "| fault | noise | sensors | detected | delay (s) | diagnosis | top 3 |",
