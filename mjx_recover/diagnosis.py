@@ -20,8 +20,8 @@ rotation vector), divided by that component's residual spread on intact runs (th
 sensor noise carried through the re-synchronisation plus what remains of the
 self-model's error), so that its square is 1 on average for the intact robot.
 Detection accumulates each component's square with a one-sided CUSUM,
-``g = max(0, g + z^2 - 1 - drift)``, and raises an alarm when the largest of them
-passes a threshold calibrated on intact episodes. Diagnosis runs every hypothesis
+``g = max(0, g + z^2 - 1 - drift)``, and raises an alarm when one of them passes
+``margin`` x its own largest value over intact calibration episodes. Diagnosis runs every hypothesis
 (intact, each joint lost, limp, locked and weak) from the alarm on, in one batched
 program, and ranks them by the summed statistic over a window: the negative
 log-likelihood of the observations under Gaussian residuals, up to a constant. A
@@ -78,7 +78,11 @@ class DiagnosisConfig:
       locked (or, on its stop, limp).
     drift: CUSUM drift ``k``: how far above its intact mean the statistic must sit to
       accumulate.
-    margin: threshold = margin x the largest detector value of the calibration episodes.
+    margin: a component alarms when its CUSUM passes margin x its largest value over the
+      calibration episodes (each component its own level: one threshold for all of
+      them was set by the worst-tailed components, the hip encoders, and left limp and
+      locked hips detected 1-2.5 s late; chosen on seeds 2 and 4: at 2.5 they were
+      detected within 1 s in 46 of 48 noisy faults against 41, with 0-1 % false alarms).
     window_s: seconds after the alarm over which the hypotheses are ranked.
     weak_factor: the motor strength of the "weak" hypotheses.
   """
@@ -89,7 +93,7 @@ class DiagnosisConfig:
   lock_slack_rad: float = 0.005
   still_factor: float = 3.0
   drift: float = 1.0
-  margin: float = 1.2
+  margin: float = 2.5
   window_s: float = 2.0
   weak_factor: float = 0.5
 
@@ -405,21 +409,27 @@ class Calibration(NamedTuple):
   """What intact episodes set, for one sensor set and noise level."""
 
   scale: np.ndarray  # (components,) residual spread
-  threshold: float  # CUSUM alarm threshold
+  threshold: float  # alarm level of the detector (in units of each component's reach)
   use: np.ndarray  # the residual components of this sensor set
+  reach: np.ndarray  # (components,) each one's largest CUSUM over the calibration episodes
   # A locked hypothesis' own joint encoder is predicted to within the encoder's noise and
   # the lock's slack (DiagnosisConfig.lock_slack_rad), not the intact spread.
   lock_scale: float
 
 
-def detector(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float) -> np.ndarray:
-  """(..., L) the largest of the per-component CUSUMs of squared normalised residuals.
+def detector(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float,
+             reach: np.ndarray | None = None) -> np.ndarray:
+  """(..., L) the largest of the per-component CUSUMs of squared normalised residuals,
+  each divided by its ``reach`` (its largest value on intact calibration episodes).
 
   One CUSUM per sensor component rather than one of their mean: a single broken joint
   moves a few components a lot, which a mean over all of them would dilute.
   """
   z = r[..., use] / scale[use]
-  return np.max(cusum(np.moveaxis(z * z, -1, -2), drift), axis=-2)
+  g = cusum(np.moveaxis(z * z, -1, -2), drift)
+  if reach is not None:
+    g = g / reach[use][:, None]
+  return np.max(g, axis=-2)
 
 
 def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisConfig,
@@ -429,8 +439,11 @@ def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisCo
   flat = r_intact.reshape(-1, r_intact.shape[-1])
   scale = np.maximum(np.sqrt(np.mean(flat * flat, 0)), SCALE_FLOOR)
   use = components(robot, sensors)
-  g = detector(r_intact, scale, use, cfg.drift)
-  return Calibration(scale, float(cfg.margin * np.max(g)), use, math.hypot(encoder_noise_rad, cfg.lock_slack_rad))
+  z = r_intact[..., use] / scale[use]
+  reach = np.ones_like(scale)
+  reach[use] = np.maximum(cusum(np.moveaxis(z * z, -1, -2), cfg.drift).max(axis=(0, 2)), SCALE_FLOOR)
+  return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach,
+                     lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad))
 
 
 def first_alarm(g: np.ndarray, threshold: float) -> np.ndarray:

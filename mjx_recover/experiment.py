@@ -380,7 +380,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
       i = first[level]
       cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg,
                                              sensor_noise[level].encoder_rad)
-      alarms[level, sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift), c.threshold)
+      alarms[level, sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift, c.reach), c.threshold)
       held = alarms[level, sensors][i + calibration:i + episodes] >= 0
       false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
                                                          "alarms": int(held.sum())}

@@ -116,7 +116,10 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
   assert result["false_alarms"]["all"]["rate"] == 0.0  # the seeded intact hold-out stays below threshold
   # The noise-free faults are judged against noise-free intact runs: a calibration of their own.
   assert result["false_alarms"]["all, noise-free"]["episodes"] == 10
-  assert 0 < result["thresholds"]["all, noise-free"] != result["thresholds"]["all"]
+  # Each residual component its own alarm level: 21 with every sensor, 13 without encoders.
+  levels = result["thresholds"]
+  assert len(levels["all"]) == 21 and len(levels["torso"]) == 13 and min(levels["all"]) > 0
+  assert levels["all, noise-free"] != levels["all"]
   rows = {(r["fault"], r["noise"], r["sensors"]): r for r in result["rows"]}
   assert len(rows) == 8  # 2 faults x (noise, noise-free) x (all, torso)
   for fault in ("lost:1", "lost:5"):
