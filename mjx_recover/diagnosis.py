@@ -425,11 +425,16 @@ def detector(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float,
   One CUSUM per sensor component rather than one of their mean: a single broken joint
   moves a few components a lot, which a mean over all of them would dilute.
   """
-  z = r[..., use] / scale[use]
-  g = cusum(np.moveaxis(z * z, -1, -2), drift)
+  g = component_cusums(r, scale, use, drift)
   if reach is not None:
     g = g / reach[use][:, None]
   return np.max(g, axis=-2)
+
+
+def component_cusums(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float) -> np.ndarray:
+  """(..., C, L) one CUSUM per used component of the squared normalised residuals (..., L, C)."""
+  z = r[..., use] / scale[use]
+  return cusum(np.moveaxis(z * z, -1, -2), drift)
 
 
 def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisConfig,
@@ -439,9 +444,8 @@ def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisCo
   flat = r_intact.reshape(-1, r_intact.shape[-1])
   scale = np.maximum(np.sqrt(np.mean(flat * flat, 0)), SCALE_FLOOR)
   use = components(robot, sensors)
-  z = r_intact[..., use] / scale[use]
   reach = np.ones_like(scale)
-  reach[use] = np.maximum(cusum(np.moveaxis(z * z, -1, -2), cfg.drift).max(axis=(0, 2)), SCALE_FLOOR)
+  reach[use] = np.maximum(component_cusums(r_intact, scale, use, cfg.drift).max(axis=(0, 2)), SCALE_FLOOR)
   return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach,
                      lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad))
 
