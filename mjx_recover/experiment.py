@@ -153,10 +153,12 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     res = evolve(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
                  seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop)
     genomes, fitness = best_of(res.states)
-    recovered = ev.simulate(sc, genomes)
+    # The recovered controllers and the intact one on each damaged body, in one program
+    # (one compilation where two shapes would take two).
+    both = ev.simulate(sc, np.concatenate([genomes, np.broadcast_to(intact.genome, (s, 1) + intact.genome.shape)], 1))
+    recovered = jax.tree.map(lambda a: a[:, :-1], both)
     if unadapted is None:
-      unadapted = jax.tree.map(lambda a: a[:, 0], ev.simulate(sc, np.broadcast_to(
-          intact.genome, (s, 1) + intact.genome.shape)))
+      unadapted = jax.tree.map(lambda a: a[:, -1], both)
   finally:
     if evaluator is None:
       ev.close()
