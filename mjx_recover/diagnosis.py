@@ -10,10 +10,14 @@ corrected as an observer can: each velocity gains ``gain`` x (observed - predict
 position) / the interval since the last re-synchronisation (detection: none, the
 hypothesis bank: 1, a finite-difference estimate). Between
 re-synchronisations it predicts every observation from the motor targets the robot
-really sent. The default re-synchronises every 5 control steps (0.1 s): over one 20 ms
-step the torso of a robot that has lost a segment moves about as far from the intact
-prediction as the motion-capture noise, over 0.1 s several times that, while the reflex
-gait's chaos has no time to grow (each window starts from the observed state again).
+really sent. The default re-synchronises every control step (20 ms). A noisy
+re-synchronisation is itself a perturbation, and the reflex gait amplifies it: on intact
+noisy runs the hip encoders' residual spread is 12-14 mrad re-synchronised every step,
+14-17 every 2, 21-30 every 5 and 31-46 every 10 (the encoders' own noise is 2 mrad),
+while a broken joint's residual is already 0.1-0.4 rad within a second. Every step is
+where the spread is smallest: on the seeds it was chosen on (2, 4) every noisy fault was
+then detected within 1 s (48 of 48, against 46 every 5 steps); on four others, 94 of 96
+(benchmarks/RESULTS.md).
 
 A residual is observation minus prediction, per sensor component (a quaternion's as a
 rotation vector), divided by that component's residual spread on intact runs (the
@@ -59,7 +63,8 @@ class DiagnosisConfig:
   """Settings of detection and diagnosis.
 
   Attributes:
-    resync_every: control steps between re-synchronisations to the observed state.
+    resync_every: control steps between re-synchronisations to the observed state (1:
+      every step, the smallest intact residual spread with noise; module docstring).
     detector_gain, bank_gain: how much of a re-synchronisation's position correction
       (observed - predicted, over the interval since the last one) is added to the
       velocities the sensors do not see (the torso's linear velocity and the joints'),
@@ -81,19 +86,23 @@ class DiagnosisConfig:
     margin: a component alarms when its CUSUM passes margin x its largest value over the
       calibration episodes (each component its own level: one threshold for all of
       them was set by the worst-tailed components, the hip encoders, and left limp and
-      locked hips detected 1-2.5 s late; chosen on seeds 2 and 4: at 2.5 they were
-      detected within 1 s in 46 of 48 noisy faults against 41, with 0-1 % false alarms).
+      locked hips detected 1-2.5 s late). Re-synchronised every 5 steps, 2.5 on seeds 2
+      and 4 detected 46 of 48 noisy faults within 1 s, against 41; every step, 2.0 and
+      2.5 both detect 48 of 48 there with no false alarm, and 2.0 sooner (mean 0.14 s
+      against 0.18 s). The levels are maxima over the calibration episodes: from 10
+      episodes of a tiny gait they sit too low (40 % false alarms at 2.0, 10 % at 3.0);
+      from 30, none.
     window_s: seconds after the alarm over which the hypotheses are ranked.
     weak_factor: the motor strength of the "weak" hypotheses.
   """
 
-  resync_every: int = 5
+  resync_every: int = 1
   detector_gain: float = 0.0
   bank_gain: float = 1.0
   lock_slack_rad: float = 0.005
   still_factor: float = 3.0
   drift: float = 1.0
-  margin: float = 2.5
+  margin: float = 2.0
   window_s: float = 2.0
   weak_factor: float = 0.5
 
