@@ -89,7 +89,8 @@ def test_recovery_through_mjx(robot, tiny_cfg, intact_evaluator):
   cfg = tiny_cfg.replace(backend="mjx")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
-  traj = jax.tree.map(lambda a: a[0, 0], intact_evaluator.simulate(sc, genome[None, None]))
+  # (1, 3): the shape test_fitness_is_the_simulated_distance compiled already (one program fewer)
+  traj = jax.tree.map(lambda a: a[0, 0], intact_evaluator.simulate(sc, np.broadcast_to(genome, (1, 3, 32))))
   intact = ex.Intact(genome, traj.relative_xy, float(traj.displacement[0]), traj.touch)
   damages = [dmg.parse("2", robot), dmg.parse("7", robot)]
   rec = ex.recover(robot, cfg, intact, damages)
