@@ -153,10 +153,11 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     res = evolve(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
                  seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop)
     genomes, fitness = best_of(res.states)
-    # The recovered controllers and the intact one on each damaged body, in one program
-    # (one compilation where two shapes would take two).
-    both = ev.simulate(sc, np.concatenate([genomes, np.broadcast_to(intact.genome, (s, 1) + intact.genome.shape)], 1))
-    recovered = jax.tree.map(lambda a: a[:, :-1], both)
+    # Without ``unadapted``, the intact controller on each damaged body joins the recovered
+    # ones as one more run: one program (one compilation) instead of two shapes.
+    extra = [] if unadapted is not None else [np.broadcast_to(intact.genome, (s, 1) + intact.genome.shape)]
+    both = ev.simulate(sc, np.concatenate([genomes, *extra], 1))
+    recovered = jax.tree.map(lambda a: a[:, :genomes.shape[1]], both)
     if unadapted is None:
       unadapted = jax.tree.map(lambda a: a[:, -1], both)
   finally:
