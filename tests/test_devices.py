@@ -1,11 +1,13 @@
 """Several devices and several processes, on CPU devices.
 
-One process with two forced CPU devices (``sharded_run.py``, run once for the module)
-runs the tiny intact job of the CLI, then resumes a gait checkpointed on one device and
-scores fixed genomes with the rollout batch sharded over its 2-device mesh. Against it:
+This process (one CPU device) runs the tiny intact job of the CLI, checkpointed every 2
+generations; a copy of its folder as it stood at generation 2 is the interrupted run
+every other run resumes. One process with two forced CPU devices (``sharded_run.py``,
+run once for the module) resumes it with ``--resume``, then scores fixed genomes with
+the rollout batch sharded over its 2-device mesh. Against it:
 
 * two processes through ``jax.distributed`` (localhost, gloo collectives, one CPU device
-  each) run the same CLI job. Both shard the batch over a 2-device mesh and so compile
+  each) resume the same run. Both shard the batch over a 2-device mesh and so compile
   the same per-device program: the results must agree bit for bit. A 2-process recovery
   (``--experiment recover --damage 5``) was checked the same way by hand, bit-identical
   too, but takes three minutes on two cores, so the suite runs the intact gait only.
@@ -19,6 +21,11 @@ scores fixed genomes with the rollout batch sharded over its 2-device mesh. Agai
   (test_experiment.py, test_checkpoint.py). So the check is that sharded rollouts
   compute the same physics for the same genomes: a sharding bug (genomes or scenarios
   mixed up across devices) moves distances by tenths of metres.
+
+Every run resumes rather than starts because a second set of programs in one process
+would not come from the persistent compilation cache: JAX names a program's private
+functions in the order its process first traced them, so a job traced after another
+lowers to a module that differs in those names (and compiles again, ~40 s on 2 cores).
 """
 
 import json
@@ -30,9 +37,8 @@ import sys
 
 import numpy as np
 import pytest
-from sharded_run import CLI_ARGS, GENOMES, PER_DEVICE, TINY, fitness, genomes, intact
+from sharded_run import CLI_ARGS, GENOMES, PER_DEVICE, TINY, fitness, genomes, interrupted
 
-from mjx_recover import checkpoint as ck
 from mjx_recover import cli
 from mjx_recover import experiment as ex
 
@@ -50,28 +56,28 @@ def clean_env(**extra) -> dict:
 
 @pytest.fixture(scope="module")
 def two_devices(tmp_path_factory):
-  """The 2-device process: its CLI results folder, the one-device run it resumed, and
-  its numbers (JSON)."""
+  """The one-device run, the interrupted run two processes resume, the same resumed by
+  the 2-device process, and that process' numbers (JSON)."""
   tmp = tmp_path_factory.mktemp("devices")
   one = tmp / "one_device"
-  reference = intact(one, ex.Config(**TINY))  # this process: one CPU device
-  resumed = tmp / "resumed"
-  shutil.copytree(one, resumed)
-  shutil.rmtree(resumed / ck.FOLDER / "intact" / str(TINY["generations"]))  # resume from generation 2
-  out = tmp / "one_process"
-  proc = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "sharded_run.py"), str(out),
-                         str(resumed)], capture_output=True, text=True, timeout=900,
+  assert cli.main([*CLI_ARGS[2:], "--out", str(one)]) == 0  # this process: one CPU device
+  stopped = interrupted(one, tmp / "stopped")
+  out = interrupted(one, tmp / "one_process")
+  proc = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "sharded_run.py"), str(out)],
+                        capture_output=True, text=True, timeout=900,
                         env=clean_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
   assert proc.returncode == 0, proc.stderr[-3000:]
-  return out, reference, json.loads(proc.stdout.strip().splitlines()[-1])
+  return one, stopped, out, json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path, two_devices):
-  ref, _, _ = two_devices
+  _, stopped, ref, _ = two_devices
   out = tmp_path / "two_processes"
-  hosts = ["--out", str(out), "--coordinator", f"localhost:{free_port()}", "--num-processes", "2"]
-  procs = [subprocess.Popen([sys.executable, *CLI_ARGS, *hosts, "--process-id", str(i)], env=clean_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (1, 0)]
+  shutil.copytree(stopped, out)
+  hosts = ["--resume", str(out), "--coordinator", f"localhost:{free_port()}", "--num-processes", "2"]
+  procs = [subprocess.Popen([sys.executable, "-m", "mjx_recover.run", *hosts, "--process-id", str(i)],
+                            env=clean_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+           for i in (1, 0)]
   try:
     outputs = [p.communicate(timeout=600) for p in procs]
   finally:
@@ -80,7 +86,8 @@ def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path
   for p, (stdout, stderr) in zip(procs, outputs):
     assert p.returncode == 0, stderr[-3000:]
   worker, coordinator = outputs[0][0], outputs[1][0]
-  assert "intact gait:" in coordinator and "x2 over 2 processes" in coordinator
+  assert "intact gait: resumed from the checkpoint of generation 2" in coordinator
+  assert "x2 over 2 processes" in coordinator
   assert "intact gait:" not in worker  # process 0 reports, the other only computes
 
   two, one = (json.loads((d / "summary.json").read_text()) for d in (out, ref))
@@ -92,15 +99,19 @@ def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path
     assert sorted(a.files) == sorted(b.files)
     for name in a.files:
       np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-  assert sorted(p.name for p in (out / "checkpoints" / "intact").iterdir()) == ["0", "2"]
+  assert sorted(p.name for p in (out / "checkpoints" / "intact").iterdir()) == ["0", "2", "4"]
 
 
 def test_two_devices_shard_exactly_and_resume_a_one_device_checkpoint(robot, two_devices):
-  _, reference, sharded = two_devices
-  assert sharded["devices"] == 2 and sharded["mesh"] == 2 and sharded["resumed_from"] == 2
+  one, _, out, sharded = two_devices
+  summary = json.loads((out / "summary.json").read_text())
+  assert sharded["devices"] == sharded["mesh"] == summary["device"]["count"] == 2
+  assert summary["resumed_from"] == 2
   # The restored generations are the one-device run's; the best never gets worse after.
-  best = np.array(sharded["best"])
-  np.testing.assert_array_equal(best[:2], reference.evolve.history.best[:2, 0, 0])
+  with np.load(out / "intact.npz") as a, np.load(one / "intact.npz") as b:
+    best, reference = a["best_fitness"][:, 0], b["best_fitness"][:, 0]
+  assert best.shape == reference.shape == (TINY["generations"],)
+  np.testing.assert_array_equal(best[:2], reference[:2])
   assert np.all(np.diff(best) >= 0)
   # Sharded rollouts compute the per-device batches' physics, up to float rounding.
   ev = ex.Evaluator(robot, ex.Config(**TINY), "distance_x")
