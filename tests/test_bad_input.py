@@ -1,6 +1,12 @@
 """Every bad input of the reliability issue: one line on stderr, exit 2, no traceback,
-nothing written or changed. (Population 0, generations 0, a short episode, a missing
-MJCF and an existing --out are in test_cli.py; --resume folders in test_checkpoint.py.)"""
+nothing written or changed. (An existing --out is in test_cli.py; --resume folders in
+test_checkpoint.py.)
+
+Each case runs ``cli.main`` in this process, with file descriptors 1 and 2 captured (so
+a C library's or JAX's own warnings would count as lines too); one of them also runs as
+``python -m mjx_recover.run``, to check the exit status a shell sees. A subprocess per
+case cost ~6 s of interpreter start and imports each, 85 s of the suite for 18 cases.
+"""
 
 import shutil
 import subprocess
@@ -8,6 +14,7 @@ import sys
 
 import pytest
 
+from mjx_recover import cli
 from mjx_recover.robot import DEFAULT_XML
 
 
@@ -37,7 +44,12 @@ CASES = {
     "negative sensor noise": (lambda t: ["--experiment", "detect", "--noise-position", "-0.01"],
                               "position_m must be a finite number >= 0"),
     "unknown joint number": (lambda t: ["--experiment", "recover", "--damage", "9"], "9"),
+    "population 0": (lambda t: ["--population", "0"], "population must be at least 2"),
     "population 1": (lambda t: ["--population", "1"], "population must be at least 2"),
+    "generations 0": (lambda t: ["--generations", "0"], "generations must be at least 1"),
+    "episode shorter than 100 samples": (lambda t: ["--episode-seconds", "0.5"],
+                                         "needs a whole number of at least 100"),
+    "missing MJCF": (lambda t: ["--xml", str(t / "nonexistent" / "robot.xml")], "robot MJCF not found"),
     "negative generations": (lambda t: ["--generations", "-3"], "generations must be at least 1"),
     "checkpoint interval 0": (lambda t: ["--checkpoint-every", "0"], "--checkpoint-every must be at least 1"),
     "process id alone": (lambda t: ["--process-id", "0"], "missing --coordinator, --num-processes"),
@@ -49,22 +61,38 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
-def test_bad_input_is_one_clear_line_and_writes_nothing(case, tmp_path):
-  args, message = CASES[case]
+def inputs_of(case, tmp_path):
+  """The case's arguments and a snapshot of the files they name."""
   inputs = tmp_path / "inputs"
   inputs.mkdir()
-  args = args(inputs)
-  before = {p: p.read_bytes() for p in inputs.rglob("*") if p.is_file()}
+  args = CASES[case][0](inputs)
+  return args, inputs, {p: p.read_bytes() for p in inputs.rglob("*") if p.is_file()}
+
+
+def assert_refused(case, code, stderr, out, inputs, before):
+  lines = stderr.strip().splitlines()
+  assert code == 2, stderr
+  assert len(lines) == 1 and lines[0].startswith("error: ") and CASES[case][1] in lines[0], stderr
+  assert "Traceback" not in stderr
+  assert not out.exists()
+  assert {p: p.read_bytes() for p in inputs.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_bad_input_is_one_clear_line_and_writes_nothing(case, tmp_path, capfd):
+  args, inputs, before = inputs_of(case, tmp_path)
+  out = tmp_path / "out"
+  code = cli.main(["--out", str(out), *args])
+  assert_refused(case, code, capfd.readouterr().err, out, inputs, before)
+
+
+def test_bad_input_exits_2_from_the_shell(tmp_path):
+  case = "malformed XML"
+  args, inputs, before = inputs_of(case, tmp_path)
   out = tmp_path / "out"
   proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *args],
                         capture_output=True, text=True, timeout=120)
-  lines = proc.stderr.strip().splitlines()
-  assert proc.returncode == 2, proc.stderr
-  assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
-  assert "Traceback" not in proc.stderr
-  assert not out.exists()
-  assert {p: p.read_bytes() for p in inputs.rglob("*") if p.is_file()} == before
+  assert_refused(case, proc.returncode, proc.stderr, out, inputs, before)
 
 
 def test_odd_population_is_handled_not_refused():

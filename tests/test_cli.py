@@ -1,8 +1,6 @@
 """``python -m mjx_recover.run``: the results folder, and clear errors for bad input."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -92,23 +90,6 @@ def test_existing_results_are_refused_and_kept(intact_run, capsys):
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "already holds results" in err[0]
   assert {p: p.read_bytes() for p in intact_run.rglob("*") if p.is_file()} == before
-
-
-@pytest.mark.parametrize("args,message", [
-    (["--population", "0"], "population must be at least 2"),
-    (["--generations", "0"], "generations must be at least 1"),
-    (["--episode-seconds", "0.5"], "needs a whole number of at least 100"),
-    (["--xml", "/nonexistent/robot.xml"], "robot MJCF not found"),
-])
-def test_bad_input_is_one_clear_line(args, message, tmp_path):
-  out = tmp_path / "out"
-  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *args],
-                        capture_output=True, text=True, timeout=120)
-  assert proc.returncode == 2
-  lines = proc.stderr.strip().splitlines()
-  assert len(lines) == 1 and message in lines[0], proc.stderr
-  assert "Traceback" not in proc.stderr
-  assert not out.exists()
 
 
 def test_the_start_up_work_line_counts_every_rollout_of_the_run():
