@@ -603,6 +603,8 @@ def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: 
     rs.write_text(out / "diagnosis.md", table)
   return {"fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms,
                               "thresholds": {k: (c.threshold * c.reach[c.use]).tolist() for k, c in res.calibration.items()},
+                              "persistence_thresholds": {k: (c.threshold * c.persist_reach[c.use]).tolist()
+                                                         for k, c in res.calibration.items()},
                               "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
 
 

@@ -23,9 +23,12 @@ A residual is observation minus prediction, per sensor component (a quaternion's
 rotation vector), divided by that component's residual spread on intact runs (the
 sensor noise carried through the re-synchronisation plus what remains of the
 self-model's error), so that its square is 1 on average for the intact robot.
-Detection accumulates each component's square with a one-sided CUSUM,
-``g = max(0, g + z^2 - 1 - drift)``, and raises an alarm when one of them passes
-``margin`` x its own largest value over intact calibration episodes. Diagnosis runs every hypothesis
+Detection watches two statistics of each component's square: a one-sided CUSUM,
+``g = max(0, g + z^2 - 1 - drift)``, which catches a large change at once, and the 40th
+percentile of the last 0.6 s, which catches a steady moderate one (a limp hip) that the
+CUSUM's level, set by the intact robot's short bursts, lets through for over a second.
+An alarm is raised when one of them passes ``margin`` x its own largest value over intact
+calibration episodes. Diagnosis runs every hypothesis
 (intact, each joint lost, limp, locked and weak) from the alarm on, in one batched
 program, and ranks them by the summed statistic over a window: the negative
 log-likelihood of the observations under Gaussian residuals, up to a constant. A
@@ -92,6 +95,18 @@ class DiagnosisConfig:
       against 0.18 s). The levels are maxima over the calibration episodes: from 10
       episodes of a tiny gait they sit too low (40 % false alarms at 2.0, 10 % at 3.0);
       from 30, none.
+    persist_s, persist_quantile: the second detector of every component: the
+      ``persist_quantile`` quantile of its squared normalised residual over the last
+      ``persist_s`` seconds, alarming at ``margin`` x its largest value over the
+      calibration episodes (0 s: CUSUM only). It passes its level only when a
+      ``1 - persist_quantile`` share of the window is raised, so the intact self-model's
+      short bursts with noise (6-17 control steps of up to 15 sigma in a hip encoder),
+      which set the CUSUM's level, do not reach it, while a limp joint's steady excess
+      does. On the noisy episodes of six seeds (each 100 intact calibration, 100 intact
+      hold-out and 24 faulty episodes) every fault then alarmed within 1 s (against 142
+      of 144 with the CUSUM alone: two limp front-right hips), at no more false alarms
+      (1 of 600 hold-out episodes either way). 0.6 s and 0.4 from a grid of 0.4-1.0 s x
+      0.2-0.6 (benchmarks/RESULTS.md).
     window_s: seconds after the alarm over which the hypotheses are ranked.
     weak_factor: the motor strength of the "weak" hypotheses.
   """
@@ -103,6 +118,8 @@ class DiagnosisConfig:
   still_factor: float = 3.0
   drift: float = 1.0
   margin: float = 2.0
+  persist_s: float = 0.6
+  persist_quantile: float = 0.4
   window_s: float = 2.0
   weak_factor: float = 0.5
 
@@ -111,7 +128,7 @@ class DiagnosisConfig:
       raise ValueError(f"resync_every must be a whole number >= 1, got {self.resync_every!r}")
     if not (self.drift >= 0 and self.margin >= 1 and self.window_s > 0 and self.weak_factor >= 0
             and min(self.detector_gain, self.bank_gain) >= 0 and self.lock_slack_rad > 0
-            and self.still_factor >= 0):
+            and self.still_factor >= 0 and self.persist_s >= 0 and 0 <= self.persist_quantile <= 1):
       raise ValueError("drift must be >= 0, margin >= 1, window_s > 0, weak_factor >= 0, the gains >= 0, "
                        "lock_slack_rad > 0 and still_factor >= 0")
 
@@ -418,25 +435,31 @@ class Calibration(NamedTuple):
   """What intact episodes set, for one sensor set and noise level."""
 
   scale: np.ndarray  # (components,) residual spread
-  threshold: float  # alarm level of the detector (in units of each component's reach)
+  threshold: float  # alarm level of the detectors (in units of each component's reach)
   use: np.ndarray  # the residual components of this sensor set
   reach: np.ndarray  # (components,) each one's largest CUSUM over the calibration episodes
+  # (components,) each one's largest persistence statistic there (ones: none, persist_steps 0)
+  persist_reach: np.ndarray
+  drift: float  # the CUSUM's drift
+  persist_steps: int  # the persistence statistic's window, control steps (0: off)
+  persist_quantile: float
   # A locked hypothesis' own joint encoder is predicted to within the encoder's noise and
   # the lock's slack (DiagnosisConfig.lock_slack_rad), not the intact spread.
   lock_scale: float
 
 
-def detector(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float,
-             reach: np.ndarray | None = None) -> np.ndarray:
-  """(..., L) the largest of the per-component CUSUMs of squared normalised residuals,
-  each divided by its ``reach`` (its largest value on intact calibration episodes).
+def detector(r: np.ndarray, cal: Calibration) -> np.ndarray:
+  """(..., L) the largest of the per-component detectors, each divided by its reach (its
+  largest value on intact calibration episodes): a CUSUM of the squared normalised
+  residuals and, unless off, their running quantile (:func:`persistence`).
 
-  One CUSUM per sensor component rather than one of their mean: a single broken joint
+  One pair per sensor component rather than one of their mean: a single broken joint
   moves a few components a lot, which a mean over all of them would dilute.
   """
-  g = component_cusums(r, scale, use, drift)
-  if reach is not None:
-    g = g / reach[use][:, None]
+  g = component_cusums(r, cal.scale, cal.use, cal.drift) / cal.reach[cal.use][:, None]
+  if cal.persist_steps:
+    p = persistence(r, cal.scale, cal.use, cal.persist_steps, cal.persist_quantile)
+    g = np.maximum(g, p / cal.persist_reach[cal.use][:, None])
   return np.max(g, axis=-2)
 
 
@@ -446,16 +469,34 @@ def component_cusums(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: f
   return cusum(np.moveaxis(z * z, -1, -2), drift)
 
 
+def persistence(r: np.ndarray, scale: np.ndarray, use: np.ndarray, steps: int, quantile: float) -> np.ndarray:
+  """(..., C, L) per used component, the ``quantile`` of its squared normalised residual
+  over the last ``steps`` control steps (0 until that many have passed)."""
+  z = r[..., use] / scale[use]
+  z2 = np.moveaxis(z * z, -1, -2)  # (..., C, L)
+  out = np.zeros_like(z2)
+  if z2.shape[-1] >= steps:
+    windows = np.lib.stride_tricks.sliding_window_view(z2, steps, axis=-1)  # (..., C, L - steps + 1, steps)
+    for c in range(z2.shape[-2]):  # one component at a time: the windows are steps x the residuals
+      out[..., c, steps - 1:] = np.quantile(windows[..., c, :, :], quantile, axis=-1)
+  return out
+
+
 def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisConfig,
-              encoder_noise_rad: float) -> Calibration:
-  """Scales and threshold from intact-hypothesis residuals (E, L, C) of intact episodes
-  whose encoders had noise ``encoder_noise_rad`` (the sensor's specification)."""
+              encoder_noise_rad: float, control_dt: float) -> Calibration:
+  """Scales and alarm levels from intact-hypothesis residuals (E, L, C) of intact
+  episodes whose encoders had noise ``encoder_noise_rad`` (the sensor's specification)."""
   flat = r_intact.reshape(-1, r_intact.shape[-1])
   scale = np.maximum(np.sqrt(np.mean(flat * flat, 0)), SCALE_FLOOR)
   use = components(robot, sensors)
-  reach = np.ones_like(scale)
+  steps = int(round(cfg.persist_s / control_dt))
+  reach, persist_reach = np.ones_like(scale), np.ones_like(scale)
   reach[use] = np.maximum(component_cusums(r_intact, scale, use, cfg.drift).max(axis=(0, 2)), SCALE_FLOOR)
-  return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach,
+  if steps:
+    p = persistence(r_intact, scale, use, steps, cfg.persist_quantile)
+    persist_reach[use] = np.maximum(p.max(axis=(0, 2)), SCALE_FLOOR)
+  return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach, persist_reach=persist_reach,
+                     drift=cfg.drift, persist_steps=steps, persist_quantile=cfg.persist_quantile,
                      lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad))
 
 

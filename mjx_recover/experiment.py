@@ -382,8 +382,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
     for sensors, r in resid.items():
       i = first[level]
       cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg,
-                                             sensor_noise[level].encoder_rad)
-      alarms[level, sensors] = dg.first_alarm(dg.detector(r, c.scale, c.use, dcfg.drift, c.reach), c.threshold)
+                                             sensor_noise[level].encoder_rad, dt)
+      alarms[level, sensors] = dg.first_alarm(dg.detector(r, c), c.threshold)
       held = alarms[level, sensors][i + calibration:i + episodes] >= 0
       false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
                                                          "alarms": int(held.sum())}
@@ -440,6 +440,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
       })
   settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
               "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
+              "persist_s": dcfg.persist_s, "persist_quantile": dcfg.persist_quantile,
               "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
               "lock_slack_rad": dcfg.lock_slack_rad, "still_factor": dcfg.still_factor,
               "calibration_episodes": calibration, "holdout_episodes": holdout,

@@ -56,6 +56,41 @@ def test_cusum_accumulates_only_above_the_intact_mean():
   assert dg.first_alarm(g, 3.0) == 3 and dg.first_alarm(g, 5.0) == -1
 
 
+def test_the_running_quantile_ignores_a_burst_and_follows_a_steady_excess():
+  z2 = np.zeros(40)
+  z2[5:10] = 100.0  # a burst of 5 steps
+  z2[20:] = 9.0  # a steady excess from step 20
+  p = dg.persistence(np.sqrt(z2)[:, None], np.ones(1), np.arange(1), steps=10, quantile=0.4)[0]
+  np.testing.assert_allclose(p[:20], 0.0)  # 5 of 10 raised: the 40th percentile stays down
+  # 6 of the last 10 raised at step 25: between the 4th and 5th smallest, 0.6 of the way
+  assert p[25] == pytest.approx(0.6 * 9.0) and p[24] == 0.0
+  np.testing.assert_allclose(p[29:], 9.0)
+  np.testing.assert_array_equal(p, [np.quantile(z2[max(0, t - 9):t + 1], 0.4) if t >= 9 else 0.0
+                                    for t in range(40)])
+
+
+def test_a_steady_excess_alarms_where_a_larger_burst_does_not(robot):
+  """The CUSUM's level is set by the intact bursts; the running quantile's is not, so a
+  fault that moves one component a little but for good is found within its window."""
+  rng = np.random.default_rng(0)
+  steps, dt, fault = 120, 0.02, 60
+  r = rng.normal(size=(41, steps, 21))
+  for e in range(40):  # intact: every episode one burst of 8 steps at 12 x, somewhere
+    t = rng.integers(0, steps - 8)
+    r[e, t:t + 8, 0] *= 12.0
+  r[40, fault:, 0] *= 5.0  # the fault: component 0 at 5 x its noise from step 60 on
+  found = {}
+  for persist_s in (0.0, 0.6):
+    dcfg = dg.DiagnosisConfig(persist_s=persist_s)
+    cal = dg.calibrate(r[:30], robot, "all", dcfg, 0.002, dt)
+    alarm = dg.first_alarm(dg.detector(r, cal), cal.threshold)
+    assert np.all(alarm[30:40] == -1), alarm  # hold-out intact episodes
+    found[persist_s] = alarm[40]
+  assert found[0.0] == -1 or found[0.0] > fault + 50  # the CUSUM alone: not within 1 s
+  # the quantile: once 60 % of its 0.6 s (30 steps) window is raised, and within it
+  assert fault + 18 <= found[0.6] <= fault + 30, found
+
+
 def test_a_still_encoder_decides_between_the_kinds_of_fault(robot):
   """The bank's order, then the encoders: a still joint off its stop is locked, one on its
   stop limp; an amputation's cut wires (still zeros) change nothing."""
@@ -123,6 +158,8 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
   levels = result["thresholds"]
   assert len(levels["all"]) == 21 and len(levels["torso"]) == 13 and min(levels["all"]) > 0
   assert levels["all, noise-free"] != levels["all"]
+  persistent = result["persistence_thresholds"]
+  assert len(persistent["all"]) == 21 and len(persistent["torso"]) == 13 and min(persistent["all"]) > 0
   rows = {(r["fault"], r["noise"], r["sensors"]): r for r in result["rows"]}
   assert len(rows) == 8  # 2 faults x (noise, noise-free) x (all, torso)
   for fault in ("lost:1", "lost:5"):
