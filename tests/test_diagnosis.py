@@ -142,18 +142,19 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
   out = tmp_path / "detect"
   proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "detect", "--intact",
                          str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]), "--out", str(out),
-                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "30", "--fault-time", "0.5",
+                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "50", "--fault-time", "0.5",
                          "--diagnosis-window", "0.5"],
                         capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-2000:]
   result = json.loads((out / "summary.json").read_text())["fault_diagnosis"]
   assert len(result["settings"]["hypotheses"]) == 33
   # The seeded intact hold-out stays below threshold. (Re-synchronised every step, the
-  # per-component alarm levels need more than 10 calibration episodes: from 10, 4 of 10
-  # hold-out episodes of this tiny gait alarmed.)
+  # per-component alarm levels are maxima over the calibration episodes and need enough
+  # of them: from 10 episodes of this tiny gait, 4 of 10 hold-out episodes alarmed; with
+  # the persistence detector as well, from 30, 1 of 30; from 50, none.)
   assert result["false_alarms"]["all"]["rate"] == 0.0
   # The noise-free faults are judged against noise-free intact runs: a calibration of their own.
-  assert result["false_alarms"]["all, noise-free"]["episodes"] == 30
+  assert result["false_alarms"]["all, noise-free"]["episodes"] == 50
   # Each residual component its own alarm level: 21 with every sensor, 13 without encoders.
   levels = result["thresholds"]
   assert len(levels["all"]) == 21 and len(levels["torso"]) == 13 and min(levels["all"]) > 0
