@@ -41,7 +41,7 @@ def fitness(ev: ex.Evaluator, x: np.ndarray) -> np.ndarray:
 def interrupted(finished, folder):
   """A copy of a finished CLI run as it stood when stopped after generation 2's checkpoint."""
   shutil.copytree(finished, folder)
-  shutil.rmtree(folder / ck.FOLDER / "intact" / "4")
+  shutil.rmtree(folder / ck.FOLDER / "intact" / str(TINY["generations"]))
   for path in folder.iterdir():
     if path.name not in (cli.RUN_FILE, ck.FOLDER):
       path.unlink()

@@ -5,7 +5,7 @@ test_checkpoint.py.)
 Each case runs ``cli.main`` in this process, with file descriptors 1 and 2 captured (so
 a C library's or JAX's own warnings would count as lines too); one of them also runs as
 ``python -m mjx_recover.run``, to check the exit status a shell sees. A subprocess per
-case cost ~6 s of interpreter start and imports each, 85 s of the suite for 18 cases.
+case cost ~6 s of interpreter start and imports each, ~130 s of the suite for 18 cases.
 """
 
 import shutil
