@@ -17,6 +17,7 @@ noisy runs the hip encoders' residual spread is 12-14 mrad re-synchronised every
 while a broken joint's residual is already 0.1-0.4 rad within a second. Every step is
 where the spread is smallest: on the seeds it was chosen on (2, 4) every noisy fault was
 then detected within 1 s (48 of 48, against 46 every 5 steps); on four others, 94 of 96
+with the CUSUM alone, and 120 of 120 on five seeds with the persistence statistic below
 (benchmarks/RESULTS.md).
 
 A residual is observation minus prediction, per sensor component (a quaternion's as a
@@ -130,7 +131,7 @@ class DiagnosisConfig:
             and min(self.detector_gain, self.bank_gain) >= 0 and self.lock_slack_rad > 0
             and self.still_factor >= 0 and self.persist_s >= 0 and 0 <= self.persist_quantile <= 1):
       raise ValueError("drift must be >= 0, margin >= 1, window_s > 0, weak_factor >= 0, the gains >= 0, "
-                       "lock_slack_rad > 0 and still_factor >= 0")
+                       "lock_slack_rad > 0, still_factor >= 0, persist_s >= 0 and persist_quantile in [0, 1]")
 
 
 def hypotheses(robot: Robot, weak_factor: float = 0.5) -> list[dmg.Damage]:

@@ -125,7 +125,7 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
            f"{settings['window_s']:g} s after the alarm; re-synchronised every {settings['resync_every']} "
            f"control steps; alarm at {settings['margin']:g} x each component's calibration maximum of its "
            f"CUSUM" + (f" or of its {100 * settings['persist_quantile']:g}th percentile over "
-                        f"{settings['persist_s']:g} s" if settings.get("persist_s") else "") + ").", "",
+                        f"{settings['persist_s']:g} s" if settings["persist_s"] else "") + ").", "",
            "False alarms on intact episodes: " + "; ".join(
                f"{s}: {v['alarms']} of {v['episodes']} ({100 * v['rate']:.1f} %)" for s, v in false_alarms.items()),
            "", "| noise | sensors | detected | within 1 s | worst delay (s) | mean delay (s) | top-1 | top-3 |",
