@@ -38,7 +38,8 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "xml": "xml", "seed": "seed", "population": "population", "generations": "generations",
              "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
              "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "upright": "upright",
-             "backend": "backend", "processes": "processes", "scenarios": None, "fault_time": None,
+             "backend": "backend", "processes": "processes", "starts": "starts",
+             "start_noise": "start_noise_deg", "scenarios": None, "fault_time": None,
              "intact_episodes": None, "diagnosis_window": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
              "noise_touch": None, "repertoire": None, "repertoire_bins": None, "repertoire_batch": None,
@@ -97,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
   rep.add_argument("--repertoire-batch", type=int, metavar="N", help="genomes per iteration (default 1024)")
   rep.add_argument("--repertoire-iterations", type=int, metavar="N", help="iterations after the random one "
                                                                           "(default 100)")
+  p.add_argument("--starts", type=int, metavar="N",
+                 help="score every genome from N start poses, the model's own and N-1 perturbed ones, by "
+                      "its mean (default 1, the paper's one start; a chaotic reflex gait can owe its distance "
+                      "to one exact start)")
+  p.add_argument("--start-noise", type=float, metavar="DEG",
+                 help="how far the perturbed starts offset every hinge and the torso yaw (uniform, default 1)")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
   p.add_argument("--overwrite", action="store_true", help="allow --out to hold earlier results")
   p.add_argument("--quick", action="store_true",
@@ -307,8 +314,8 @@ class Work:
     if recovery is not None and calibration is not None:
       phases["detection"], rounds["detection"] = 2 * (scenarios + calibration), 2
     if recovery is not None:
-      phases[recovery] = ex.evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * (
-          cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations
+      phases[recovery] = ex.evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * cfg.starts * (
+          cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations from every start
       rounds[recovery] = cfg.generations + 3
     return cls({k: (n, n * physics_steps) for k, n in phases.items()}, rounds, latency_bound)
 
@@ -383,7 +390,10 @@ def primary() -> bool:
 
 
 def checkpoints(out: pathlib.Path, phase: str, cfg: ex.Config, every: int | None, **meta) -> ck.Checkpoints:
-  return ck.Checkpoints(out, phase, {"phase": phase, "config": cfg.to_dict(), **meta},
+  config = cfg.to_dict()
+  if cfg.starts == 1:  # the start noise is unused, and runs saved before --starts existed still resume
+    del config["starts"], config["start_noise_deg"]
+  return ck.Checkpoints(out, phase, {"phase": phase, "config": config, **meta},
                         every=every or ck.DEFAULT_EVERY)
 
 
@@ -451,7 +461,6 @@ def load_intact(folder: str, cfg: ex.Config) -> tuple[ex.Intact, dict]:
   if intact.genome.shape != (cfg.controller.genome_size,):
     raise rs.ResultsError(f"--intact {path}: genome of {intact.genome.size} weights, expected "
                           f"{cfg.controller.genome_size}")
-  print(f"intact gait from {path}: {intact.distance_x:.3f} m along +X")
   return intact, {"intact": {**summary["intact"], "loaded_from": str(path)}}
 
 
@@ -608,6 +617,9 @@ def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: 
                               "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
 
 
+FRESH_STARTS = 8  # randomised plant starts the recovered controllers are also measured from
+
+
 def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: pathlib.Path, label: str,
                     every=None, stop=None, work=None) -> dict:
   """The plant breaks, detection fires, diagnosis picks a hypothesis, recovery evolves a
@@ -632,30 +644,46 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
                          checkpoints=checkpoints(out, "recovery", cfg, every, damages=[d.name for d in damages]))
     finally:
       bar.close()
-  plant_intact = float(ex.plant_distances(robot, cfg, intact.genome[None], ["intact"], plan.noise, cfg.seed)[0])
+  # Self-model and plant from the same start poses, the GA's (the model's own start, and
+  # with --starts the perturbed ones), each distance their mean; then on the plant from
+  # starts the GA never saw.
+  starts, fresh = ex.start_poses(robot, cfg), ex.fresh_poses(robot, FRESH_STARTS, cfg.seed)
+
+  def on_plant(genomes, damage, poses):
+    """(N, len(poses)) distances of each genome from each pose."""
+    n, m = len(genomes), len(poses)
+    return ex.plant_distances(robot, cfg, np.repeat(genomes, m, 0), [damage] * (n * m), plan.noise, cfg.seed,
+                              poses=np.tile(poses, (n, 1))).reshape(n, m)
+
+  plant_intact = float(on_plant(intact.genome[None], "intact", starts).mean())
+  plant_intact_fresh = float(on_plant(intact.genome[None], "intact", fresh).mean())
   rows = []
   for r in seen:
     runs = range(cfg.recovery_runs) if r["detected"] else [None]
     if r["detected"]:
       s = found.index(r)
-      genomes = rec.genomes[s]
-      on_plant = ex.plant_distances(robot, cfg, genomes, [r["true_damage"]] * len(genomes), plan.noise, cfg.seed)
+      on_starts = on_plant(rec.genomes[s], r["true_damage"], starts).mean(1)
+      on_fresh = on_plant(rec.genomes[s], r["true_damage"], fresh).mean(1)
     for k in runs:
       row = {"damage": r["fault"], "run": k, "detected": r["detected"],
              "detection_delay_s": r["detection_delay_s"], "diagnosis": r["diagnosis"],
-             "diagnosed_correctly": r["diagnosed_correctly"], "model_distance_x": None, "plant_distance_x": None,
-             "transfer_ratio": None, "recovery_ratio": None}
+             "diagnosed_correctly": r["diagnosed_correctly"], "starts": cfg.starts, "model_distance_x": None,
+             "plant_distance_x": None, "transfer_ratio": None, "recovery_ratio": None,
+             "plant_distance_x_new_starts": None, "recovery_ratio_new_starts": None}
       if k is not None:
-        model = float(rec.distance_x[s, k])
-        row.update(model_distance_x=model, plant_distance_x=float(on_plant[k]),
-                   transfer_ratio=float(on_plant[k] / model) if model else None,
-                   recovery_ratio=float(on_plant[k] / plant_intact))
+        model = float(rec.start_distance_x[s, k].mean())
+        row.update(model_distance_x=model, plant_distance_x=float(on_starts[k]),
+                   transfer_ratio=float(on_starts[k] / model) if model else None,
+                   recovery_ratio=float(on_starts[k] / plant_intact),
+                   plant_distance_x_new_starts=float(on_fresh[k]),
+                   recovery_ratio_new_starts=float(on_fresh[k] / plant_intact_fresh))
       rows.append(row)
-  table = report.closed_loop_markdown(rows, plant_intact, intact.distance_x)
+  table = report.closed_loop_markdown(rows, plant_intact, intact.distance_x, plant_intact_fresh)
   print(table)
   if primary():
     rs.write_text(out / "closed_loop.md", table)
   return {"closed_loop": rows, "closed_loop_plant_intact_distance_x": plant_intact,
+          "closed_loop_plant_intact_distance_x_new_starts": plant_intact_fresh,
           "fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms, "rows": res.rows}}
 
 
@@ -874,6 +902,7 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     rp.load(pathlib.Path(args.repertoire) / "repertoire.npz")  # a missing or bad one fails before any work
   if args.intact and args.experiment == "intact":
     raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")
+  loaded = load_intact(args.intact, cfg) if args.intact else None  # a bad one fails before any folder
   summary = {"experiment": args.experiment, "device": device_info(), "versions": versions(),
              "backend": ex.resolve_backend(cfg.backend), "config": cfg.to_dict()}
   if args.resume:
@@ -908,8 +937,9 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
                  None if closed or bound else det.calibration + det.holdout,  # upper bound: no detection
                  latency_bound)
   print(work.text())
-  if args.intact:
-    intact, part = load_intact(args.intact, cfg)
+  if loaded:
+    intact, part = loaded
+    print(f"intact gait from {args.intact}: {intact.distance_x:.3f} m along +X")
   else:
     intact, part = run_intact(robot, cfg, out, args.checkpoint_every, stop, work)
   summary.update(part)

@@ -50,10 +50,17 @@ class Config:
   backend: str = "auto"
   processes: int = 0  # C MuJoCo pool size; 0: one per core
   unroll: int = 1  # MJX: control steps per compiled loop iteration (a speed knob)
+  # Start poses each genome is scored from: 1 is the paper's one start; with more, the
+  # fitness is the mean over that start and ``starts - 1`` perturbed ones (every hinge and
+  # the torso yaw offset by up to ``start_noise_deg``, fixed for the whole evolution), so
+  # that a gait cannot owe its fitness to one exact initial state (a chaotic reflex gait
+  # can: the closed loop's transfer to the plant).
+  starts: int = 1
+  start_noise_deg: float = 1.0
 
   def __post_init__(self):
     for name in ("population", "generations", "runs", "recovery_runs", "chunk", "control_substeps",
-                 "processes", "unroll"):
+                 "processes", "unroll", "starts"):
       value = getattr(self, name)
       if not isinstance(value, int) or isinstance(value, bool):
         raise ValueError(f"{name} must be an integer, got {value!r}")
@@ -61,11 +68,13 @@ class Config:
       raise ValueError(f"population must be at least 2 (the GA needs two parents), got {self.population}")
     if self.generations < 1:
       raise ValueError(f"generations must be at least 1, got {self.generations}")
-    for name in ("runs", "recovery_runs", "chunk", "unroll"):
+    for name in ("runs", "recovery_runs", "chunk", "unroll", "starts"):
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
     if not self.episode_seconds > 0:
       raise ValueError(f"episode_seconds must be positive, got {self.episode_seconds}")
+    if not (isinstance(self.start_noise_deg, (int, float)) and 0 <= self.start_noise_deg < 90):
+      raise ValueError(f"start_noise_deg must be a number of degrees in [0, 90), got {self.start_noise_deg!r}")
     if not 0 <= self.crossover_rate <= 1 or not 0 <= self.mutation_rate <= 1:
       raise ValueError("crossover_rate and mutation_rate must lie in [0, 1]")
     if self.recovery_init not in RECOVERY_INITS:

@@ -203,12 +203,17 @@ def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Sc
   Args:
     robot: the robot.
     damage: what broke.
-    qpos: (nq,) initial pose instead of the model's (for perturbed starts).
+    qpos: (nq,) initial pose instead of the model's (for perturbed starts); a locked
+      joint keeps its lock angle.
   """
   m = damaged_mj_model(robot, damage)
   d = mujoco.MjData(m)
   if qpos is not None:
     d.qpos[:] = qpos
+    for fault in damage.faults:
+      if fault.kind == "locked":
+        adr = robot.joint_qpos[fault.joint - 1]
+        d.qpos[adr] = m.qpos0[adr]
   mujoco.mj_forward(m, d)
   fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in FIELDS}
   data0 = mjx.put_data(m, d, device=jax.local_devices()[0])

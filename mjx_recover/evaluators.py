@@ -34,6 +34,20 @@ def score(kind: str, traj: ro.Trajectory, baseline: Optional[jax.Array], upright
   return jax.vmap(functools.partial(fit.fitness, kind, upright=upright))(traj, baseline)
 
 
+def over_starts(starts: int, genomes, baseline, xp=jnp):
+  """Genomes (S, ..., G) and baseline (S, ...) repeated for each scenario's ``starts``
+  start poses (scenarios of :func:`mjx_recover.experiment.start_scenarios`, damage-major)."""
+  if starts == 1:
+    return genomes, baseline
+  return xp.repeat(genomes, starts, axis=0), None if baseline is None else xp.repeat(baseline, starts, axis=0)
+
+
+def mean_over_starts(starts: int, f: jax.Array) -> jax.Array:
+  """Fitness (S x starts, ...) as (S, ...): the mean over each scenario's start poses (a
+  rollout that diverged from any of them leaves its genome's fitness non-finite)."""
+  return f if starts == 1 else f.reshape((-1, starts) + f.shape[1:]).mean(1)
+
+
 class _Programs:
   """What both evaluators share: the robot, settings, compile bookkeeping."""
 
@@ -210,7 +224,10 @@ class Evaluator(_Programs):
 
   def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array
                ) -> jax.Array:
-    return score(self.kind, self._rollouts(scenarios, genomes), baseline, self.cfg.upright)
+    """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses."""
+    genomes, baseline = over_starts(self.cfg.starts, genomes, baseline)
+    f = score(self.kind, self._rollouts(scenarios, genomes), baseline, self.cfg.upright)
+    return mean_over_starts(self.cfg.starts, f)
 
   def _init_states(self, keys: jax.Array, scenarios: dmg.Scenario, baseline: Optional[jax.Array],
                    seed_genome: Optional[jax.Array]) -> tuple[ga.GAState, jax.Array]:
@@ -274,8 +291,9 @@ class PoolEvaluator(_Programs):
     self._score = jax.jit(functools.partial(score, kind, upright=cfg.upright))
 
   def _fitness(self, scenarios, baseline, genomes) -> jax.Array:
-    traj = self.pool.rollouts(scenarios, np.asarray(genomes))
-    return self._score(traj, baseline)
+    genomes, baseline = over_starts(self.cfg.starts, np.asarray(genomes), baseline, np)
+    traj = self.pool.rollouts(scenarios, genomes)
+    return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
 
   def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True):
     """Compiles the GA's programs (the rollouts need none)."""

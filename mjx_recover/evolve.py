@@ -70,7 +70,7 @@ def run_keys(seed: int, scenarios: int, runs: int, stream: int) -> jax.Array:
 
 def evolution_rollouts(cfg: Config, scenarios: int, runs: int) -> int:
   """Rollouts of one :func:`evolve`: the initial populations, then the offspring of every generation."""
-  return scenarios * runs * (cfg.population + cfg.generations * cfg.ga.offspring)
+  return scenarios * runs * cfg.starts * (cfg.population + cfg.generations * cfg.ga.offspring)
 
 
 def chunk_length(generations: int, chunk: int) -> int:
@@ -143,7 +143,8 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
   Args:
     ev: the evaluator (:class:`Evaluator` or :class:`PoolEvaluator`); its fitness kind
       decides what is maximised.
-    scenarios: stacked scenarios, leading axis S.
+    scenarios: stacked scenarios, leading axis S x ``cfg.starts`` (each scenario from every
+      start pose: :func:`mjx_recover.experiment.start_scenarios`).
     keys: (S, R) PRNG keys, one per run.
     baseline: (S, samples, 2) baseline per scenario, for recovery fitness.
     seed_genome: (G,) genome placed in every initial population (recovery_init "intact"),
@@ -164,7 +165,7 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
   keys = ev.place(keys)
   length = chunk_length(cfg.generations, cfg.chunk)
   s, r = keys.shape
-  per_gen_steps = s * r * cfg.ga.offspring * ev.physics_steps
+  per_gen_steps = s * r * cfg.starts * cfg.ga.offspring * ev.physics_steps
 
   restored = None
   if checkpoints is not None:
@@ -184,7 +185,7 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
     f0 = np.asarray(f0)
     history = [Stats(np.zeros((0, s, r), np.float32), np.zeros((0, s, r), np.float32),
                      np.zeros((0, s, r), np.int32))]
-    env_steps = s * r * cfg.population * ev.physics_steps
+    env_steps = s * r * cfg.starts * cfg.population * ev.physics_steps
   else:
     states = ev.place(ga.GAState(population=jnp.asarray(restored.population),
                                  fitness=jnp.asarray(restored.fitness),

@@ -25,6 +25,31 @@ from mjx_recover.evolve import (EvolveResult, Interrupted, Progress, Stats, ask_
 from mjx_recover.robot import Robot
 
 
+def start_poses(robot: Robot, cfg: Config) -> np.ndarray:
+  """(cfg.starts, nq) the poses every genome is scored from: the model's own, then
+  ``starts - 1`` with every hinge and the torso yaw offset by up to ``start_noise_deg``
+  (drawn from the seed; one set for every scenario, run and generation)."""
+  from mjx_recover import detection
+  rng = np.random.default_rng([cfg.seed, 0x57A7])
+  jitter = detection.DetectionConfig(joint_noise_deg=cfg.start_noise_deg, yaw_noise_deg=cfg.start_noise_deg)
+  poses = [np.array(robot.mj_model.qpos0)] + [detection.perturbed_pose(robot, rng, jitter)
+                                              for _ in range(cfg.starts - 1)]
+  return np.stack(poses)
+
+
+def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
+  """The (S x starts) scenarios the GA scores on, damage-major: each damage from every
+  pose of :func:`start_poses` (the first is the damage's own start, as in the paper)."""
+  poses = start_poses(robot, cfg)
+  return dmg.stack([dmg.scenario(robot, d, qpos=None if k == 0 else q)
+                    for d in damages for k, q in enumerate(poses)])
+
+
+def by_start(tree, starts: int):
+  """Arrays (S x starts, ...) of :func:`start_scenarios` as (S, starts, ...)."""
+  return jax.tree.map(lambda a: a.reshape((-1, starts) + a.shape[1:]), tree)
+
+
 class IntactResult(NamedTuple):
   genome: np.ndarray  # (G,) best controller
   distance_x: float
@@ -45,19 +70,21 @@ def evolve_intact(robot: Robot, cfg: Config, progress=None, checkpoints=None, sh
   """
   ev = evaluator or make_evaluator(robot, cfg, "distance_x")
   try:
-    sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+    sc = start_scenarios(robot, cfg, [dmg.INTACT])
     res = evolve(ev, sc, run_keys(cfg.seed, 1, cfg.runs, stream=0), progress=progress,
                  checkpoints=checkpoints, should_stop=should_stop)
     genomes, fitness = best_of(res.states)
     r = int(np.argmax(fitness[0]))
     genome = genomes[0, r]
-    traj = jax.tree.map(lambda a: a[0], ev.simulate(sc, genome[None]))
+    # The baseline is the gait from the model's own start (the first), as in the paper.
+    traj = jax.tree.map(lambda a: a[0], ev.simulate(jax.tree.map(lambda a: a[:1], sc), genome[None]))
   finally:
     if evaluator is None:
       ev.close()
   return IntactResult(
       genome=genome,
-      distance_x=float(fitness[0, r]),
+      # With several starts the GA's fitness is their mean; the gait's distance is its own start's.
+      distance_x=float(fitness[0, r]) if cfg.starts == 1 else float(traj.displacement[0]),
       initial_best_distance_x=float(np.max(res.initial_fitness[0, r])),
       trajectory=traj,
       baseline_xy=traj.relative_xy,
@@ -100,10 +127,13 @@ class RecoveryResult(NamedTuple):
     genomes: (S, R, G) best recovered controller of every run.
     error: (S, R) its re-simulated trajectory's error to the baseline (m; the paper's
       fitness); the GA's own value is ``-evolve.history.best[-1]``.
-    recovered: trajectories of those controllers on their damaged bodies, (S, R, ...).
+    recovered: trajectories of those controllers on their damaged bodies from the damage's
+      own start, (S, R, ...).
     unadapted: the intact controller on each damaged body, (S, ...).
     evolve: the GA's result (history best is -error).
     compile_s: all compilation of this experiment.
+    start_distance_x: (S, R, starts) distance along +X of each recovered controller from
+      every start pose the GA scored it from (:func:`start_poses`; the first is ``distance_x``).
   """
 
   damages: list
@@ -113,6 +143,7 @@ class RecoveryResult(NamedTuple):
   unadapted: ro.Trajectory
   evolve: EvolveResult
   compile_s: float
+  start_distance_x: Optional[np.ndarray] = None  # (S, R, starts) from every start pose of the GA
 
   @property
   def distance_x(self) -> np.ndarray:
@@ -146,7 +177,7 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   ev = evaluator or make_evaluator(robot, cfg, "recovery")
   compile_before = ev.compile_s
   try:
-    sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+    sc = start_scenarios(robot, cfg, damages)
     s = len(damages)
     baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
     seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
@@ -154,12 +185,16 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
                  seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop)
     genomes, fitness = best_of(res.states)
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
-    # ones as one more run: one program (one compilation) instead of two shapes.
+    # ones as one more run: one program (one compilation) instead of two shapes. Every
+    # start pose is re-simulated; the damage's own (the first) is the reported one.
     extra = [] if unadapted is not None else [np.broadcast_to(intact.genome, (s, 1) + intact.genome.shape)]
-    both = ev.simulate(sc, np.concatenate([genomes, *extra], 1))
-    recovered = jax.tree.map(lambda a: a[:, :genomes.shape[1]], both)
+    both = by_start(ev.simulate(sc, np.repeat(np.concatenate([genomes, *extra], 1), cfg.starts, 0)),
+                    cfg.starts)
+    runs = genomes.shape[1]
+    recovered = jax.tree.map(lambda a: a[:, 0, :runs], both)
+    start_distance_x = np.moveaxis(np.asarray(both.displacement[:, :, :runs, 0]), 1, 2)
     if unadapted is None:
-      unadapted = jax.tree.map(lambda a: a[:, -1], both)
+      unadapted = jax.tree.map(lambda a: a[:, 0, -1], both)
   finally:
     if evaluator is None:
       ev.close()
@@ -169,7 +204,8 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   # that depends on the batch shape; equal on the C backend).
   error = np.asarray(fit.trajectory_error(recovered, jnp.asarray(intact.baseline_xy)))
   return RecoveryResult(damages=list(damages), genomes=genomes, error=error, recovered=recovered,
-                        unadapted=unadapted, evolve=res, compile_s=ev.compile_s - compile_before)
+                        unadapted=unadapted, evolve=res, compile_s=ev.compile_s - compile_before,
+                        start_distance_x=start_distance_x)
 
 
 def amputations(robot: Robot) -> list:
@@ -204,6 +240,8 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
         "std_distance_x": float(np.std(d)),
         "recovery_ratio": float(np.mean(d) / intact.distance_x),
         "run_distances_x": d.tolist(),
+        # The mean over every start pose the GA scored on (the same as mean_distance_x with one).
+        "mean_distance_x_over_starts": None if rec.start_distance_x is None else float(np.mean(rec.start_distance_x[i])),
         "mean_trajectory_error": float(np.mean(rec.error[i])),
         # Is it still a gait: the paper's fitness sees only the torso's (x, y).
         "upright_fraction": float(np.mean(rec.recovered.upright_fraction[i])),
@@ -243,11 +281,12 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
   ev = evaluator or make_evaluator(robot, cfg, "distance_x")
   compile_before = ev.compile_s
   try:
-    sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+    sc = start_scenarios(robot, cfg, damages)
     res = evolve(ev, sc, run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2),
                  progress=progress, checkpoints=checkpoints, should_stop=should_stop)
     genomes, _ = best_of(res.states)
-    distance = ev.simulate(sc, genomes).displacement[..., 0]
+    own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
+    distance = ev.simulate(own, genomes).displacement[..., 0]
   finally:
     if evaluator is None:
       ev.close()
@@ -454,24 +493,33 @@ def _calibration_name(level: str, sensors: str) -> str:
   return sensors if level == "noise" else f"{sensors}, {level}"
 
 
-def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: list, noise, seed: int = 0
-                    ) -> np.ndarray:
+def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: list, noise, seed: int = 0,
+                    poses: Optional[np.ndarray] = None) -> np.ndarray:
   """(N,) distance along +X of each genome (N, G) on the plant, damaged from the start.
 
   ``damages`` are damage texts (``"lost:5"``, ``"locked:4:12.5"``, ``"intact"``), one per
-  genome; a locked joint starts at its angle. C MuJoCo, the sensors' ``noise`` on the
-  controller's touch input, the episode of ``cfg``; distances from the true state.
+  genome; ``poses`` (N, nq) their start poses (default the model's); a locked joint
+  starts at its angle. C MuJoCo, the sensors' ``noise`` on the controller's touch input,
+  the episode of ``cfg``; distances from the true state.
   """
   from mjx_recover import plant as pl
   rng = np.random.default_rng(seed)
   out = []
-  for genome, text in zip(genomes, damages):
+  for i, (genome, text) in enumerate(zip(genomes, damages)):
     damage = dmg.parse(text, robot)
     fault = damage.faults[0] if damage.faults else None
-    q0 = np.array(robot.mj_model.qpos0)
+    q0 = np.array(robot.mj_model.qpos0 if poses is None else poses[i])
     if fault is not None and fault.kind == "locked":
       q0[robot.joint_qpos[fault.joint - 1]] = np.radians(fault.value)
     log = pl.run(robot, genome, cfg.controller, cfg.episode, fault, 0.0, noise, rng, start_qpos=q0)
     x = robot.root_qpos[0]
     out.append(log.true_qpos[-1, x] - log.true_qpos[0, x])
   return np.array(out)
+
+
+def fresh_poses(robot: Robot, count: int, seed: int) -> np.ndarray:
+  """(count, nq) randomised starts the GA never saw (every hinge and the torso yaw
+  within 1 degree, as the plant's episodes of :func:`diagnose` start)."""
+  from mjx_recover import detection
+  rng = np.random.default_rng([seed, 0xF5E5])
+  return np.stack([detection.perturbed_pose(robot, rng, detection.DetectionConfig()) for _ in range(count)])

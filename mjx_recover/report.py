@@ -143,7 +143,8 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
   return "\n".join(lines) + "\n"
 
 
-def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: float) -> str:
+def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: float,
+                         plant_intact_new: float) -> str:
   """One row per damage: detection, diagnosis, and the recovered controllers in the
   self-model and on the plant (mean +- std over runs)."""
   def stat(key, group, pct=False):
@@ -153,11 +154,18 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
     m, s = float(np.mean(vals)), float(np.std(vals))
     return f"{100 * m:.1f} %" if pct else f"{m:.3f} ± {s:.3f}"
 
-  lines = [f"Closed loop: intact gait {model_intact:.3f} m in the self-model, {plant_intact:.3f} m on the plant. "
-           "Recovery evolved in the self-model built from the diagnosis; the same controllers then run on the "
-           "genuinely damaged plant.", "",
-           "| damage | detected | delay (s) | diagnosis | self-model (m) | plant (m) | transfer | recovery ratio |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+  starts = rows[0]["starts"] if rows else 1
+  where = ("from the model's own start" if starts == 1 else
+           f"each the mean over the {starts} start poses the GA scored on (the model's own and {starts - 1} perturbed)")
+  lines = [f"Closed loop: intact gait {model_intact:.3f} m in the self-model, {plant_intact:.3f} m on the plant "
+           f"({plant_intact_new:.3f} m from new starts). Recovery evolved in the self-model built from the "
+           "diagnosis; the same controllers then run on the genuinely damaged plant. Self-model and plant "
+           f"distances {where}; transfer = plant / self-model. New starts: the plant from "
+           "randomised starts the GA never saw (every hinge and the torso yaw within 1 degree), against the "
+           "intact gait from the same starts.", "",
+           "| damage | detected | delay (s) | diagnosis | self-model (m) | plant (m) | transfer | recovery ratio "
+           "| plant, new starts (m) | recovery ratio, new starts |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for damage in dict.fromkeys(r["damage"] for r in rows):
     group = [r for r in rows if r["damage"] == damage]
     first = group[0]
@@ -166,5 +174,6 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
         first["diagnosis"] + (" (right)" if first["diagnosed_correctly"] else " (wrong)"))
     lines.append(f"| {damage} | {'yes' if first['detected'] else 'no'} | {delay} | {diag} | "
                  f"{stat('model_distance_x', group)} | {stat('plant_distance_x', group)} | "
-                 f"{stat('transfer_ratio', group)} | {stat('recovery_ratio', group, pct=True)} |")
+                 f"{stat('transfer_ratio', group)} | {stat('recovery_ratio', group, pct=True)} | "
+                 f"{stat('plant_distance_x_new_starts', group)} | {stat('recovery_ratio_new_starts', group, pct=True)} |")
   return "\n".join(lines) + "\n"

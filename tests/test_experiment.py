@@ -126,3 +126,30 @@ def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():
   far = traj._replace(xy=traj.xy.at[-1].add(jnp.array([0.0, 3.0])))
   assert float(fit.fitness("recovery", far, baseline, upright=True)) == pytest.approx(-(0.9 + 3.0), abs=1e-5)
   assert float(fit.fitness("distance_x", traj)) == float(fit.fitness("distance_x", traj, upright=True))
+
+
+def test_several_starts_score_each_genome_by_its_mean_over_them(robot, tiny_cfg):
+  """With ``starts`` 3 the GA's fitness of a genome is the mean of its distances from the
+  damage's own start and two perturbed ones (a locked joint at its lock angle in each);
+  the perturbed poses come from the seed."""
+  cfg = tiny_cfg.replace(starts=3)
+  damages = [dmg.INTACT, dmg.parse("locked:4:-20", robot)]
+  poses = ex.start_poses(robot, cfg)
+  np.testing.assert_array_equal(poses[0], robot.mj_model.qpos0)
+  hinge = np.degrees(poses[1:, robot.joint_qpos] - robot.mj_model.qpos0[robot.joint_qpos])
+  assert 0 < np.abs(hinge).max() <= cfg.start_noise_deg
+  np.testing.assert_array_equal(ex.start_poses(robot, cfg.replace(seed=0)), poses)
+  assert not np.array_equal(ex.start_poses(robot, cfg.replace(seed=1)), poses)
+  sc = ex.start_scenarios(robot, cfg, damages)
+  qpos = np.asarray(sc.data0.qpos)  # (2 damages x 3 starts, nq)
+  np.testing.assert_allclose(qpos[:3, robot.joint_qpos], poses[:, robot.joint_qpos], atol=1e-6)
+  np.testing.assert_allclose(qpos[3:, robot.joint_qpos[3]], np.radians(-20.0), atol=1e-6)
+  genomes = np.asarray(jax.random.uniform(jax.random.key(3), (2, 1, 3, 32), minval=-1, maxval=1))
+  with ex.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
+    f = np.asarray(ev._fitness(sc, None, genomes))  # (2, 1, 3)
+    each = np.stack([np.asarray(ev.pool.rollouts(jax.tree.map(lambda a: a[i:i + 1], sc),
+                                                 genomes[i // 3][None]).displacement[0, ..., 0])
+                     for i in range(6)])  # (6, 1, 3): every start of every damage on its own
+  each = each.reshape(2, 3, 1, 3)
+  assert np.abs(each[:, 1:] - each[:, :1]).max() > 1e-4  # the starts lead somewhere else
+  np.testing.assert_allclose(f, each.mean(1), rtol=1e-5, atol=1e-6)
