@@ -25,16 +25,21 @@ from mjx_recover.evolve import (EvolveResult, Interrupted, Progress, Stats, ask_
 from mjx_recover.robot import Robot
 
 
+def perturbed_poses(robot: Robot, count: int, degrees: float, seed: list[int]) -> np.ndarray:
+  """(count, nq) the model's pose with every hinge and the torso yaw offset by up to
+  ``degrees`` (uniform), from the random stream ``seed``."""
+  from mjx_recover import detection
+  rng = np.random.default_rng(seed)
+  jitter = detection.DetectionConfig(joint_noise_deg=degrees, yaw_noise_deg=degrees)
+  return np.array([detection.perturbed_pose(robot, rng, jitter) for _ in range(count)]).reshape(count, robot.mj_model.nq)
+
+
 def start_poses(robot: Robot, cfg: Config) -> np.ndarray:
   """(cfg.starts, nq) the poses every genome is scored from: the model's own, then
   ``starts - 1`` with every hinge and the torso yaw offset by up to ``start_noise_deg``
   (drawn from the seed; one set for every scenario, run and generation)."""
-  from mjx_recover import detection
-  rng = np.random.default_rng([cfg.seed, 0x57A7])
-  jitter = detection.DetectionConfig(joint_noise_deg=cfg.start_noise_deg, yaw_noise_deg=cfg.start_noise_deg)
-  poses = [np.array(robot.mj_model.qpos0)] + [detection.perturbed_pose(robot, rng, jitter)
-                                              for _ in range(cfg.starts - 1)]
-  return np.stack(poses)
+  return np.concatenate([robot.mj_model.qpos0[None],
+                         perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg, [cfg.seed, 0x57A7])])
 
 
 def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
@@ -56,7 +61,7 @@ class IntactResult(NamedTuple):
   initial_best_distance_x: float
   trajectory: ro.Trajectory  # of the best genome, touch recorded, host arrays
   baseline_xy: np.ndarray  # (samples, 2) relative to the start: the "intention"
-  run_distances: np.ndarray  # (R,) best distance of every run
+  run_distances: np.ndarray  # (R,) best fitness of every run (with several starts, its mean over them)
   evolve: EvolveResult
   compile_s: float  # all compilation of this experiment, the final re-simulation's included
 
@@ -520,6 +525,4 @@ def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: lis
 def fresh_poses(robot: Robot, count: int, seed: int) -> np.ndarray:
   """(count, nq) randomised starts the GA never saw (every hinge and the torso yaw
   within 1 degree, as the plant's episodes of :func:`diagnose` start)."""
-  from mjx_recover import detection
-  rng = np.random.default_rng([seed, 0xF5E5])
-  return np.stack([detection.perturbed_pose(robot, rng, detection.DetectionConfig()) for _ in range(count)])
+  return perturbed_poses(robot, count, 1.0, [seed, 0xF5E5])
