@@ -894,6 +894,9 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
                                              for k in ("bins", "batch", "iterations")):
     raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
                      "--experiment repertoire")
+  if args.experiment in ("detect", "repertoire") and (cfg.starts != 1 or args.start_noise is not None):
+    raise ValueError(f"--starts and --start-noise go with the experiments that evolve; --experiment "
+                     f"{args.experiment} evolves nothing")
   rcfg = repertoire_config(args) if args.experiment == "repertoire" else None
   if (cfg.recovery_init == "repertoire") != bool(args.repertoire):
     raise ValueError("--recovery-init repertoire and --repertoire DIR go together")

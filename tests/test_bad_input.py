@@ -54,6 +54,8 @@ CASES = {
     "missing intact gait": (lambda t: ["--experiment", "recover", "--damage", "5", "--intact", str(t / "nowhere")],
                             "no readable intact gait there"),
     "starts 0": (lambda t: ["--starts", "0"], "starts must be at least 1"),
+    "starts where nothing evolves": (lambda t: ["--experiment", "detect", "--starts", "4"],
+                                     "--experiment detect evolves nothing"),
     "negative start noise": (lambda t: ["--start-noise", "-1"], "start_noise_deg must be a number of degrees"),
     "checkpoint interval 0": (lambda t: ["--checkpoint-every", "0"], "--checkpoint-every must be at least 1"),
     "process id alone": (lambda t: ["--process-id", "0"], "missing --coordinator, --num-processes"),
