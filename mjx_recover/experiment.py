@@ -148,7 +148,7 @@ class RecoveryResult(NamedTuple):
   unadapted: ro.Trajectory
   evolve: EvolveResult
   compile_s: float
-  start_distance_x: Optional[np.ndarray] = None  # (S, R, starts) from every start pose of the GA
+  start_distance_x: np.ndarray
 
   @property
   def distance_x(self) -> np.ndarray:
@@ -246,7 +246,7 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
         "recovery_ratio": float(np.mean(d) / intact.distance_x),
         "run_distances_x": d.tolist(),
         # The mean over every start pose the GA scored on (the same as mean_distance_x with one).
-        "mean_distance_x_over_starts": None if rec.start_distance_x is None else float(np.mean(rec.start_distance_x[i])),
+        "mean_distance_x_over_starts": float(np.mean(rec.start_distance_x[i])),
         "mean_trajectory_error": float(np.mean(rec.error[i])),
         # Is it still a gait: the paper's fitness sees only the torso's (x, y).
         "upright_fraction": float(np.mean(rec.recovered.upright_fraction[i])),
