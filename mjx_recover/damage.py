@@ -172,8 +172,9 @@ def damaged_mj_model(robot: Robot, damage: Damage) -> mujoco.MjModel:
       if not lo <= angle <= hi:
         raise DamageError(f"locked:{fault.joint}: {fault.value:g} deg is outside the joint's range "
                           f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
+      # Not qpos0, which is the joint's reference angle (its body's rotation is measured
+      # from it): the episode starts at the angle instead (start_pose).
       m.jnt_range[jid] = (angle - LOCK_WIDTH, angle + LOCK_WIDTH)
-      m.qpos0[robot.joint_qpos[fault.joint - 1]] = angle
       dead(fault.joint)
     elif fault.kind == "weak":
       a = robot.actuator_ids[fault.joint - 1]
@@ -197,6 +198,16 @@ def touch_mask(robot: Robot, damage: Damage) -> np.ndarray:
   return mask
 
 
+def start_pose(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> np.ndarray:
+  """(nq,) the pose a damaged body's episode starts from: ``qpos`` (default the model's),
+  with every locked joint at its lock angle."""
+  q = np.array(robot.mj_model.qpos0 if qpos is None else qpos, np.float64)
+  for fault in damage.faults:
+    if fault.kind == "locked" and fault.value is not None:
+      q[robot.joint_qpos[fault.joint - 1]] = math.radians(fault.value)
+  return q
+
+
 def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Scenario:
   """The field values that make the intact model into the damaged one.
 
@@ -208,12 +219,7 @@ def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Sc
   """
   m = damaged_mj_model(robot, damage)
   d = mujoco.MjData(m)
-  if qpos is not None:
-    d.qpos[:] = qpos
-    for fault in damage.faults:
-      if fault.kind == "locked":
-        adr = robot.joint_qpos[fault.joint - 1]
-        d.qpos[adr] = m.qpos0[adr]
+  d.qpos[:] = start_pose(robot, damage, qpos)
   mujoco.mj_forward(m, d)
   fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in FIELDS}
   data0 = mjx.put_data(m, d, device=jax.local_devices()[0])

@@ -513,9 +513,7 @@ def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: lis
   for i, (genome, text) in enumerate(zip(genomes, damages)):
     damage = dmg.parse(text, robot)
     fault = damage.faults[0] if damage.faults else None
-    q0 = np.array(robot.mj_model.qpos0 if poses is None else poses[i])
-    if fault is not None and fault.kind == "locked":
-      q0[robot.joint_qpos[fault.joint - 1]] = np.radians(fault.value)
+    q0 = dmg.start_pose(robot, damage, None if poses is None else poses[i])
     log = pl.run(robot, genome, cfg.controller, cfg.episode, fault, 0.0, noise, rng, start_qpos=q0)
     x = robot.root_qpos[0]
     out.append(log.true_qpos[-1, x] - log.true_qpos[0, x])

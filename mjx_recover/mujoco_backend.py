@@ -24,7 +24,8 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
             controller: ctl.ControllerConfig, episode: EpisodeConfig,
             touch_mask: Optional[np.ndarray] = None, record_touch: bool = False,
             data: Optional[mujoco.MjData] = None,
-            on_control_step: Optional[Callable[[int, mujoco.MjData], None]] = None) -> Trajectory:
+            on_control_step: Optional[Callable[[int, mujoco.MjData], None]] = None,
+            qpos: Optional[np.ndarray] = None) -> Trajectory:
   """Runs one closed-loop episode in C MuJoCo.
 
   Args:
@@ -36,12 +37,17 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
     data: scratch MjData to reuse (reset here); a new one if None.
     on_control_step: called as ``f(k, data)`` before control step k and after the last
       (k = steps), e.g. to render frames.
+    qpos: (nq,) the pose it starts from at rest (default the model's ``qpos0``; a
+      scenario's is ``scenario.data0.qpos``). Not carried in ``qpos0``: a hinge's
+      ``qpos0`` is its reference angle, from which its body's rotation is measured.
 
   Returns:
     The trajectory, NumPy arrays, float64.
   """
   d = data if data is not None else mujoco.MjData(model)
   mujoco.mj_resetData(model, d)
+  if qpos is not None:
+    d.qpos[:] = qpos
   mujoco.mj_forward(model, d)
   steps = episode.control_steps(model.opt.timestep)
   per_sample = steps // episode.samples
@@ -93,16 +99,15 @@ def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
                     finite=np.bool_(finite), up=up)
 
 
-def scenario_model(base: mujoco.MjModel, fields: dict, qpos: np.ndarray) -> mujoco.MjModel:
+def scenario_model(base: mujoco.MjModel, fields: dict) -> mujoco.MjModel:
   """A copy of ``base`` with one scenario's field values (those the MJX model gets).
 
   The fields already hold what ``mj_setConst`` derived for the damaged body, so no
-  recompute is needed; ``qpos`` is the scenario's initial pose.
+  recompute is needed; the scenario's initial pose goes to :func:`rollout` (``qpos``).
   """
   m = copy.deepcopy(base)
   for name, value in fields.items():
     getattr(m, name)[...] = np.asarray(value, np.float64).reshape(getattr(m, name).shape)
-  m.qpos0[:] = qpos
   return m
 
 
@@ -124,11 +129,11 @@ def _run_block(task) -> list[Trajectory]:
   key, fields, qpos, mask, genomes, record_touch = task
   w = _WORKER
   if key not in w["models"]:
-    m = scenario_model(w["model"], fields, qpos)
+    m = scenario_model(w["model"], fields)
     w["models"] = {key: (m, mujoco.MjData(m))}  # one scenario at a time is enough
   m, d = w["models"][key]
   return [rollout(m, g, layout=w["layout"], controller=w["controller"], episode=w["episode"],
-                  touch_mask=mask, record_touch=record_touch, data=d) for g in genomes]
+                  touch_mask=mask, record_touch=record_touch, data=d, qpos=qpos) for g in genomes]
 
 
 class Pool:

@@ -41,7 +41,7 @@ def frames(robot: Robot, damage: dmg.Damage, genome: np.ndarray, controller, epi
     camera: a camera of the MJCF (default the torso-tracking ``track``); -1 for the free camera.
   """
   sc = dmg.scenario(robot, damage)
-  m = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  m = mb.scenario_model(robot.mj_model, sc.fields)
   m.geom_rgba[:] = dmg.damaged_mj_model(robot, damage).geom_rgba  # lost geoms transparent
   try:
     renderer = mujoco.Renderer(m, height, width)
@@ -62,7 +62,7 @@ def frames(robot: Robot, damage: dmg.Damage, genome: np.ndarray, controller, epi
 
   try:
     mb.rollout(m, genome, layout=Layout.of(robot), controller=controller, episode=episode,
-               touch_mask=sc.touch_mask, on_control_step=capture)
+               touch_mask=sc.touch_mask, on_control_step=capture, qpos=np.asarray(sc.data0.qpos))
   finally:
     renderer.close()
   return np.stack(out)

@@ -22,9 +22,9 @@ def c_distance(robot, damage: str, genome) -> float:
   """Distance along +X of ``genome`` on the damaged body, re-simulated in C MuJoCo."""
   cfg = ex.Config(**TINY)
   sc = dmg.scenario(robot, dmg.parse(damage, robot))
-  m = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  m = mb.scenario_model(robot.mj_model, sc.fields)
   traj = mb.rollout(m, genome, layout=Layout.of(robot), controller=cfg.controller,
-                    episode=cfg.episode, touch_mask=sc.touch_mask)
+                    episode=cfg.episode, touch_mask=sc.touch_mask, qpos=np.asarray(sc.data0.qpos))
   return float(traj.displacement[0])
 
 

@@ -105,3 +105,43 @@ def test_weak_limp_locked_fields(robot):
   np.testing.assert_allclose(sc.fields["jnt_range"][jid], np.radians(30) + np.array([-1e-3, 1e-3]), atol=1e-6)
   assert float(sc.data0.qpos[robot.joint_qpos[7]]) == pytest.approx(np.radians(30), abs=1e-6)
   np.testing.assert_array_equal(sc.touch_mask, [1, 1, 1, 1])
+
+
+def test_a_locked_joint_holds_its_body_at_the_lock_angle(robot):
+  """A seized joint's body sits where its angle puts it, in every C model that simulates
+  it: the scenario's start, the C backend's scenario model (started from the scenario's
+  pose, also a perturbed one) and the plant's seized model. A hinge's ``qpos0`` is its
+  reference angle, so a lock or a start carried in ``qpos0`` would turn the leg back to
+  the reference pose while its encoder read the angle (it did, before 2026-12-15)."""
+  import mujoco
+
+  from mjx_recover import experiment as ex
+  from mjx_recover import mujoco_backend as mb
+  from mjx_recover import plant as pl
+  from mjx_recover.rollout import EpisodeConfig, Layout
+
+  def posed(model, qpos):
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_forward(model, d)
+    return d.xpos.copy()
+
+  damage = dmg.parse("locked:4:-20", robot)
+  pose = dmg.start_pose(robot, damage)
+  assert pose[robot.joint_qpos[3]] == pytest.approx(np.radians(-20))
+  want = posed(robot.mj_model, pose)
+  assert np.abs(want - posed(robot.mj_model, robot.mj_model.qpos0)).max() > 0.02  # the angle moves the leg
+  sc = dmg.scenario(robot, damage)
+  np.testing.assert_allclose(np.asarray(sc.data0.xpos), want, atol=1e-6)
+  fields = {k: np.asarray(v) for k, v in sc.fields.items()}
+  np.testing.assert_allclose(posed(mb.scenario_model(robot.mj_model, fields), np.asarray(sc.data0.qpos)), want,
+                             atol=1e-6)
+  np.testing.assert_allclose(posed(pl.faulty_model(robot, dmg.Fault("locked", 4), np.radians(-20)), pose), want,
+                             atol=1e-9)
+  # A C backend episode from a perturbed pose starts with the body in that pose.
+  perturbed = ex.perturbed_poses(robot, 1, 5.0, [0])[0]
+  seen = []
+  mb.rollout(robot.mj_model, np.zeros(32), layout=Layout.of(robot), controller=ex.Config().controller,
+             episode=EpisodeConfig(seconds=2.0), qpos=perturbed,
+             on_control_step=lambda k, d: seen.append(d.xpos.copy()) if k == 0 else None)
+  np.testing.assert_allclose(seen[0], posed(robot.mj_model, perturbed), atol=1e-9)

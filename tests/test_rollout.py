@@ -77,8 +77,8 @@ def test_uprightness_of_a_standing_and_an_upside_down_robot(robot):
   flipped[robot.root_qpos[2]] = 0.3
   flipped[robot.root_qpos[3:7]] = [0, 1, 0, 0]  # half a turn about the torso's x axis
   sc = dmg.scenario(robot, dmg.INTACT, qpos=flipped)
-  m = mb.scenario_model(robot.mj_model, sc.fields, np.asarray(sc.data0.qpos))
+  m = mb.scenario_model(robot.mj_model, sc.fields)
   upside_down = mb.rollout(m, np.zeros(32), layout=Layout.of(robot), controller=cfg.controller,
-                           episode=cfg.episode)
+                           episode=cfg.episode, qpos=np.asarray(sc.data0.qpos))
   assert upside_down.upright_fraction == 0.0 and upside_down.upside_down
   assert upside_down.up.max() < -0.9
