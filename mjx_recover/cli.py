@@ -39,7 +39,8 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
              "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "upright": "upright",
              "backend": "backend", "processes": "processes", "starts": "starts",
-             "start_noise": "start_noise_deg", "scenarios": None, "fault_time": None,
+             "start_noise": "start_noise_deg", "resample_starts": "resample_starts",
+             "scenarios": None, "fault_time": None,
              "intact_episodes": None, "diagnosis_window": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
              "noise_touch": None, "repertoire": None, "repertoire_bins": None, "repertoire_batch": None,
@@ -104,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                       "to one exact start)")
   p.add_argument("--start-noise", type=float, metavar="DEG",
                  help="how far the perturbed starts offset every hinge and the torso yaw (uniform, default 1)")
+  p.add_argument("--resample-starts", action="store_true", default=None,
+                 help="with --starts: draw the perturbed starts afresh every generation and score the survivors "
+                      "again with the offspring (twice the rollouts), so no fixed set of starts is over-fitted")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
   p.add_argument("--overwrite", action="store_true", help="allow --out to hold earlier results")
   p.add_argument("--quick", action="store_true",
@@ -393,6 +397,8 @@ def checkpoints(out: pathlib.Path, phase: str, cfg: ex.Config, every: int | None
   config = cfg.to_dict()
   if cfg.starts == 1:  # the start noise is unused, and runs saved before --starts existed still resume
     del config["starts"], config["start_noise_deg"]
+  if not cfg.resample_starts:  # so do runs saved before --resample-starts existed
+    del config["resample_starts"]
   return ck.Checkpoints(out, phase, {"phase": phase, "config": config, **meta},
                         every=every or ck.DEFAULT_EVERY)
 
@@ -645,8 +651,8 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
     finally:
       bar.close()
   # Self-model and plant from the same start poses, the GA's (the model's own start, and
-  # with --starts the perturbed ones), each distance their mean; then on the plant from
-  # starts the GA never saw.
+  # with --starts the perturbed ones: with --resample-starts those of generation 0), each
+  # distance their mean; then on the plant from starts the GA never saw.
   starts, fresh = ex.start_poses(robot, cfg), ex.fresh_poses(robot, FRESH_STARTS, cfg.seed)
 
   def on_plant(genomes, damage, poses):
@@ -667,7 +673,8 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
     for k in runs:
       row = {"damage": r["fault"], "run": k, "detected": r["detected"],
              "detection_delay_s": r["detection_delay_s"], "diagnosis": r["diagnosis"],
-             "diagnosed_correctly": r["diagnosed_correctly"], "starts": cfg.starts, "model_distance_x": None,
+             "diagnosed_correctly": r["diagnosed_correctly"], "starts": cfg.starts,
+             "resample_starts": cfg.resample_starts, "model_distance_x": None,
              "plant_distance_x": None, "transfer_ratio": None, "recovery_ratio": None,
              "plant_distance_x_new_starts": None, "recovery_ratio_new_starts": None}
       if k is not None:
@@ -894,9 +901,10 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
                                              for k in ("bins", "batch", "iterations")):
     raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
                      "--experiment repertoire")
-  if args.experiment in ("detect", "repertoire") and (cfg.starts != 1 or args.start_noise is not None):
-    raise ValueError(f"--starts and --start-noise go with the experiments that evolve; --experiment "
-                     f"{args.experiment} evolves nothing")
+  if args.experiment in ("detect", "repertoire") and (cfg.starts != 1 or args.start_noise is not None
+                                                     or cfg.resample_starts):
+    raise ValueError(f"--starts, --start-noise and --resample-starts go with the experiments that evolve; "
+                     f"--experiment {args.experiment} evolves nothing")
   rcfg = repertoire_config(args) if args.experiment == "repertoire" else None
   if (cfg.recovery_init == "repertoire") != bool(args.repertoire):
     raise ValueError("--recovery-init repertoire and --repertoire DIR go together")

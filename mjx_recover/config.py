@@ -57,6 +57,10 @@ class Config:
   # can: the closed loop's transfer to the plant).
   starts: int = 1
   start_noise_deg: float = 1.0
+  # With several starts: the perturbed ones are drawn afresh every generation and the
+  # survivors are scored again with the offspring, so no fixed set of starts can be
+  # over-fitted (twice the rollouts of a generation: population instead of offspring).
+  resample_starts: bool = False
 
   def __post_init__(self):
     for name in ("population", "generations", "runs", "recovery_runs", "chunk", "control_substeps",
@@ -75,6 +79,11 @@ class Config:
       raise ValueError(f"episode_seconds must be positive, got {self.episode_seconds}")
     if not (isinstance(self.start_noise_deg, (int, float)) and 0 <= self.start_noise_deg < 90):
       raise ValueError(f"start_noise_deg must be a number of degrees in [0, 90), got {self.start_noise_deg!r}")
+    if not isinstance(self.resample_starts, bool):
+      raise ValueError(f"resample_starts must be true or false, got {self.resample_starts!r}")
+    if self.resample_starts and self.starts < 2:
+      raise ValueError("resample_starts draws the perturbed starts afresh every generation: "
+                       "it needs starts of 2 or more")
     if not 0 <= self.crossover_rate <= 1 or not 0 <= self.mutation_rate <= 1:
       raise ValueError("crossover_rate and mutation_rate must lie in [0, 1]")
     if self.recovery_init not in RECOVERY_INITS:

@@ -15,6 +15,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
 
 from mjx_recover import damage as dmg
 from mjx_recover import fitness as fit
@@ -22,7 +23,7 @@ from mjx_recover import ga
 from mjx_recover import programs
 from mjx_recover import rollout as ro
 from mjx_recover.config import Config, resolve_backend
-from mjx_recover.evolve import Stats, ask_all, initial_populations, tell_all
+from mjx_recover.evolve import Stats, ask_all, initial_populations, tell_all, tell_rescored
 from mjx_recover.robot import Robot, description_for
 
 
@@ -46,6 +47,12 @@ def mean_over_starts(starts: int, f: jax.Array) -> jax.Array:
   """Fitness (S x starts, ...) as (S, ...): the mean over each scenario's start poses (a
   rollout that diverged from any of them leaves its genome's fitness non-finite)."""
   return f if starts == 1 else f.reshape((-1, starts) + f.shape[1:]).mean(1)
+
+
+def restarted(scenarios: dmg.Scenario, qpos) -> dmg.Scenario:
+  """Scenarios (S leading) that start from poses ``qpos`` (S, nq) at rest instead of their
+  own (``resample_starts``); the rest of ``data0`` is stale until forward-computed."""
+  return scenarios._replace(data0=scenarios.data0.replace(qpos=jnp.asarray(qpos, scenarios.data0.qpos.dtype)))
 
 
 class _Programs:
@@ -176,9 +183,13 @@ class Evaluator(_Programs):
         return exe
     return super()._compile(fn, args, static)
 
-  def _rollouts(self, scenarios: dmg.Scenario, genomes: jax.Array, record_touch: bool = False
-                ) -> ro.Trajectory:
-    """Trajectories of genomes (S, ..., G) on scenarios (S leading): (S, ...) batched."""
+  def _rollouts(self, scenarios: dmg.Scenario, genomes: jax.Array, record_touch: bool = False,
+                forward: bool = False) -> ro.Trajectory:
+    """Trajectories of genomes (S, ..., G) on scenarios (S leading): (S, ...) batched.
+
+    ``forward``: the start states are forward-computed in the program first (scenarios
+    :func:`restarted` from new poses; MJX-Warp always does this).
+    """
     run = functools.partial(ro.rollout, layout=self.layout, controller=self.cfg.controller,
                             episode=self.cfg.episode, timestep=self.timestep,
                             record_touch=record_touch, unroll=self.cfg.unroll)
@@ -196,7 +207,8 @@ class Evaluator(_Programs):
     else:
       def one_scenario(sc: dmg.Scenario, x: jax.Array) -> ro.Trajectory:
         m = dmg.apply(self.model, sc.fields)
-        return jax.vmap(lambda genome: run(m, sc.data0, genome, touch_mask=sc.touch_mask))(x)
+        d0 = mjx.forward(m, sc.data0) if forward else sc.data0
+        return jax.vmap(lambda genome: run(m, d0, genome, touch_mask=sc.touch_mask))(x)
 
       traj = jax.vmap(one_scenario)(scenarios, flat)
     return jax.tree.map(lambda a: a[:, :n].reshape((s,) + batch + a.shape[2:]), traj)
@@ -222,11 +234,15 @@ class Evaluator(_Programs):
     traj = jax.vmap(one)(*worlds, flat.reshape(s * n, -1))
     return jax.tree.map(lambda a: a.reshape((s, n) + a.shape[1:]), traj)
 
-  def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array
-               ) -> jax.Array:
-    """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses."""
+  def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array,
+               qpos: Optional[jax.Array] = None) -> jax.Array:
+    """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses
+    (those of ``qpos`` (S x starts, nq) when given)."""
     genomes, baseline = over_starts(self.cfg.starts, genomes, baseline)
-    f = score(self.kind, self._rollouts(scenarios, genomes), baseline, self.cfg.upright)
+    if qpos is not None:
+      scenarios = restarted(scenarios, qpos)
+    traj = self._rollouts(scenarios, genomes, forward=qpos is not None)
+    f = score(self.kind, traj, baseline, self.cfg.upright)
     return mean_over_starts(self.cfg.starts, f)
 
   def _init_states(self, keys: jax.Array, scenarios: dmg.Scenario, baseline: Optional[jax.Array],
@@ -237,14 +253,20 @@ class Evaluator(_Programs):
     return ga.GAState(population=pop, fitness=f, key=k_next), f
 
   def _evolve_chunk(self, states: ga.GAState, scenarios: dmg.Scenario, baseline, params: ga.GAParams,
-                    length: int) -> tuple[ga.GAState, Stats]:
-    def generation(states, _):
+                    qpos: Optional[jax.Array], length: int) -> tuple[ga.GAState, Stats]:
+    """``length`` generations; ``qpos`` (length, S x starts, nq): each one's start poses,
+    from which survivors and offspring are scored together (None: offspring only)."""
+    def generation(states, q):
       offspring, states = ask_all(states, params, self.cfg.ga)
-      return tell_all(states, offspring, self._fitness(scenarios, baseline, offspring))
+      if q is None:
+        return tell_all(states, offspring, self._fitness(scenarios, baseline, offspring))
+      both = jnp.concatenate([states.population, offspring], axis=-2)
+      return tell_all(*tell_rescored(states, offspring, self._fitness(scenarios, baseline, both, q)))
 
-    return jax.lax.scan(generation, states, None, length=length)
+    return jax.lax.scan(generation, states, qpos, length=length)
 
-  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True):
+  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
+              qpos=None):
     """Compiles the programs :meth:`start` and :meth:`advance` will run."""
     abstract = jax.eval_shape(self._init, keys, scenarios, baseline, seed_genome)[0]
     if self.mesh is not None:
@@ -252,15 +274,15 @@ class Evaluator(_Programs):
                               abstract)
     if initial:
       self.compiled(self._init, keys, scenarios, baseline, seed_genome)
-    self.compiled(self._evolve, abstract, scenarios, baseline, params, length=length)
+    self.compiled(self._evolve, abstract, scenarios, baseline, params, qpos, length=length)
 
   def start(self, keys, scenarios, baseline, seed_genome) -> tuple[ga.GAState, jax.Array]:
     return self.compiled(self._init, keys, scenarios, baseline, seed_genome)(
         keys, scenarios, baseline, seed_genome)
 
-  def advance(self, states, scenarios, baseline, params, length: int) -> tuple[ga.GAState, Stats]:
-    exe = self.compiled(self._evolve, states, scenarios, baseline, params, length=length)
-    states, stats = exe(states, scenarios, baseline, params)
+  def advance(self, states, scenarios, baseline, params, length: int, qpos=None) -> tuple[ga.GAState, Stats]:
+    exe = self.compiled(self._evolve, states, scenarios, baseline, params, qpos, length=length)
+    states, stats = exe(states, scenarios, baseline, params, qpos)
     return states, jax.tree.map(np.asarray, stats)
 
   def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
@@ -290,12 +312,13 @@ class PoolEvaluator(_Programs):
     self._tell = jax.jit(tell_all)
     self._score = jax.jit(functools.partial(score, kind, upright=cfg.upright))
 
-  def _fitness(self, scenarios, baseline, genomes) -> jax.Array:
+  def _fitness(self, scenarios, baseline, genomes, qpos=None) -> jax.Array:
     genomes, baseline = over_starts(self.cfg.starts, np.asarray(genomes), baseline, np)
-    traj = self.pool.rollouts(scenarios, genomes)
+    traj = self.pool.rollouts(scenarios if qpos is None else restarted(scenarios, qpos), genomes)
     return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
 
-  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True):
+  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
+              qpos=None):
     """Compiles the GA's programs (the rollouts need none)."""
     pop, k_next = jax.eval_shape(self._initial, keys, seed_genome)
     states = ga.GAState(pop, jax.ShapeDtypeStruct(pop.shape[:-1], jnp.float32), k_next)
@@ -310,11 +333,16 @@ class PoolEvaluator(_Programs):
     f = ga.sanitize(self._fitness(scenarios, baseline, pop))
     return ga.GAState(population=pop, fitness=f, key=k_next), f
 
-  def advance(self, states, scenarios, baseline, params, length: int) -> tuple[ga.GAState, Stats]:
+  def advance(self, states, scenarios, baseline, params, length: int, qpos=None) -> tuple[ga.GAState, Stats]:
     history = []
-    for _ in range(length):
+    for i in range(length):
       offspring, states = self.compiled(self._ask, states, params)(states, params)
-      f = jnp.asarray(self._fitness(scenarios, baseline, offspring), jnp.float32)
+      if qpos is None:
+        f = jnp.asarray(self._fitness(scenarios, baseline, offspring), jnp.float32)
+      else:
+        both = np.concatenate([np.asarray(states.population), np.asarray(offspring)], axis=-2)
+        states, _, f = tell_rescored(states, offspring, jnp.asarray(self._fitness(scenarios, baseline, both, qpos[i]),
+                                                                    jnp.float32))
       states, stats = self.compiled(self._tell, states, offspring, f)(states, offspring, f)
       history.append(jax.tree.map(np.asarray, stats))
     return states, Stats(*(np.stack(x) for x in zip(*history)))

@@ -45,6 +45,20 @@ def tell_all(states: ga.GAState, offspring: jax.Array, f: jax.Array) -> tuple[ga
   return states, Stats(best=jnp.max(states.fitness, -1), mean=mean, diverged=jnp.sum(~jnp.isfinite(f), -1))
 
 
+def scored_per_generation(cfg: Config) -> int:
+  """Genomes of a run scored each generation: the offspring, or with ``resample_starts``
+  the whole population (the survivors again, from the generation's new starts)."""
+  return cfg.population if cfg.resample_starts else cfg.ga.offspring
+
+
+def tell_rescored(states: ga.GAState, offspring: jax.Array, f: jax.Array
+                  ) -> tuple[ga.GAState, jax.Array, jax.Array]:
+  """The arguments of :func:`tell_all` when survivors and offspring were scored together
+  (``resample_starts``): ``f`` (S, R, P) replaces the survivors' fitness."""
+  k = states.population.shape[-2]
+  return states._replace(fitness=ga.sanitize(jnp.asarray(f[..., :k], jnp.float32))), offspring, f[..., k:]
+
+
 def initial_populations(keys: jax.Array, gcfg: ga.GAConfig, seed_genome: Optional[jax.Array]
                         ) -> tuple[jax.Array, jax.Array]:
   """Random populations (S, R, P, G) from (S, R) keys, and the keys that follow.
@@ -69,8 +83,8 @@ def run_keys(seed: int, scenarios: int, runs: int, stream: int) -> jax.Array:
 
 
 def evolution_rollouts(cfg: Config, scenarios: int, runs: int) -> int:
-  """Rollouts of one :func:`evolve`: the initial populations, then the offspring of every generation."""
-  return scenarios * runs * cfg.starts * (cfg.population + cfg.generations * cfg.ga.offspring)
+  """Rollouts of one :func:`evolve`: the initial populations, then every generation's scored genomes."""
+  return scenarios * runs * cfg.starts * (cfg.population + cfg.generations * scored_per_generation(cfg))
 
 
 def chunk_length(generations: int, chunk: int) -> int:
@@ -134,8 +148,8 @@ def _snapshot_like(cfg: Config, keys: jax.Array, baseline) -> Snapshot:
 
 def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
            progress: Optional[Callable[[Progress], None]] = None, checkpoints=None,
-           should_stop: Optional[Callable[[], bool]] = None, params: Optional[ga.GAParams] = None
-           ) -> EvolveResult:
+           should_stop: Optional[Callable[[], bool]] = None, params: Optional[ga.GAParams] = None,
+           restarts: Optional[Callable[[int], np.ndarray]] = None) -> EvolveResult:
   """Evolves every (scenario, run) for ``cfg.generations``; host-side driver.
 
   Impure: it times, calls ``progress`` after every chunk, and blocks on the device.
@@ -156,8 +170,13 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
     should_stop: polled after every chunk; when true, a checkpoint is written and
       :class:`Interrupted` raised.
     params: GA rates instead of the config's (traced: no recompilation).
+    restarts: with ``cfg.resample_starts``, the start poses (S x starts, nq) of a generation
+      (1, 2, ...; the initial population is scored on ``scenarios`` as they are):
+      :func:`mjx_recover.experiment.generation_starts`.
   """
   cfg = ev.cfg
+  if (restarts is None) == cfg.resample_starts:
+    raise ValueError("resample_starts needs the generations' start poses (restarts), and only it takes them")
   sc = ev.place(jax.tree.map(jnp.asarray, scenarios))
   base = None if baseline is None else ev.place(jnp.asarray(baseline, jnp.float32))
   seed = None if seed_genome is None else ev.place(jnp.asarray(seed_genome))
@@ -165,7 +184,13 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
   keys = ev.place(keys)
   length = chunk_length(cfg.generations, cfg.chunk)
   s, r = keys.shape
-  per_gen_steps = s * r * cfg.starts * cfg.ga.offspring * ev.physics_steps
+  per_gen_steps = s * r * cfg.starts * scored_per_generation(cfg) * ev.physics_steps
+
+  def chunk_starts(first: int):
+    """(length, S x starts, nq) start poses of generations first .. first + length - 1, or None."""
+    if restarts is None:
+      return None
+    return ev.place(jnp.asarray(np.stack([restarts(g) for g in range(first, first + length)]), jnp.float32))
 
   restored = None
   if checkpoints is not None:
@@ -177,7 +202,7 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
   compile_before = ev.compile_s
   done = 0 if restored is None else restored.generation
   if done < cfg.generations:
-    ev.prepare(keys, sc, base, seed, params, length, initial=restored is None)
+    ev.prepare(keys, sc, base, seed, params, length, initial=restored is None, qpos=chunk_starts(done + 1))
   compile_s = ev.compile_s - compile_before
   t_run = time.perf_counter()
   if restored is None:
@@ -210,7 +235,7 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
         save()
       raise Interrupted(done if checkpoints is not None else 0, cfg.generations)
     t = time.perf_counter()
-    states, stats = ev.advance(states, sc, base, params, length)
+    states, stats = ev.advance(states, sc, base, params, length, qpos=chunk_starts(done + 1))
     history.append(stats)
     done += length
     env_steps += per_gen_steps * length

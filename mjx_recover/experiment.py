@@ -34,12 +34,14 @@ def perturbed_poses(robot: Robot, count: int, degrees: float, seed: list[int]) -
   return np.array([detection.perturbed_pose(robot, rng, jitter) for _ in range(count)]).reshape(count, robot.mj_model.nq)
 
 
-def start_poses(robot: Robot, cfg: Config) -> np.ndarray:
+def start_poses(robot: Robot, cfg: Config, generation: int = 0) -> np.ndarray:
   """(cfg.starts, nq) the poses every genome is scored from: the model's own, then
   ``starts - 1`` with every hinge and the torso yaw offset by up to ``start_noise_deg``
-  (drawn from the seed; one set for every scenario, run and generation)."""
+  (drawn from the seed; one set for every scenario and run, and for every generation
+  unless ``resample_starts``, which draws generation g's from the seed and g)."""
+  stream = [cfg.seed, 0x57A7] + ([generation] if generation else [])
   return np.concatenate([robot.mj_model.qpos0[None],
-                         perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg, [cfg.seed, 0x57A7])])
+                         perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg, stream)])
 
 
 def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
@@ -48,6 +50,27 @@ def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
   poses = start_poses(robot, cfg)
   return dmg.stack([dmg.scenario(robot, d, qpos=None if k == 0 else q)
                     for d in damages for k, q in enumerate(poses)])
+
+
+def generation_starts(robot: Robot, cfg: Config, damages: list):
+  """With ``resample_starts``, :func:`evolve`'s ``restarts``: generation g's (S x starts, nq)
+  start poses, laid out as :func:`start_scenarios` (each damage's own first; a locked
+  joint at its lock angle in every one); None without."""
+  if not cfg.resample_starts:
+    return None
+  own = np.stack([dmg.start_pose(robot, d) for d in damages])  # (S, nq)
+  locked = np.zeros(own.shape, bool)
+  for i, d in enumerate(damages):
+    for fault in d.faults:
+      if fault.kind == "locked":
+        locked[i, robot.joint_qpos[fault.joint - 1]] = True
+
+  def at(generation: int) -> np.ndarray:
+    q = np.where(locked[:, None], own[:, None], start_poses(robot, cfg, generation)[None])
+    q[:, 0] = own
+    return q.reshape(-1, own.shape[-1]).astype(np.float32)
+
+  return at
 
 
 def by_start(tree, starts: int):
@@ -77,7 +100,8 @@ def evolve_intact(robot: Robot, cfg: Config, progress=None, checkpoints=None, sh
   try:
     sc = start_scenarios(robot, cfg, [dmg.INTACT])
     res = evolve(ev, sc, run_keys(cfg.seed, 1, cfg.runs, stream=0), progress=progress,
-                 checkpoints=checkpoints, should_stop=should_stop)
+                 checkpoints=checkpoints, should_stop=should_stop,
+                 restarts=generation_starts(robot, cfg, [dmg.INTACT]))
     genomes, fitness = best_of(res.states)
     r = int(np.argmax(fitness[0]))
     genome = genomes[0, r]
@@ -187,7 +211,8 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
     seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
     res = evolve(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
-                 seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop)
+                 seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
+                 restarts=generation_starts(robot, cfg, damages))
     genomes, fitness = best_of(res.states)
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
     # ones as one more run: one program (one compilation) instead of two shapes. Every
@@ -288,7 +313,8 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
   try:
     sc = start_scenarios(robot, cfg, damages)
     res = evolve(ev, sc, run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2),
-                 progress=progress, checkpoints=checkpoints, should_stop=should_stop)
+                 progress=progress, checkpoints=checkpoints, should_stop=should_stop,
+                 restarts=generation_starts(robot, cfg, damages))
     genomes, _ = best_of(res.states)
     own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
     distance = ev.simulate(own, genomes).displacement[..., 0]

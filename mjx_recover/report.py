@@ -156,7 +156,10 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
 
   starts = rows[0]["starts"] if rows else 1
   where = ("from the model's own start" if starts == 1 else
-           f"each the mean over the {starts} start poses the GA scored on (the model's own and {starts - 1} perturbed)")
+           f"each the mean over the {starts} start poses the GA scored on (the model's own and {starts - 1} perturbed)"
+           if not rows[0].get("resample_starts") else
+           f"each the mean over the model's own start and the {starts - 1} perturbed ones the GA scored its first "
+           f"population on (it drew {starts - 1} new ones every generation)")
   lines = [f"Closed loop: intact gait {model_intact:.3f} m in the self-model, {plant_intact:.3f} m on the plant "
            f"({plant_intact_new:.3f} m from new starts). Recovery evolved in the self-model built from the "
            "diagnosis; the same controllers then run on the genuinely damaged plant. Self-model and plant "

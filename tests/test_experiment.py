@@ -153,3 +153,40 @@ def test_several_starts_score_each_genome_by_its_mean_over_them(robot, tiny_cfg)
   each = each.reshape(2, 3, 1, 3)
   assert np.abs(each[:, 1:] - each[:, :1]).max() > 1e-4  # the starts lead somewhere else
   np.testing.assert_allclose(f, each.mean(1), rtol=1e-5, atol=1e-6)
+
+
+def test_resampled_starts_score_every_genome_again_from_each_generations_poses(robot, tiny_cfg):
+  """With ``resample_starts`` generation g draws its own perturbed starts (the damage's own
+  start, and a locked joint's angle, stay) and scores survivors with offspring: after the
+  last generation every genome's fitness is its mean from that generation's poses. A
+  restarted scenario is the scenario built from that pose, in C and (forward-computed) MJX."""
+  from mujoco import mjx
+  from mjx_recover.evaluators import restarted
+  cfg = tiny_cfg.replace(population=4, generations=2, chunk=1, starts=2, resample_starts=True)
+  damages = [dmg.INTACT, dmg.parse("locked:4:-20", robot)]
+  at = ex.generation_starts(robot, cfg, damages)
+  sc = ex.start_scenarios(robot, cfg, damages)
+  np.testing.assert_allclose(at(0), np.asarray(sc.data0.qpos), atol=1e-6)
+  np.testing.assert_array_equal(at(1)[::2], at(2)[::2])  # each damage's own start
+  assert np.abs(at(1)[1::2] - at(2)[1::2]).max() > 1e-3
+  np.testing.assert_allclose(at(2)[2:, robot.joint_qpos[3]], np.radians(-20.0), atol=1e-6)
+  built = dmg.stack([dmg.scenario(robot, damages[i // 2], qpos=q.astype(np.float64)) for i, q in enumerate(at(2))])
+  m = mjx.put_model(robot.mj_model)
+
+  @jax.jit
+  def forward(sc):
+    return jax.vmap(lambda f, d: mjx.forward(dmg.apply(m, f), d))(sc.fields, sc.data0)
+
+  mine, theirs = forward(restarted(sc, at(2))), built.data0
+  for name in ("qpos", "xpos", "sensordata"):
+    np.testing.assert_allclose(getattr(mine, name), getattr(theirs, name), atol=1e-5, err_msg=name)
+  with ex.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
+    res = ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0), restarts=at)
+    pop = np.asarray(res.states.population)  # (2, 1, 4, G)
+    again = np.asarray(ev._fitness(built, None, pop))
+    first = np.asarray(ev._fitness(sc, None, pop))
+  np.testing.assert_allclose(np.asarray(res.states.fitness), again, rtol=1e-5, atol=1e-6)
+  assert np.abs(again - first).max() > 1e-4  # generation 2's starts are not generation 0's
+  assert res.env_steps == ex.evolution_rollouts(cfg, 2, 1) * cfg.episode.physics_steps(robot.timestep)
+  with pytest.raises(ValueError, match="restarts"):
+    ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0))
