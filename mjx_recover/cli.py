@@ -39,7 +39,7 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "runs": "runs", "episode_seconds": "episode_seconds", "chunk": "chunk",
              "recovery_runs": "recovery_runs", "recovery_init": "recovery_init", "upright": "upright",
              "backend": "backend", "processes": "processes", "starts": "starts",
-             "start_noise": "start_noise_deg", "resample_starts": "resample_starts",
+             "start_noise": "start_noise_deg", "resample_starts": "resample_starts", "lock_noise": "lock_noise_deg",
              "scenarios": None, "fault_time": None,
              "intact_episodes": None, "diagnosis_window": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
@@ -108,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--resample-starts", action="store_true", default=None,
                  help="with --starts: draw the perturbed starts afresh every generation and score the survivors "
                       "again with the offspring (twice the rollouts), so no fixed set of starts is over-fitted")
+  p.add_argument("--lock-noise", type=float, metavar="DEG",
+                 help="with --starts: each perturbed start seizes a locked joint at its angle plus an offset "
+                      "within DEG (default 0), so a recovery cannot rely on the diagnosed angle being exact")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
   p.add_argument("--overwrite", action="store_true", help="allow --out to hold earlier results")
   p.add_argument("--quick", action="store_true",
@@ -397,8 +400,9 @@ def checkpoints(out: pathlib.Path, phase: str, cfg: ex.Config, every: int | None
   config = cfg.to_dict()
   if cfg.starts == 1:  # the start noise is unused, and runs saved before --starts existed still resume
     del config["starts"], config["start_noise_deg"]
-  if not cfg.resample_starts:  # so do runs saved before --resample-starts existed
-    del config["resample_starts"]
+  for key, off in (("resample_starts", False), ("lock_noise_deg", 0.0)):
+    if config[key] == off:  # so do runs saved before these existed
+      del config[key]
   return ck.Checkpoints(out, phase, {"phase": phase, "config": config, **meta},
                         every=every or ck.DEFAULT_EVERY)
 
@@ -674,7 +678,8 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
       row = {"damage": r["fault"], "run": k, "detected": r["detected"],
              "detection_delay_s": r["detection_delay_s"], "diagnosis": r["diagnosis"],
              "diagnosed_correctly": r["diagnosed_correctly"], "starts": cfg.starts,
-             "resample_starts": cfg.resample_starts, "model_distance_x": None,
+             "resample_starts": cfg.resample_starts, "lock_noise_deg": cfg.lock_noise_deg,
+             "model_distance_x": None,
              "plant_distance_x": None, "transfer_ratio": None, "recovery_ratio": None,
              "plant_distance_x_new_starts": None, "recovery_ratio_new_starts": None}
       if k is not None:
@@ -902,9 +907,9 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
                      "--experiment repertoire")
   if args.experiment in ("detect", "repertoire") and (cfg.starts != 1 or args.start_noise is not None
-                                                     or cfg.resample_starts):
-    raise ValueError(f"--starts, --start-noise and --resample-starts go with the experiments that evolve; "
-                     f"--experiment {args.experiment} evolves nothing")
+                                                     or cfg.resample_starts or cfg.lock_noise_deg):
+    raise ValueError(f"--starts, --start-noise, --resample-starts and --lock-noise go with the experiments "
+                     f"that evolve; --experiment {args.experiment} evolves nothing")
   rcfg = repertoire_config(args) if args.experiment == "repertoire" else None
   if (cfg.recovery_init == "repertoire") != bool(args.repertoire):
     raise ValueError("--recovery-init repertoire and --repertoire DIR go together")

@@ -61,6 +61,10 @@ class Config:
   # survivors are scored again with the offspring, so no fixed set of starts can be
   # over-fitted (twice the rollouts of a generation: population instead of offspring).
   resample_starts: bool = False
+  # With several starts: each perturbed start also seizes a locked joint at its angle plus an
+  # offset within this many degrees (the diagnosis estimates the angle to about 0.1 deg,
+  # and a recovered gait can depend on the exact angle).
+  lock_noise_deg: float = 0.0
 
   def __post_init__(self):
     for name in ("population", "generations", "runs", "recovery_runs", "chunk", "control_substeps",
@@ -79,6 +83,11 @@ class Config:
       raise ValueError(f"episode_seconds must be positive, got {self.episode_seconds}")
     if not (isinstance(self.start_noise_deg, (int, float)) and 0 <= self.start_noise_deg < 90):
       raise ValueError(f"start_noise_deg must be a number of degrees in [0, 90), got {self.start_noise_deg!r}")
+    if not (isinstance(self.lock_noise_deg, (int, float)) and 0 <= self.lock_noise_deg < 90):
+      raise ValueError(f"lock_noise_deg must be a number of degrees in [0, 90), got {self.lock_noise_deg!r}")
+    if self.lock_noise_deg and self.starts < 2:
+      raise ValueError("lock_noise_deg offsets a locked joint's angle in the perturbed starts: it needs starts "
+                       "of 2 or more")
     if not isinstance(self.resample_starts, bool):
       raise ValueError(f"resample_starts must be true or false, got {self.resample_starts!r}")
     if self.resample_starts and self.starts < 2:

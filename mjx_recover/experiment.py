@@ -44,31 +44,45 @@ def start_poses(robot: Robot, cfg: Config, generation: int = 0) -> np.ndarray:
                          perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg, stream)])
 
 
+def start_damages(robot: Robot, cfg: Config, damages: list) -> list:
+  """The (S x starts) damages the GA scores on, damage-major: each damage at every start;
+  with ``lock_noise_deg``, start k >= 1 seizes each locked joint at its angle plus offset k
+  (uniform within that many degrees, from the seed; inside the joint's range), so that a
+  recovery cannot owe its distance to the exact lock angle the diagnosis estimated."""
+  offsets = np.random.default_rng([cfg.seed, 0x10CC]).uniform(-cfg.lock_noise_deg, cfg.lock_noise_deg,
+                                                                cfg.starts - 1)
+  m = robot.mj_model
+
+  def seized(fault: dmg.Fault, offset: float) -> dmg.Fault:
+    if fault.kind != "locked" or not offset:
+      return fault
+    lo, hi = np.degrees(m.jnt_range[m.joint(robot.spec.joints[fault.joint - 1].name).id])
+    margin = np.degrees(dmg.LOCK_WIDTH)
+    return dmg.Fault("locked", fault.joint, float(np.clip(fault.value + offset, lo + margin, hi - margin)))
+
+  return [d if k == 0 else dmg.Damage(tuple(seized(f, offsets[k - 1]) for f in d.faults))
+          for d in damages for k in range(cfg.starts)]
+
+
 def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
-  """The (S x starts) scenarios the GA scores on, damage-major: each damage from every
-  pose of :func:`start_poses` (the first is the damage's own start, as in the paper)."""
+  """The (S x starts) scenarios of :func:`start_damages`, each from its pose of
+  :func:`start_poses` (the first is the damage's own start, as in the paper)."""
   poses = start_poses(robot, cfg)
-  return dmg.stack([dmg.scenario(robot, d, qpos=None if k == 0 else q)
-                    for d in damages for k, q in enumerate(poses)])
+  return dmg.stack([dmg.scenario(robot, d, qpos=poses[i % cfg.starts])
+                    for i, d in enumerate(start_damages(robot, cfg, damages))])
 
 
 def generation_starts(robot: Robot, cfg: Config, damages: list):
   """With ``resample_starts``, :func:`evolve`'s ``restarts``: generation g's (S x starts, nq)
   start poses, laid out as :func:`start_scenarios` (each damage's own first; a locked
-  joint at its lock angle in every one); None without."""
+  joint at its start's lock angle in every one); None without."""
   if not cfg.resample_starts:
     return None
-  own = np.stack([dmg.start_pose(robot, d) for d in damages])  # (S, nq)
-  locked = np.zeros(own.shape, bool)
-  for i, d in enumerate(damages):
-    for fault in d.faults:
-      if fault.kind == "locked":
-        locked[i, robot.joint_qpos[fault.joint - 1]] = True
+  each = start_damages(robot, cfg, damages)
 
   def at(generation: int) -> np.ndarray:
-    q = np.where(locked[:, None], own[:, None], start_poses(robot, cfg, generation)[None])
-    q[:, 0] = own
-    return q.reshape(-1, own.shape[-1]).astype(np.float32)
+    poses = start_poses(robot, cfg, generation)
+    return np.stack([dmg.start_pose(robot, d, poses[i % cfg.starts]) for i, d in enumerate(each)]).astype(np.float32)
 
   return at
 

@@ -160,6 +160,9 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
            if not rows[0].get("resample_starts") else
            f"each the mean over the model's own start and the {starts - 1} perturbed ones the GA scored its first "
            f"population on (it drew {starts - 1} new ones every generation)")
+  if rows and rows[0].get("lock_noise_deg"):
+    where += (f"; in the self-model's perturbed starts a locked joint was seized within ±{rows[0]['lock_noise_deg']:g} "
+              "deg of the diagnosed angle, on the plant at its true one")
   lines = [f"Closed loop: intact gait {model_intact:.3f} m in the self-model, {plant_intact:.3f} m on the plant "
            f"({plant_intact_new:.3f} m from new starts). Recovery evolved in the self-model built from the "
            "diagnosis; the same controllers then run on the genuinely damaged plant. Self-model and plant "

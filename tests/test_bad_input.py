@@ -57,6 +57,8 @@ CASES = {
     "starts where nothing evolves": (lambda t: ["--experiment", "detect", "--starts", "4"],
                                      "--experiment detect evolves nothing"),
     "negative start noise": (lambda t: ["--start-noise", "-1"], "start_noise_deg must be a number of degrees"),
+    "resampling one start": (lambda t: ["--resample-starts"], "it needs starts of 2 or more"),
+    "lock noise on one start": (lambda t: ["--lock-noise", "0.2"], "it needs starts of 2 or more"),
     "checkpoint interval 0": (lambda t: ["--checkpoint-every", "0"], "--checkpoint-every must be at least 1"),
     "process id alone": (lambda t: ["--process-id", "0"], "missing --coordinator, --num-processes"),
     "process id out of range": (lambda t: ["--coordinator", "localhost:1", "--num-processes", "2",

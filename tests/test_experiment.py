@@ -190,3 +190,23 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
   assert res.env_steps == ex.evolution_rollouts(cfg, 2, 1) * cfg.episode.physics_steps(robot.timestep)
   with pytest.raises(ValueError, match="restarts"):
     ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0))
+
+
+def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_cfg):
+  """With ``lock_noise_deg`` the perturbed starts seize a locked joint within that many
+  degrees of its angle (its range and its start pose both), the damage's own start at the
+  angle itself, and resampled starts keep each start's angle; other faults are untouched."""
+  cfg = tiny_cfg.replace(starts=3, lock_noise_deg=0.3, resample_starts=True)
+  damages = [dmg.parse("locked:4:-20", robot), dmg.parse("lost:5", robot)]
+  each = ex.start_damages(robot, cfg, damages)
+  angles = [d.faults[0].value for d in each[:3]]
+  assert angles[0] == -20.0 and all(0 < abs(a + 20.0) <= 0.3 for a in angles[1:]) and angles[1] != angles[2]
+  assert each[3:] == [damages[1]] * 3
+  sc = ex.start_scenarios(robot, cfg, damages)
+  jid = robot.mj_model.joint(robot.spec.joints[3].name).id
+  np.testing.assert_allclose(np.degrees(np.asarray(sc.fields["jnt_range"])[:3, jid].mean(-1)), angles, atol=1e-4)
+  adr = robot.joint_qpos[3]
+  np.testing.assert_allclose(np.degrees(np.asarray(sc.data0.qpos)[:3, adr]), angles, atol=1e-4)
+  np.testing.assert_allclose(np.degrees(ex.generation_starts(robot, cfg, damages)(5)[:3, adr]), angles, atol=1e-4)
+  with pytest.raises(ValueError, match="starts of 2"):
+    tiny_cfg.replace(lock_noise_deg=0.3)
