@@ -166,23 +166,40 @@ def damaged_mj_model(robot: Robot, damage: Damage) -> mujoco.MjModel:
     elif fault.kind == "limp":
       dead(fault.joint)
     elif fault.kind == "locked":
-      angle = math.radians(fault.value)
-      jid = m.joint(spec.name).id
-      lo, hi = robot.mj_model.jnt_range[jid]
-      if not lo <= angle <= hi:
-        raise DamageError(f"locked:{fault.joint}: {fault.value:g} deg is outside the joint's range "
-                          f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
-      # Not qpos0, which is the joint's reference angle (its body's rotation is measured
-      # from it): the episode starts at the angle instead (start_pose).
-      m.jnt_range[jid] = (angle - LOCK_WIDTH, angle + LOCK_WIDTH)
+      # Its range shrinks (joint_ranges); not qpos0, which is the joint's reference angle
+      # (its body's rotation is measured from it): the episode starts at the angle (start_pose).
       dead(fault.joint)
     elif fault.kind == "weak":
       a = robot.actuator_ids[fault.joint - 1]
       m.actuator_gainprm[a] *= fault.value
       m.actuator_biasprm[a] *= fault.value
       m.actuator_forcerange[a] *= fault.value
+  m.jnt_range[:] = joint_ranges(robot, damage)
   mujoco.mj_setConst(m, mujoco.MjData(m))
   return m
+
+
+def joint_ranges(robot: Robot, damage: Damage) -> np.ndarray:
+  """(njnt, 2) the damaged body's joint ranges (rad): a locked joint's shrinks to
+  ``LOCK_WIDTH`` either side of its angle; an angle outside the range is refused."""
+  ranges = np.array(robot.mj_model.jnt_range)
+  for fault in damage.faults:
+    if fault.kind == "locked":
+      angle = math.radians(fault.value)
+      jid = robot.mj_model.joint(robot.spec.joints[fault.joint - 1].name).id
+      lo, hi = robot.mj_model.jnt_range[jid]
+      if not lo <= angle <= hi:
+        raise DamageError(f"locked:{fault.joint}: {fault.value:g} deg is outside the joint's range "
+                          f"[{math.degrees(lo):.0f}, {math.degrees(hi):.0f}] deg")
+      ranges[jid] = (angle - LOCK_WIDTH, angle + LOCK_WIDTH)
+  return ranges
+
+
+def seizable(robot: Robot, joint: int, angle: float) -> float:
+  """``angle`` (rad) where joint ``joint`` (paper number) can seize: inside its range by
+  ``LOCK_WIDTH``."""
+  lo, hi = robot.mj_model.jnt_range[robot.mj_model.joint(robot.spec.joints[joint - 1].name).id]
+  return float(np.clip(angle, lo + LOCK_WIDTH, hi - LOCK_WIDTH))
 
 
 def touch_mask(robot: Robot, damage: Damage) -> np.ndarray:

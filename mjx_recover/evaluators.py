@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -49,10 +49,20 @@ def mean_over_starts(starts: int, f: jax.Array) -> jax.Array:
   return f if starts == 1 else f.reshape((-1, starts) + f.shape[1:]).mean(1)
 
 
-def restarted(scenarios: dmg.Scenario, qpos) -> dmg.Scenario:
-  """Scenarios (S leading) that start from poses ``qpos`` (S, nq) at rest instead of their
-  own (``resample_starts``); the rest of ``data0`` is stale until forward-computed."""
-  return scenarios._replace(data0=scenarios.data0.replace(qpos=jnp.asarray(qpos, scenarios.data0.qpos.dtype)))
+class Restart(NamedTuple):
+  """New starts for scenarios (S leading; ``resample_starts``): the pose (S, nq) each
+  starts from at rest, and its joint ranges (S, njnt, 2), which place a locked joint."""
+
+  qpos: jax.Array
+  jnt_range: jax.Array
+
+
+def restarted(scenarios: dmg.Scenario, start: Restart) -> dmg.Scenario:
+  """``scenarios`` from the poses and joint ranges of ``start``; the rest of ``data0`` is
+  stale until forward-computed."""
+  fields = {**scenarios.fields, "jnt_range": jnp.asarray(start.jnt_range, scenarios.fields["jnt_range"].dtype)}
+  return scenarios._replace(fields=fields,
+                            data0=scenarios.data0.replace(qpos=jnp.asarray(start.qpos, scenarios.data0.qpos.dtype)))
 
 
 class _Programs:
@@ -237,7 +247,7 @@ class Evaluator(_Programs):
   def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array,
                qpos: Optional[jax.Array] = None) -> jax.Array:
     """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses
-    (those of ``qpos`` (S x starts, nq) when given)."""
+    (those of ``qpos``, a :class:`Restart` of S x starts, when given)."""
     genomes, baseline = over_starts(self.cfg.starts, genomes, baseline)
     if qpos is not None:
       scenarios = restarted(scenarios, qpos)
@@ -254,8 +264,8 @@ class Evaluator(_Programs):
 
   def _evolve_chunk(self, states: ga.GAState, scenarios: dmg.Scenario, baseline, params: ga.GAParams,
                     qpos: Optional[jax.Array], length: int) -> tuple[ga.GAState, Stats]:
-    """``length`` generations; ``qpos`` (length, S x starts, nq): each one's start poses,
-    from which survivors and offspring are scored together (None: offspring only)."""
+    """``length`` generations; ``qpos``: each one's :class:`Restart` (leading axis
+    ``length``), from which survivors and offspring are scored together (None: offspring only)."""
     def generation(states, q):
       offspring, states = ask_all(states, params, self.cfg.ga)
       if q is None:
@@ -341,8 +351,9 @@ class PoolEvaluator(_Programs):
         f = jnp.asarray(self._fitness(scenarios, baseline, offspring), jnp.float32)
       else:
         both = np.concatenate([np.asarray(states.population), np.asarray(offspring)], axis=-2)
-        states, _, f = tell_rescored(states, offspring, jnp.asarray(self._fitness(scenarios, baseline, both, qpos[i]),
-                                                                    jnp.float32))
+        start = jax.tree.map(lambda a: a[i], qpos)
+        states, _, f = tell_rescored(states, offspring,
+                                     jnp.asarray(self._fitness(scenarios, baseline, both, start), jnp.float32))
       states, stats = self.compiled(self._tell, states, offspring, f)(states, offspring, f)
       history.append(jax.tree.map(np.asarray, stats))
     return states, Stats(*(np.stack(x) for x in zip(*history)))

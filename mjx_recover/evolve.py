@@ -170,9 +170,9 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
     should_stop: polled after every chunk; when true, a checkpoint is written and
       :class:`Interrupted` raised.
     params: GA rates instead of the config's (traced: no recompilation).
-    restarts: with ``cfg.resample_starts``, the start poses (S x starts, nq) of a generation
-      (1, 2, ...; the initial population is scored on ``scenarios`` as they are):
-      :func:`mjx_recover.experiment.generation_starts`.
+    restarts: with ``cfg.resample_starts``, the starts of a generation (1, 2, ...; the
+      initial population is scored on ``scenarios`` as they are), a
+      :class:`mjx_recover.evaluators.Restart`: :func:`mjx_recover.experiment.generation_starts`.
   """
   cfg = ev.cfg
   if (restarts is None) == cfg.resample_starts:
@@ -187,10 +187,11 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
   per_gen_steps = s * r * cfg.starts * scored_per_generation(cfg) * ev.physics_steps
 
   def chunk_starts(first: int):
-    """(length, S x starts, nq) start poses of generations first .. first + length - 1, or None."""
+    """The starts of generations first .. first + length - 1 stacked (leading axis length), or None."""
     if restarts is None:
       return None
-    return ev.place(jnp.asarray(np.stack([restarts(g) for g in range(first, first + length)]), jnp.float32))
+    return ev.place(jax.tree.map(lambda *x: jnp.asarray(np.stack(x), jnp.float32),
+                                 *[restarts(g) for g in range(first, first + length)]))
 
   restored = None
   if checkpoints is not None:

@@ -44,21 +44,20 @@ def start_poses(robot: Robot, cfg: Config, generation: int = 0) -> np.ndarray:
                          perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg, stream)])
 
 
-def start_damages(robot: Robot, cfg: Config, damages: list) -> list:
+def start_damages(robot: Robot, cfg: Config, damages: list, generation: int = 0) -> list:
   """The (S x starts) damages the GA scores on, damage-major: each damage at every start;
   with ``lock_noise_deg``, start k >= 1 seizes each locked joint at its angle plus offset k
-  (uniform within that many degrees, from the seed; inside the joint's range), so that a
-  recovery cannot owe its distance to the exact lock angle the diagnosis estimated."""
-  offsets = np.random.default_rng([cfg.seed, 0x10CC]).uniform(-cfg.lock_noise_deg, cfg.lock_noise_deg,
-                                                                cfg.starts - 1)
-  m = robot.mj_model
+  (uniform within that many degrees, inside the joint's range; from the seed, and with
+  ``resample_starts`` from the generation too), so that a recovery cannot owe its distance
+  to the exact lock angle the diagnosis estimated."""
+  stream = [cfg.seed, 0x10CC] + ([generation] if generation else [])
+  offsets = np.random.default_rng(stream).uniform(-cfg.lock_noise_deg, cfg.lock_noise_deg, cfg.starts - 1)
 
   def seized(fault: dmg.Fault, offset: float) -> dmg.Fault:
     if fault.kind != "locked" or not offset:
       return fault
-    lo, hi = np.degrees(m.jnt_range[m.joint(robot.spec.joints[fault.joint - 1].name).id])
-    margin = np.degrees(dmg.LOCK_WIDTH)
-    return dmg.Fault("locked", fault.joint, float(np.clip(fault.value + offset, lo + margin, hi - margin)))
+    return dmg.Fault("locked", fault.joint,
+                     float(np.degrees(dmg.seizable(robot, fault.joint, np.radians(fault.value + offset)))))
 
   return [d if k == 0 else dmg.Damage(tuple(seized(f, offsets[k - 1]) for f in d.faults))
           for d in damages for k in range(cfg.starts)]
@@ -73,16 +72,18 @@ def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
 
 
 def generation_starts(robot: Robot, cfg: Config, damages: list):
-  """With ``resample_starts``, :func:`evolve`'s ``restarts``: generation g's (S x starts, nq)
-  start poses, laid out as :func:`start_scenarios` (each damage's own first; a locked
-  joint at its start's lock angle in every one); None without."""
+  """With ``resample_starts``, :func:`evolve`'s ``restarts``: generation g's starts
+  (:class:`mjx_recover.evaluators.Restart`, S x starts each), laid out as
+  :func:`start_scenarios` (each damage's own first, as it is); None without."""
   if not cfg.resample_starts:
     return None
-  each = start_damages(robot, cfg, damages)
+  from mjx_recover.evaluators import Restart
 
-  def at(generation: int) -> np.ndarray:
+  def at(generation: int) -> Restart:
     poses = start_poses(robot, cfg, generation)
-    return np.stack([dmg.start_pose(robot, d, poses[i % cfg.starts]) for i, d in enumerate(each)]).astype(np.float32)
+    each = start_damages(robot, cfg, damages, generation)
+    return Restart(qpos=np.stack([dmg.start_pose(robot, d, poses[i % cfg.starts]) for i, d in enumerate(each)]),
+                   jnt_range=np.stack([dmg.joint_ranges(robot, d) for d in each]))
 
   return at
 

@@ -149,9 +149,7 @@ def faulty_model(robot: Robot, fault: dmg.Fault, angle_now: float) -> mujoco.MjM
   if fault.kind == "lost":
     return dmg.amputated_model(robot, dmg.Damage((fault,)))
   if fault.kind == "locked":
-    lo, hi = robot.mj_model.jnt_range[robot.mj_model.joint(robot.spec.joints[fault.joint - 1].name).id]
-    angle = angle_now if fault.value is None else math.radians(fault.value)
-    angle = float(np.clip(angle, lo + dmg.LOCK_WIDTH, hi - dmg.LOCK_WIDTH))
+    angle = dmg.seizable(robot, fault.joint, angle_now if fault.value is None else math.radians(fault.value))
     fault = dmg.Fault("locked", fault.joint, math.degrees(angle))
   return dmg.damaged_mj_model(robot, dmg.Damage((fault,)))
 

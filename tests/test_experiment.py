@@ -166,11 +166,12 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
   damages = [dmg.INTACT, dmg.parse("locked:4:-20", robot)]
   at = ex.generation_starts(robot, cfg, damages)
   sc = ex.start_scenarios(robot, cfg, damages)
-  np.testing.assert_allclose(at(0), np.asarray(sc.data0.qpos), atol=1e-6)
-  np.testing.assert_array_equal(at(1)[::2], at(2)[::2])  # each damage's own start
-  assert np.abs(at(1)[1::2] - at(2)[1::2]).max() > 1e-3
-  np.testing.assert_allclose(at(2)[2:, robot.joint_qpos[3]], np.radians(-20.0), atol=1e-6)
-  built = dmg.stack([dmg.scenario(robot, damages[i // 2], qpos=q.astype(np.float64)) for i, q in enumerate(at(2))])
+  np.testing.assert_allclose(at(0).qpos, np.asarray(sc.data0.qpos), atol=1e-6)
+  np.testing.assert_allclose(at(0).jnt_range, np.asarray(sc.fields["jnt_range"]), atol=1e-6)
+  np.testing.assert_array_equal(at(1).qpos[::2], at(2).qpos[::2])  # each damage's own start
+  assert np.abs(at(1).qpos[1::2] - at(2).qpos[1::2]).max() > 1e-3
+  np.testing.assert_allclose(at(2).qpos[2:, robot.joint_qpos[3]], np.radians(-20.0), atol=1e-6)
+  built = dmg.stack([dmg.scenario(robot, damages[i // 2], qpos=q) for i, q in enumerate(at(2).qpos)])
   m = mjx.put_model(robot.mj_model)
 
   @jax.jit
@@ -195,7 +196,7 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
 def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_cfg):
   """With ``lock_noise_deg`` the perturbed starts seize a locked joint within that many
   degrees of its angle (its range and its start pose both), the damage's own start at the
-  angle itself, and resampled starts keep each start's angle; other faults are untouched."""
+  angle itself, and resampled starts draw new angles; other faults are untouched."""
   cfg = tiny_cfg.replace(starts=3, lock_noise_deg=0.3, resample_starts=True)
   damages = [dmg.parse("locked:4:-20", robot), dmg.parse("lost:5", robot)]
   each = ex.start_damages(robot, cfg, damages)
@@ -207,6 +208,11 @@ def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_
   np.testing.assert_allclose(np.degrees(np.asarray(sc.fields["jnt_range"])[:3, jid].mean(-1)), angles, atol=1e-4)
   adr = robot.joint_qpos[3]
   np.testing.assert_allclose(np.degrees(np.asarray(sc.data0.qpos)[:3, adr]), angles, atol=1e-4)
-  np.testing.assert_allclose(np.degrees(ex.generation_starts(robot, cfg, damages)(5)[:3, adr]), angles, atol=1e-4)
+  # Resampled: generation g draws its own offsets; the own start stays at the angle.
+  again = ex.generation_starts(robot, cfg, damages)(5)
+  drawn = [d.faults[0].value for d in ex.start_damages(robot, cfg, damages, 5)[:3]]
+  assert drawn[0] == -20.0 and all(0 < abs(a + 20.0) <= 0.3 for a in drawn[1:]) and drawn[1:] != angles[1:]
+  np.testing.assert_allclose(np.degrees(again.qpos[:3, adr]), drawn, atol=1e-4)
+  np.testing.assert_allclose(np.degrees(again.jnt_range[:3, jid].mean(-1)), drawn, atol=1e-4)
   with pytest.raises(ValueError, match="starts of 2"):
     tiny_cfg.replace(lock_noise_deg=0.3)
