@@ -645,6 +645,7 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
           f"diagnosis {r['diagnosis'] or '-'}")
   found = [r for r in seen if r["detected"]]
   rec = None
+  fresh = ex.fresh_poses(robot, FRESH_STARTS, cfg.seed)
   if found:
     damages = [dmg.parse(r["diagnosis_damage"], robot) for r in found]
     bar = ProgressBar(label, cfg.generations, work)
@@ -652,12 +653,13 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
       with ex.make_evaluator(robot, cfg, "recovery") as ev:
         rec = ex.recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, should_stop=stop,
                          checkpoints=checkpoints(out, "recovery", cfg, every, damages=[d.name for d in damages]))
+        model_fresh = ex.model_distances(robot, ev, rec.genomes, damages, fresh)  # (S, R)
     finally:
       bar.close()
   # Self-model and plant from the same start poses, the GA's (the model's own start, and
   # with --starts the perturbed ones: with --resample-starts those of generation 0), each
   # distance their mean; then on the plant from starts the GA never saw.
-  starts, fresh = ex.start_poses(robot, cfg), ex.fresh_poses(robot, FRESH_STARTS, cfg.seed)
+  starts = ex.start_poses(robot, cfg)
 
   def on_plant(genomes, damage, poses):
     """(N, len(poses)) distances of each genome from each pose."""
@@ -681,14 +683,17 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
              "resample_starts": cfg.resample_starts, "lock_noise_deg": cfg.lock_noise_deg,
              "model_distance_x": None,
              "plant_distance_x": None, "transfer_ratio": None, "recovery_ratio": None,
-             "plant_distance_x_new_starts": None, "recovery_ratio_new_starts": None}
+             "plant_distance_x_new_starts": None, "recovery_ratio_new_starts": None,
+             "model_distance_x_new_starts": None, "transfer_ratio_new_starts": None}
       if k is not None:
         model = float(rec.start_distance_x[s, k].mean())
         row.update(model_distance_x=model, plant_distance_x=float(on_starts[k]),
                    transfer_ratio=float(on_starts[k] / model) if model else None,
                    recovery_ratio=float(on_starts[k] / plant_intact),
                    plant_distance_x_new_starts=float(on_fresh[k]),
-                   recovery_ratio_new_starts=float(on_fresh[k] / plant_intact_fresh))
+                   recovery_ratio_new_starts=float(on_fresh[k] / plant_intact_fresh),
+                   model_distance_x_new_starts=float(model_fresh[s, k]),
+                   transfer_ratio_new_starts=float(on_fresh[k] / model_fresh[s, k]) if model_fresh[s, k] else None)
       rows.append(row)
   table = report.closed_loop_markdown(rows, plant_intact, intact.distance_x, plant_intact_fresh)
   print(table)

@@ -561,6 +561,14 @@ def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: lis
   return np.array(out)
 
 
+def model_distances(robot: Robot, evaluator, genomes: np.ndarray, damages: list, poses: np.ndarray) -> np.ndarray:
+  """(S, R) mean distance along +X of each genome (S, R, G) in the self-model of its damage
+  (S of them) from each of ``poses`` (M, nq) (a locked joint at its angle), in one batch."""
+  sc = dmg.stack([dmg.scenario(robot, d, qpos=p) for d in damages for p in poses])
+  traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), len(poses), 0))
+  return np.asarray(traj.displacement[..., 0]).reshape(len(damages), len(poses), -1).mean(1)
+
+
 def fresh_poses(robot: Robot, count: int, seed: int) -> np.ndarray:
   """(count, nq) randomised starts the GA never saw (every hinge and the torso yaw
   within 1 degree, as the plant's episodes of :func:`diagnose` start)."""

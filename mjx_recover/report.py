@@ -155,23 +155,25 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
     return f"{100 * m:.1f} %" if pct else f"{m:.3f} ± {s:.3f}"
 
   starts = rows[0]["starts"] if rows else 1
+  others = f"{starts - 1} perturbed {'one' if starts == 2 else 'ones'}"
   where = ("from the model's own start" if starts == 1 else
-           f"each the mean over the {starts} start poses the GA scored on (the model's own and {starts - 1} perturbed)"
+           f"each the mean over the {starts} start poses the GA scored on (the model's own and {others})"
            if not rows[0].get("resample_starts") else
-           f"each the mean over the model's own start and the {starts - 1} perturbed ones the GA scored its first "
-           f"population on (it drew {starts - 1} new ones every generation)")
+           f"each the mean over the model's own start and the {others} the GA scored its first "
+           f"population on (it drew {starts - 1} new every generation)")
   if rows and rows[0].get("lock_noise_deg"):
-    where += (f"; in the self-model's perturbed starts a locked joint was seized within ±{rows[0]['lock_noise_deg']:g} "
-              "deg of the diagnosed angle, on the plant at its true one")
+    where += ("; in the self-model's perturbed starts a locked joint was seized within "
+              f"±{rows[0]['lock_noise_deg']:g} deg of the diagnosed angle, on the plant at its true one")
   lines = [f"Closed loop: intact gait {model_intact:.3f} m in the self-model, {plant_intact:.3f} m on the plant "
            f"({plant_intact_new:.3f} m from new starts). Recovery evolved in the self-model built from the "
            "diagnosis; the same controllers then run on the genuinely damaged plant. Self-model and plant "
            f"distances {where}; transfer = plant / self-model. New starts: the plant from "
            "randomised starts the GA never saw (every hinge and the torso yaw within 1 degree), against the "
-           "intact gait from the same starts.", "",
+           "intact gait from the same starts; their transfer is the plant's mean over them against the "
+           "self-model's.", "",
            "| damage | detected | delay (s) | diagnosis | self-model (m) | plant (m) | transfer | recovery ratio "
-           "| plant, new starts (m) | recovery ratio, new starts |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "| plant, new starts (m) | recovery ratio, new starts | transfer, new starts |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
   for damage in dict.fromkeys(r["damage"] for r in rows):
     group = [r for r in rows if r["damage"] == damage]
     first = group[0]
@@ -181,5 +183,6 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
     lines.append(f"| {damage} | {'yes' if first['detected'] else 'no'} | {delay} | {diag} | "
                  f"{stat('model_distance_x', group)} | {stat('plant_distance_x', group)} | "
                  f"{stat('transfer_ratio', group)} | {stat('recovery_ratio', group, pct=True)} | "
-                 f"{stat('plant_distance_x_new_starts', group)} | {stat('recovery_ratio_new_starts', group, pct=True)} |")
+                 f"{stat('plant_distance_x_new_starts', group)} | "
+                 f"{stat('recovery_ratio_new_starts', group, pct=True)} | {stat('transfer_ratio_new_starts', group)} |")
   return "\n".join(lines) + "\n"
