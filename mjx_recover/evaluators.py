@@ -245,13 +245,13 @@ class Evaluator(_Programs):
     return jax.tree.map(lambda a: a.reshape((s, n) + a.shape[1:]), traj)
 
   def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array,
-               qpos: Optional[jax.Array] = None) -> jax.Array:
+               restart: Optional[Restart] = None) -> jax.Array:
     """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses
-    (those of ``qpos``, a :class:`Restart` of S x starts, when given)."""
+    (those of ``restart``, S x starts of them, when given)."""
     genomes, baseline = over_starts(self.cfg.starts, genomes, baseline)
-    if qpos is not None:
-      scenarios = restarted(scenarios, qpos)
-    traj = self._rollouts(scenarios, genomes, forward=qpos is not None)
+    if restart is not None:
+      scenarios = restarted(scenarios, restart)
+    traj = self._rollouts(scenarios, genomes, forward=restart is not None)
     f = score(self.kind, traj, baseline, self.cfg.upright)
     return mean_over_starts(self.cfg.starts, f)
 
@@ -263,8 +263,8 @@ class Evaluator(_Programs):
     return ga.GAState(population=pop, fitness=f, key=k_next), f
 
   def _evolve_chunk(self, states: ga.GAState, scenarios: dmg.Scenario, baseline, params: ga.GAParams,
-                    qpos: Optional[jax.Array], length: int) -> tuple[ga.GAState, Stats]:
-    """``length`` generations; ``qpos``: each one's :class:`Restart` (leading axis
+                    restarts: Optional[Restart], length: int) -> tuple[ga.GAState, Stats]:
+    """``length`` generations; ``restarts``: each one's :class:`Restart` (leading axis
     ``length``), from which survivors and offspring are scored together (None: offspring only)."""
     def generation(states, q):
       offspring, states = ask_all(states, params, self.cfg.ga)
@@ -273,10 +273,10 @@ class Evaluator(_Programs):
       both = jnp.concatenate([states.population, offspring], axis=-2)
       return tell_all(*tell_rescored(states, offspring, self._fitness(scenarios, baseline, both, q)))
 
-    return jax.lax.scan(generation, states, qpos, length=length)
+    return jax.lax.scan(generation, states, restarts, length=length)
 
   def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
-              qpos=None):
+              restarts=None):
     """Compiles the programs :meth:`start` and :meth:`advance` will run."""
     abstract = jax.eval_shape(self._init, keys, scenarios, baseline, seed_genome)[0]
     if self.mesh is not None:
@@ -284,15 +284,15 @@ class Evaluator(_Programs):
                               abstract)
     if initial:
       self.compiled(self._init, keys, scenarios, baseline, seed_genome)
-    self.compiled(self._evolve, abstract, scenarios, baseline, params, qpos, length=length)
+    self.compiled(self._evolve, abstract, scenarios, baseline, params, restarts, length=length)
 
   def start(self, keys, scenarios, baseline, seed_genome) -> tuple[ga.GAState, jax.Array]:
     return self.compiled(self._init, keys, scenarios, baseline, seed_genome)(
         keys, scenarios, baseline, seed_genome)
 
-  def advance(self, states, scenarios, baseline, params, length: int, qpos=None) -> tuple[ga.GAState, Stats]:
-    exe = self.compiled(self._evolve, states, scenarios, baseline, params, qpos, length=length)
-    states, stats = exe(states, scenarios, baseline, params, qpos)
+  def advance(self, states, scenarios, baseline, params, length: int, restarts=None) -> tuple[ga.GAState, Stats]:
+    exe = self.compiled(self._evolve, states, scenarios, baseline, params, restarts, length=length)
+    states, stats = exe(states, scenarios, baseline, params, restarts)
     return states, jax.tree.map(np.asarray, stats)
 
   def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
@@ -322,13 +322,13 @@ class PoolEvaluator(_Programs):
     self._tell = jax.jit(tell_all)
     self._score = jax.jit(functools.partial(score, kind, upright=cfg.upright))
 
-  def _fitness(self, scenarios, baseline, genomes, qpos=None) -> jax.Array:
+  def _fitness(self, scenarios, baseline, genomes, restart=None) -> jax.Array:
     genomes, baseline = over_starts(self.cfg.starts, np.asarray(genomes), baseline, np)
-    traj = self.pool.rollouts(scenarios if qpos is None else restarted(scenarios, qpos), genomes)
+    traj = self.pool.rollouts(scenarios if restart is None else restarted(scenarios, restart), genomes)
     return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
 
   def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
-              qpos=None):
+              restarts=None):
     """Compiles the GA's programs (the rollouts need none)."""
     pop, k_next = jax.eval_shape(self._initial, keys, seed_genome)
     states = ga.GAState(pop, jax.ShapeDtypeStruct(pop.shape[:-1], jnp.float32), k_next)
@@ -343,15 +343,15 @@ class PoolEvaluator(_Programs):
     f = ga.sanitize(self._fitness(scenarios, baseline, pop))
     return ga.GAState(population=pop, fitness=f, key=k_next), f
 
-  def advance(self, states, scenarios, baseline, params, length: int, qpos=None) -> tuple[ga.GAState, Stats]:
+  def advance(self, states, scenarios, baseline, params, length: int, restarts=None) -> tuple[ga.GAState, Stats]:
     history = []
     for i in range(length):
       offspring, states = self.compiled(self._ask, states, params)(states, params)
-      if qpos is None:
+      if restarts is None:
         f = jnp.asarray(self._fitness(scenarios, baseline, offspring), jnp.float32)
       else:
         both = np.concatenate([np.asarray(states.population), np.asarray(offspring)], axis=-2)
-        start = jax.tree.map(lambda a: a[i], qpos)
+        start = jax.tree.map(lambda a: a[i], restarts)
         states, _, f = tell_rescored(states, offspring,
                                      jnp.asarray(self._fitness(scenarios, baseline, both, start), jnp.float32))
       states, stats = self.compiled(self._tell, states, offspring, f)(states, offspring, f)

@@ -203,7 +203,8 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
   compile_before = ev.compile_s
   done = 0 if restored is None else restored.generation
   if done < cfg.generations:
-    ev.prepare(keys, sc, base, seed, params, length, initial=restored is None, qpos=chunk_starts(done + 1))
+    ev.prepare(keys, sc, base, seed, params, length, initial=restored is None,
+               restarts=chunk_starts(done + 1))
   compile_s = ev.compile_s - compile_before
   t_run = time.perf_counter()
   if restored is None:
@@ -236,7 +237,7 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
         save()
       raise Interrupted(done if checkpoints is not None else 0, cfg.generations)
     t = time.perf_counter()
-    states, stats = ev.advance(states, sc, base, params, length, qpos=chunk_starts(done + 1))
+    states, stats = ev.advance(states, sc, base, params, length, restarts=chunk_starts(done + 1))
     history.append(stats)
     done += length
     env_steps += per_gen_steps * length
