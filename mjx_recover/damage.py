@@ -186,7 +186,7 @@ def joint_ranges(robot: Robot, damage: Damage) -> np.ndarray:
   for fault in damage.faults:
     if fault.kind == "locked":
       angle = math.radians(fault.value)
-      jid = robot.mj_model.joint(robot.spec.joints[fault.joint - 1].name).id
+      jid = joint_id(robot, fault.joint)
       lo, hi = robot.mj_model.jnt_range[jid]
       if not lo <= angle <= hi:
         raise DamageError(f"locked:{fault.joint}: {fault.value:g} deg is outside the joint's range "
@@ -195,11 +195,16 @@ def joint_ranges(robot: Robot, damage: Damage) -> np.ndarray:
   return ranges
 
 
-def seizable(robot: Robot, joint: int, angle: float) -> float:
-  """``angle`` (rad) where joint ``joint`` (paper number) can seize: inside its range by
-  ``LOCK_WIDTH``."""
-  lo, hi = robot.mj_model.jnt_range[robot.mj_model.joint(robot.spec.joints[joint - 1].name).id]
-  return float(np.clip(angle, lo + LOCK_WIDTH, hi - LOCK_WIDTH))
+def seizable(robot: Robot, joint: int, angle):
+  """``angle`` (rad; a number or an array) where joint ``joint`` (paper number) can seize:
+  inside its range by ``LOCK_WIDTH``."""
+  lo, hi = robot.mj_model.jnt_range[joint_id(robot, joint)]
+  return np.clip(angle, lo + LOCK_WIDTH, hi - LOCK_WIDTH)
+
+
+def joint_id(robot: Robot, joint: int) -> int:
+  """The MuJoCo joint id of joint ``joint`` (paper number)."""
+  return robot.mj_model.joint(robot.spec.joints[joint - 1].name).id
 
 
 def touch_mask(robot: Robot, damage: Damage) -> np.ndarray:

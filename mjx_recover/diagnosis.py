@@ -182,9 +182,8 @@ class Bank(NamedTuple):
     jr = fields["jnt_range"]
     for h, joint in enumerate(self.locked_joint):
       if joint:
-        jid = robot.mj_model.joint(robot.spec.joints[joint - 1].name).id
-        lo, hi = robot.mj_model.jnt_range[jid]
-        a = np.clip(angles[:, joint - 1], lo + dmg.LOCK_WIDTH, hi - dmg.LOCK_WIDTH)
+        jid = dmg.joint_id(robot, joint)
+        a = dmg.seizable(robot, joint, angles[:, joint - 1])
         jr[:, h, jid] = np.stack([a - dmg.LOCK_WIDTH, a + dmg.LOCK_WIDTH], -1)
     return fields
 

@@ -22,6 +22,7 @@ from mjx_recover.config import Config
 
 if TYPE_CHECKING:
   from mjx_recover.checkpoint import Snapshot
+  from mjx_recover.evaluators import Restart
 
 
 class Stats(NamedTuple):
@@ -149,7 +150,7 @@ def _snapshot_like(cfg: Config, keys: jax.Array, baseline) -> Snapshot:
 def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
            progress: Optional[Callable[[Progress], None]] = None, checkpoints=None,
            should_stop: Optional[Callable[[], bool]] = None, params: Optional[ga.GAParams] = None,
-           restarts: Optional[Callable[[int], np.ndarray]] = None) -> EvolveResult:
+           restarts: Optional[Callable[[int], Restart]] = None) -> EvolveResult:
   """Evolves every (scenario, run) for ``cfg.generations``; host-side driver.
 
   Impure: it times, calls ``progress`` after every chunk, and blocks on the device.

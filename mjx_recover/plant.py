@@ -149,7 +149,7 @@ def faulty_model(robot: Robot, fault: dmg.Fault, angle_now: float) -> mujoco.MjM
   if fault.kind == "lost":
     return dmg.amputated_model(robot, dmg.Damage((fault,)))
   if fault.kind == "locked":
-    angle = dmg.seizable(robot, fault.joint, angle_now if fault.value is None else math.radians(fault.value))
+    angle = float(dmg.seizable(robot, fault.joint, angle_now if fault.value is None else math.radians(fault.value)))
     fault = dmg.Fault("locked", fault.joint, math.degrees(angle))
   return dmg.damaged_mj_model(robot, dmg.Damage((fault,)))
 
