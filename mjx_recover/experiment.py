@@ -39,9 +39,14 @@ def start_poses(robot: Robot, cfg: Config, generation: int = 0) -> np.ndarray:
   ``starts - 1`` with every hinge and the torso yaw offset by up to ``start_noise_deg``
   (drawn from the seed; one set for every scenario and run, and for every generation
   unless ``resample_starts``, which draws generation g's from the seed and g)."""
-  stream = [cfg.seed, 0x57A7] + ([generation] if generation else [])
-  return np.concatenate([robot.mj_model.qpos0[None],
-                         perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg, stream)])
+  return np.concatenate([robot.mj_model.qpos0[None], perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg,
+                                                                     _stream(cfg, 0x57A7, generation))])
+
+
+def _stream(cfg: Config, tag: int, generation: int) -> list[int]:
+  """The random stream of what the starts draw (``tag``): the seed's, and with
+  ``resample_starts`` each generation after the first its own (generation 0 keeps the seed's)."""
+  return [cfg.seed, tag] + ([generation] if generation else [])
 
 
 def start_damages(robot: Robot, cfg: Config, damages: list, generation: int = 0) -> list:
@@ -50,8 +55,8 @@ def start_damages(robot: Robot, cfg: Config, damages: list, generation: int = 0)
   (uniform within that many degrees, inside the joint's range; from the seed, and with
   ``resample_starts`` from the generation too), so that a recovery cannot owe its distance
   to the exact lock angle the diagnosis estimated."""
-  stream = [cfg.seed, 0x10CC] + ([generation] if generation else [])
-  offsets = np.random.default_rng(stream).uniform(-cfg.lock_noise_deg, cfg.lock_noise_deg, cfg.starts - 1)
+  offsets = np.random.default_rng(_stream(cfg, 0x10CC, generation)).uniform(
+      -cfg.lock_noise_deg, cfg.lock_noise_deg, cfg.starts - 1)
 
   def seized(fault: dmg.Fault, offset: float) -> dmg.Fault:
     if fault.kind != "locked" or not offset:
