@@ -41,7 +41,7 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "backend": "backend", "processes": "processes", "starts": "starts",
              "start_noise": "start_noise_deg", "resample_starts": "resample_starts", "lock_noise": "lock_noise_deg",
              "scenarios": None, "fault_time": None,
-             "intact_episodes": None, "diagnosis_window": None,
+             "intact_episodes": None, "diagnosis_window": None, "lock_refinements": None,
              "noise_encoder": None, "noise_position": None, "noise_orientation": None, "noise_gyro": None,
              "noise_touch": None, "repertoire": None, "repertoire_bins": None, "repertoire_batch": None,
              "repertoire_iterations": None}
@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
   det.add_argument("--fault-time", type=float, help="seconds into the plant episode the fault strikes (default 1)")
   det.add_argument("--diagnosis-window", type=float, metavar="S",
                    help="seconds after the alarm over which the hypotheses are ranked (default 2)")
+  det.add_argument("--lock-refinements", type=int, metavar="N",
+                   help="times a locked hypothesis' angle is corrected by its encoder's mean residual "
+                        "(default 1; 0: the readings' mean)")
   det.add_argument("--intact-episodes", type=int, metavar="N",
                    help="intact noisy episodes that calibrate, and as many that measure false alarms (default 100)")
   noise = plant.SensorNoise()
@@ -603,8 +606,9 @@ def detect_plan(args: argparse.Namespace, robot) -> DetectPlan:
   fault_time = 1.0 if args.fault_time is None else args.fault_time
   if not fault_time > 0:
     raise ValueError(f"--fault-time must be positive, got {fault_time}")
-  window = {} if args.diagnosis_window is None else {"window_s": args.diagnosis_window}
-  return DetectPlan(faults, noise, fault_time, episodes, DiagnosisConfig(**window))
+  given = {"window_s": args.diagnosis_window, "lock_refinements": args.lock_refinements}
+  return DetectPlan(faults, noise, fault_time, episodes,
+                    DiagnosisConfig(**{k: v for k, v in given.items() if v is not None}))
 
 
 def run_detect(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, out: pathlib.Path) -> dict:
@@ -903,8 +907,10 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   elif args.experiment == "closed-loop-table":
     detecting = detecting._replace(faults=[d.faults[0] for d in ex.amputations(robot)])
   elif detecting is None and any(getattr(args, f) is not None
-                                 for f in ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", *NOISE_FLAGS)):
-    raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window and --noise-* go with "
+                                 for f in ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "lock_refinements",
+                                           *NOISE_FLAGS)):
+    raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window, --lock-refinements and "
+                     "--noise-* go with "
                      "--experiment detect "
                      "or closed-loop")
   if args.experiment != "repertoire" and any(getattr(args, f"repertoire_{k}") is not None

@@ -34,7 +34,9 @@ calibration episodes. Diagnosis runs every hypothesis
 program, and ranks them by the summed statistic over a window: the negative
 log-likelihood of the observations under Gaussian residuals, up to a constant. A
 locked hypothesis locks its joint at the mean of that joint's encoder readings over the
-window (the likeliest angle), does not re-synchronise it (a noisy reading would throw
+window, moved by its own encoder's mean residual there and run again (the readings sit
+off the lock angle by how the joint rests and bends in its lock, an offset the hypothesis
+reads again), does not re-synchronise it (a noisy reading would throw
 it against its own lock) and predicts its encoder to within the encoder's noise and the
 lock's slack, not the intact spread. Then the encoders decide between the kinds of
 fault of a joint: one that did not move over the window is locked (on its stop, limp),
@@ -82,6 +84,11 @@ class DiagnosisConfig:
       hypothesis' prediction beyond the encoder's noise (the joint bends against its
       soft lock under load): with the noise, the residual spread a locked hypothesis
       scores its own joint's encoder with.
+    lock_refinements: how many times a locked hypothesis' angle is moved by its own
+      encoder's mean residual over the window and the hypothesis run again
+      (:func:`score_bank`; with encoders). The readings' mean alone sat 0.09-0.15 deg
+      from a seized hip's angle, enough to halve the distance a recovery reaches on the
+      plant (benchmarks/RESULTS.md, 2026-12-15).
     still_factor: an encoder whose readings over the ranking window spread less than
       this x the lock's residual spread reads a still joint, which :func:`rank` takes as
       locked (or, on its stop, limp).
@@ -116,6 +123,7 @@ class DiagnosisConfig:
   detector_gain: float = 0.0
   bank_gain: float = 1.0
   lock_slack_rad: float = 0.005
+  lock_refinements: int = 1
   still_factor: float = 3.0
   drift: float = 1.0
   margin: float = 2.0
@@ -127,6 +135,8 @@ class DiagnosisConfig:
   def __post_init__(self):
     if not isinstance(self.resync_every, int) or self.resync_every < 1:
       raise ValueError(f"resync_every must be a whole number >= 1, got {self.resync_every!r}")
+    if not isinstance(self.lock_refinements, int) or self.lock_refinements < 0:
+      raise ValueError(f"lock_refinements must be a whole number >= 0, got {self.lock_refinements!r}")
     if not (self.drift >= 0 and self.margin >= 1 and self.window_s > 0 and self.weak_factor >= 0
             and min(self.detector_gain, self.bank_gain) >= 0 and self.lock_slack_rad > 0
             and self.still_factor >= 0 and self.persist_s >= 0 and 0 <= self.persist_quantile <= 1):
@@ -313,7 +323,7 @@ def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray
 
 
 def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
-               window: int, gain: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               window: int, gain: float = 1.0, refinements: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Every hypothesis over ``window`` control steps of each job, in one batched program.
 
   Args:
@@ -322,6 +332,8 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
       there, and the calibration's scales normalise their residuals (a locked
       hypothesis' own joint encoder: the calibration's ``lock_scale``).
     gain: the observer's velocity correction while the hypotheses follow the window.
+    refinements: how many times a locked hypothesis' angle is corrected by its own
+      encoder's mean residual and the hypothesis run again (with encoders).
 
   Returns:
     Scores (B, H), the summed statistic (lower is likelier); the joint angles (B, J)
@@ -340,27 +352,44 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
   # same data it is scored on); without, the self-model's estimate at the window's start.
   angles = np.stack([obs[i, t0:t0 + window + 1, ch.encoders].mean(0) if s == "all" else q[robot.joint_qpos]
                      for (i, s, t0, _), q in zip(jobs, qs)])
-  fields = {k: v.reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
   b = len(jobs)
-  qh = np.repeat(qs[:, None], h, axis=1)
-  vh = np.repeat(vs[:, None], h, axis=1)
-  sync = np.repeat(np.array([s == "all" for _, s, _, _ in jobs])[:, None, None], h, 1) & np.ones(
-      (1, h, robot.num_joints), bool)
-  for k, joint in enumerate(bank.locked_joint):
-    if joint:
-      # A locked hypothesis starts with its joint still at the lock angle, and the
-      # encoders do not re-synchronise that joint (a noisy reading would throw it
-      # against its own lock, about a millimetre-radian wide).
-      qh[:, k, robot.joint_qpos[joint - 1]] = angles[:, joint - 1]
-      vh[:, k, robot.joint_dof[joint - 1]] = 0.0
-      sync[:, k, joint - 1] = False
-  rep = functools.partial(np.repeat, repeats=h, axis=0)
   wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0, _ in jobs])
   wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0, _ in jobs])
-  pred = tracker(fields, np.tile(bank.encoder_mask, (b, 1)), np.tile(bank.touch_mask, (b, 1)),
-                 qh.reshape(b * h, -1), vh.reshape(b * h, -1), rep(wctrl), rep(wobs),
-                 sync.reshape(b * h, -1), gain)[0]
-  r = residuals(rep(wobs), pred, ch).reshape(b, h, window, -1)
+  encoders = np.array([s == "all" for _, s, _, _ in jobs])
+
+  def predict(hyp: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Residuals (B, len(hyp), window, D) of the hypotheses ``hyp``, locked ones at ``angles``."""
+    n = len(hyp)
+    fields = {k: v[:, hyp].reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
+    qh = np.repeat(qs[:, None], n, axis=1)
+    vh = np.repeat(vs[:, None], n, axis=1)
+    sync = np.repeat(encoders[:, None, None], n, 1) & np.ones((1, n, robot.num_joints), bool)
+    for k, joint in enumerate(bank.locked_joint[hyp]):
+      if joint:
+        # A locked hypothesis starts with its joint still at the lock angle, and the
+        # encoders do not re-synchronise that joint (a noisy reading would throw it
+        # against its own lock, about a millimetre-radian wide).
+        qh[:, k, robot.joint_qpos[joint - 1]] = angles[:, joint - 1]
+        vh[:, k, robot.joint_dof[joint - 1]] = 0.0
+        sync[:, k, joint - 1] = False
+    rep = functools.partial(np.repeat, repeats=n, axis=0)
+    pred = tracker(fields, np.tile(bank.encoder_mask[hyp], (b, 1)), np.tile(bank.touch_mask[hyp], (b, 1)),
+                   qh.reshape(b * n, -1), vh.reshape(b * n, -1), rep(wctrl), rep(wobs),
+                   sync.reshape(b * n, -1), gain)[0]
+    return residuals(rep(wobs), pred, ch).reshape(b, n, window, -1)
+
+  r = predict(np.arange(h), angles)
+  # The readings' mean is not the lock angle: the joint rests against one side of its
+  # lock, and bends against it under load. A locked hypothesis at angle a reads a plus
+  # that same offset, so its own encoder's mean residual (observed - predicted) is how
+  # far a is off: one Gauss-Newton step on the angle (d prediction / d a = 1), then the
+  # locked hypotheses run again there.
+  locked = np.flatnonzero(bank.locked_joint)
+  for _ in range(refinements):
+    for k in locked:
+      joint = bank.locked_joint[k]
+      angles[encoders, joint - 1] += r[encoders, k, :, ch.encoders.start + joint - 1].mean(-1)
+    r[:, locked] = predict(locked, angles)
   scores = []
   for k, (_, sensors, _, c) in enumerate(jobs):
     scale = np.repeat(c.scale[None], h, 0)

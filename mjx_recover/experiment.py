@@ -486,7 +486,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
       a = alarms[judged[level], sensors][len(intact_logs) + t]
       if a >= log.fault_step - 1:
         jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
-  scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain)
+  scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
+                                         dcfg.lock_refinements)
   locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, *_), a in zip(jobs, angles)}
   still = {(i - len(intact_logs), s): spread[b] < dcfg.still_factor if s == "all" else None
            for b, (i, s, *_) in enumerate(jobs)}
@@ -532,7 +533,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, dcfg=N
               "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
               "persist_s": dcfg.persist_s, "persist_quantile": dcfg.persist_quantile,
               "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
-              "lock_slack_rad": dcfg.lock_slack_rad, "still_factor": dcfg.still_factor,
+              "lock_slack_rad": dcfg.lock_slack_rad,
+              "lock_refinements": dcfg.lock_refinements, "still_factor": dcfg.still_factor,
               "calibration_episodes": calibration, "holdout_episodes": holdout,
               "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
   return DiagnosisResult(rows=rows, false_alarms=false_alarms, settings=settings,

@@ -43,6 +43,8 @@ CASES = {
                                  "each scenario is KIND:JOINT"),
     "negative sensor noise": (lambda t: ["--experiment", "detect", "--noise-position", "-0.01"],
                               "position_m must be a finite number >= 0"),
+    "negative lock refinements": (lambda t: ["--experiment", "detect", "--lock-refinements", "-1"],
+                                  "lock_refinements must be a whole number >= 0"),
     "unknown joint number": (lambda t: ["--experiment", "recover", "--damage", "9"], "9"),
     "population 0": (lambda t: ["--population", "0"], "population must be at least 2"),
     "population 1": (lambda t: ["--population", "1"], "population must be at least 2"),

@@ -49,6 +49,38 @@ def test_a_lost_segment_reads_zero_and_its_plant_body_is_amputated(robot):
   assert pl.faulty_model(robot, dmg.Fault("lost", 1), 0.0).nbody == robot.mj_model.nbody - 2
 
 
+def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
+  """The seized joint's readings sit off its lock angle (it rests against one side of
+  its lock and bends under load); the locked hypothesis at their mean reads that offset
+  again, so one step on its own encoder's mean residual lands closer to the angle."""
+  episode = EpisodeConfig(seconds=0.8, samples=1)
+  controller = ctl.ControllerConfig()
+  genome = np.random.default_rng(2).uniform(-1, 1, controller.genome_size)
+  log = pl.run(robot, genome, controller, episode, dmg.Fault("locked", 4), 0.2, pl.NOISE_FREE,
+               np.random.default_rng(0))
+  seized = log.true_qpos[log.fault_step, robot.joint_qpos[3]]  # the plant's lock angle
+  tracker = dg.Tracker(robot, episode.control_substeps, resync_every=1,
+                       touch_threshold=controller.touch_threshold, batch=2)
+  bank = dg.Bank.of(robot, [dmg.INTACT, dmg.Damage((dmg.Fault("locked", 4, 0.0),))])
+  obs, ctrl = log.obs[None], log.ctrl[None]
+  tracked = dg.track_intact(tracker, bank, obs, ctrl)
+  n = len(dg.components(robot, "all"))  # residual components
+  ones = np.ones(n)
+  cal = dg.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=dg.components(robot, "all"), reach=ones,
+                       persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005)
+  jobs = [(0, "all", log.fault_step + 1, cal)]
+  off, scores = {}, {}
+  for refinements in (0, 1):
+    scores[refinements], angles, _ = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window=20,
+                                                  refinements=refinements)
+    off[refinements] = abs(angles[0, 3] - seized)
+  readings = log.obs[log.fault_step + 1:log.fault_step + 22, pl.Channels.of(robot).encoders][:, 3]
+  assert off[0] == pytest.approx(abs(readings.mean() - seized))  # no refinement: the readings' mean
+  assert off[0] > 2e-4 and off[1] < 0.5 * off[0], off
+  assert scores[1][0, 1] < scores[0][0, 1]  # the locked hypothesis, rerun there, fits better
+  assert scores[1][0, 0] == scores[0][0, 0]  # the intact one is not run again
+
+
 def test_cusum_accumulates_only_above_the_intact_mean():
   s = np.array([1.0, 1.0, 4.0, 4.0, 0.0, 0.0, 0.0])
   g = dg.cusum(s, drift=1.0)
