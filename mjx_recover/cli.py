@@ -47,6 +47,8 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "repertoire_iterations": None}
 
 
+# Run-level flags a run saved before they existed ran with (not today's default).
+SAVED_BEFORE = {"lock_refinements": 0}
 # The sensor-noise flags of --experiment detect -> plant.SensorNoise fields.
 NOISE_FLAGS = {"noise_encoder": "encoder_rad", "noise_position": "position_m",
                "noise_orientation": "orientation_rad", "noise_gyro": "gyro_rad_s", "noise_touch": "touch_flip"}
@@ -176,7 +178,7 @@ def resume_args(args: argparse.Namespace) -> tuple[argparse.Namespace, ex.Config
   conflicts = []
   for flag, field in RUN_FLAGS.items():
     given = getattr(args, flag)
-    saved = stored.get(flag) if field is None else getattr(cfg, field)
+    saved = stored.get(flag, SAVED_BEFORE.get(flag)) if field is None else getattr(cfg, field)
     if given is not None and given != saved:
       conflicts.append(f"--{flag.replace('_', '-')} {given} (the run has {saved!r})")
   if conflicts:
@@ -184,7 +186,7 @@ def resume_args(args: argparse.Namespace) -> tuple[argparse.Namespace, ex.Config
                      + "; ".join(conflicts))
   for flag, field in RUN_FLAGS.items():
     if field is None:
-      setattr(args, flag, stored.get(flag))
+      setattr(args, flag, stored.get(flag, SAVED_BEFORE.get(flag)))
   if not ck.has_steps(folder):
     raise ck.CheckpointError(f"--resume {folder}: no checkpoint there (the run stopped before its "
                              "first one); start it again with --out and --overwrite")
