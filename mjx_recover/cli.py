@@ -47,6 +47,9 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
              "repertoire_iterations": None}
 
 
+CLOSED_LOOPS = ("closed-loop", "closed-loop-table")
+CLOSED_LOOP_STARTS = 2  # the closed loop's default --starts (resampled, with lock noise)
+CLOSED_LOOP_LOCK_NOISE_DEG = 0.25  # its default --lock-noise: the diagnosed angle was up to 0.15 deg off
 # Run-level flags a run saved before they existed ran with (not today's default).
 SAVED_BEFORE = {"lock_refinements": 0}
 # The sensor-noise flags of --experiment detect -> plant.SensorNoise fields.
@@ -107,15 +110,18 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--starts", type=int, metavar="N",
                  help="score every genome from N start poses, the model's own and N-1 perturbed ones, by "
                       "its mean (default 1, the paper's one start; a chaotic reflex gait can owe its distance "
-                      "to one exact start)")
+                      f"to one exact start; the closed loops: {CLOSED_LOOP_STARTS}, resampled, with lock noise "
+                      f"{CLOSED_LOOP_LOCK_NOISE_DEG})")
   p.add_argument("--start-noise", type=float, metavar="DEG",
                  help="how far the perturbed starts offset every hinge and the torso yaw (uniform, default 1)")
-  p.add_argument("--resample-starts", action="store_true", default=None,
+  p.add_argument("--resample-starts", action=argparse.BooleanOptionalAction, default=None,
                  help="with --starts: draw the perturbed starts afresh every generation and score the survivors "
-                      "again with the offspring (twice the rollouts), so no fixed set of starts is over-fitted")
+                      "again with the offspring (twice the rollouts), so no fixed set of starts is over-fitted "
+                      "(default: off; on in the closed loops)")
   p.add_argument("--lock-noise", type=float, metavar="DEG",
                  help="with --starts: each perturbed start seizes a locked joint at its angle plus an offset "
-                      "within DEG (default 0), so a recovery cannot rely on the diagnosed angle being exact")
+                      "within DEG (default 0; the closed loops: "
+                      f"{CLOSED_LOOP_LOCK_NOISE_DEG}), so a recovery cannot rely on the diagnosed angle being exact")
   p.add_argument("--out", help="results folder (default: a fresh folder under results/)")
   p.add_argument("--overwrite", action="store_true", help="allow --out to hold earlier results")
   p.add_argument("--quick", action="store_true",
@@ -158,7 +164,22 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> ex.Config:
   overrides = {field: getattr(args, flag) for flag, field in RUN_FLAGS.items()
                if field is not None and getattr(args, flag) is not None}
+  if args.experiment in CLOSED_LOOPS:
+    overrides = closed_loop_defaults(overrides)
   return ex.Config.quick(**overrides) if args.quick else ex.Config(**overrides)
+
+
+def closed_loop_defaults(given: dict) -> dict:
+  """A closed loop's evolution settings: the given ones, the rest robust to a chaotic plant.
+
+  From one start, a recovery evolved in the self-model owes much of its distance to that
+  exact start (a tenth of a degree of a seized hip's angle took up to 4/5 of it on the
+  plant); drawn afresh every generation, with the lock angle jittered, it cannot
+  (benchmarks/RESULTS.md, 2026-12-15). ``--starts 1`` is the paper's one start.
+  """
+  starts = given.get("starts", CLOSED_LOOP_STARTS)
+  several = {"resample_starts": True, "lock_noise_deg": CLOSED_LOOP_LOCK_NOISE_DEG} if starts > 1 else {}
+  return {**several, "starts": starts, **given}
 
 
 def resume_args(args: argparse.Namespace) -> tuple[argparse.Namespace, ex.Config]:
@@ -654,6 +675,10 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
   fresh = ex.fresh_poses(robot, FRESH_STARTS, cfg.seed)
   if found:
     damages = [dmg.parse(r["diagnosis_damage"], robot) for r in found]
+    print(f"  recovery in the self-model from {cfg.starts} start{'s' if cfg.starts > 1 else ''}"
+          + (", resampled every generation" if cfg.resample_starts else "")
+          + (f", lock angles jittered by up to {cfg.lock_noise_deg:g} deg" if cfg.lock_noise_deg else "")
+          + ("" if cfg.starts == 1 else " (--starts 1: the paper's one start)"))
     bar = ProgressBar(label, cfg.generations, work)
     try:
       with ex.make_evaluator(robot, cfg, "recovery") as ev:
@@ -897,9 +922,9 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   elif args.damage and args.experiment != "closed-loop":
     raise ValueError("--damage goes with --experiment recover, upper-bound or closed-loop")
   detecting = None
-  if args.experiment in ("detect", "closed-loop", "closed-loop-table"):
+  if args.experiment in ("detect", *CLOSED_LOOPS):
     detecting = detect_plan(args, robot)
-  if args.scenarios and args.experiment.startswith("closed-loop"):
+  if args.scenarios and args.experiment in CLOSED_LOOPS:
     raise ValueError("--scenarios goes with --experiment detect; closed-loop takes --damage, "
                      "closed-loop-table the 8 amputations")
   if args.experiment == "closed-loop":
@@ -948,7 +973,7 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
   print(device_line())
   print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
-  closed = args.experiment in ("closed-loop", "closed-loop-table")
+  closed = args.experiment in CLOSED_LOOPS
   bound = args.experiment == "upper-bound"
   if args.experiment in ("pipeline", "table2", "recover") or bound:
     damages = damages or ex.amputations(robot)

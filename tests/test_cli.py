@@ -92,6 +92,21 @@ def test_existing_results_are_refused_and_kept(intact_run, capsys):
   assert {p: p.read_bytes() for p in intact_run.rglob("*") if p.is_file()} == before
 
 
+def test_the_closed_loops_evolve_from_resampled_starts_unless_told_otherwise():
+  def config(*flags, experiment="closed-loop"):
+    return cli.config_from_args(cli.build_parser().parse_args(["--experiment", experiment, *flags]))
+
+  def evolution(cfg):
+    return cfg.starts, cfg.resample_starts, cfg.lock_noise_deg
+
+  robust = (cli.CLOSED_LOOP_STARTS, True, cli.CLOSED_LOOP_LOCK_NOISE_DEG)
+  assert evolution(config()) == evolution(config(experiment="closed-loop-table")) == robust
+  assert evolution(config("--starts", "1")) == (1, False, 0.0)  # the paper's one start
+  assert evolution(config("--starts", "4")) == (4, True, cli.CLOSED_LOOP_LOCK_NOISE_DEG)
+  assert evolution(config("--no-resample-starts", "--lock-noise", "0")) == (cli.CLOSED_LOOP_STARTS, False, 0.0)
+  assert evolution(config(experiment="recover")) == evolution(config(experiment="table2")) == (1, False, 0.0)
+
+
 def test_the_start_up_work_line_counts_every_rollout_of_the_run():
   cfg = ex.Config(**TINY)  # population 8 (4 offspring a generation), 4 generations, 2 recovery runs
   work = cli.Work.of(cfg, physics_steps=200, evolve_intact=True, recovery="table 2", scenarios=8,

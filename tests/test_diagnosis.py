@@ -209,7 +209,7 @@ def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pi
                          "lost:1", "--intact", str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]),
                          "--population", "8", "--generations", "2", "--chunk", "1", "--recovery-runs", "2",
                          "--intact-episodes", "10", "--fault-time", "0.5", "--diagnosis-window", "0.5",
-                         "--starts", "2", "--resample-starts", "--out", str(out)],
+                         "--out", str(out)],  # the closed loop's default: 2 starts, resampled
                         capture_output=True, text=True, timeout=600)
   assert proc.returncode == 0, proc.stderr[-2000:]
   summary = json.loads((out / "summary.json").read_text())
@@ -221,7 +221,8 @@ def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pi
     assert np.isclose(r["recovery_ratio"], r["plant_distance_x"] / summary["closed_loop_plant_intact_distance_x"])
     assert np.isclose(r["recovery_ratio_new_starts"], r["plant_distance_x_new_starts"]
                       / summary["closed_loop_plant_intact_distance_x_new_starts"])
-    assert r["starts"] == 2 and r["resample_starts"] and r["plant_distance_x_new_starts"] != r["plant_distance_x"]
+    assert r["starts"] == 2 and r["resample_starts"] and r["lock_noise_deg"] == 0.25
+    assert r["plant_distance_x_new_starts"] != r["plant_distance_x"]
     assert np.isclose(r["transfer_ratio_new_starts"],
                       r["plant_distance_x_new_starts"] / r["model_distance_x_new_starts"])
     assert r["model_distance_x_new_starts"] != r["model_distance_x"]
