@@ -4,8 +4,10 @@ import jax
 import numpy as np
 import pytest
 
+from mjx_recover import checkpoint as ck
 from mjx_recover import damage as dmg
 from mjx_recover import experiment as ex
+from mjx_recover.evolve import Interrupted
 
 
 @pytest.fixture(scope="module")
@@ -155,11 +157,12 @@ def test_several_starts_score_each_genome_by_its_mean_over_them(robot, tiny_cfg)
   np.testing.assert_allclose(f, each.mean(1), rtol=1e-5, atol=1e-6)
 
 
-def test_resampled_starts_score_every_genome_again_from_each_generations_poses(robot, tiny_cfg):
+def test_resampled_starts_score_every_genome_again_from_each_generations_poses(robot, tiny_cfg, tmp_path):
   """With ``resample_starts`` generation g draws its own perturbed starts (the damage's own
   start, and a locked joint's angle, stay) and scores survivors with offspring: after the
-  last generation every genome's fitness is its mean from that generation's poses. A
-  restarted scenario is the scenario built from that pose, in C and (forward-computed) MJX."""
+  last generation every genome's fitness is its mean from that generation's poses, also
+  when interrupted and resumed. A restarted scenario is the scenario built from that
+  pose, in C and (forward-computed) MJX."""
   from mujoco import mjx
   from mjx_recover.evaluators import restarted
   cfg = tiny_cfg.replace(population=4, generations=2, chunk=1, starts=2, resample_starts=True)
@@ -186,11 +189,21 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
     pop = np.asarray(res.states.population)  # (2, 1, 4, G)
     again = np.asarray(ev._fitness(built, None, pop))
     first = np.asarray(ev._fitness(sc, None, pop))
+    # Interrupted after generation 1 and resumed: generation 2 draws the same starts.
+    cks = ck.Checkpoints(tmp_path, "recovery", {"config": {"seed": 0}}, every=1)
+    with pytest.raises(Interrupted):
+      ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0), restarts=at, checkpoints=cks,
+                should_stop=iter([False, True]).__next__)  # polled before each chunk
+    assert cks.steps() == [0, 1]
+    resumed = ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0), restarts=at, checkpoints=cks)
   np.testing.assert_allclose(np.asarray(res.states.fitness), again, rtol=1e-5, atol=1e-6)
   assert np.abs(again - first).max() > 1e-4  # generation 2's starts are not generation 0's
   assert res.env_steps == ex.evolution_rollouts(cfg, 2, 1) * cfg.episode.physics_steps(robot.timestep)
   with pytest.raises(ValueError, match="restarts"):
     ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0))
+  assert resumed.resumed_from == 1
+  for name in ("population", "fitness"):
+    np.testing.assert_array_equal(np.asarray(getattr(resumed.states, name)), np.asarray(getattr(res.states, name)))
 
 
 def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_cfg):
