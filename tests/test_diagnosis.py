@@ -63,7 +63,9 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
                        touch_threshold=controller.touch_threshold, batch=2)
   bank = dg.Bank.of(robot, [dmg.INTACT, dmg.Damage((dmg.Fault("locked", 4, 0.0),))])
   obs, ctrl = log.obs[None], log.ctrl[None]
-  tracked = dg.track_intact(tracker, bank, obs, ctrl)
+  window = 20  # control steps; the intact tracking runs as long, so one compiled program
+  assert log.fault_step + 1 <= window
+  tracked = dg.track_intact(tracker, bank, obs[:, :window + 1], ctrl[:, :window])
   n = len(dg.components(robot, "all"))  # residual components
   ones = np.ones(n)
   cal = dg.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=dg.components(robot, "all"), reach=ones,
@@ -71,10 +73,10 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
   jobs = [(0, "all", log.fault_step + 1, cal)]
   off, scores = {}, {}
   for refinements in (0, 1):
-    scores[refinements], angles, _ = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window=20,
+    scores[refinements], angles, _ = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window,
                                                   refinements=refinements)
     off[refinements] = abs(angles[0, 3] - seized)
-  readings = log.obs[log.fault_step + 1:log.fault_step + 22, pl.Channels.of(robot).encoders][:, 3]
+  readings = log.obs[log.fault_step + 1:log.fault_step + window + 2, pl.Channels.of(robot).encoders][:, 3]
   assert off[0] == pytest.approx(abs(readings.mean() - seized))  # no refinement: the readings' mean
   assert off[0] > 2e-4 and off[1] < 0.5 * off[0], off
   assert scores[1][0, 1] < scores[0][0, 1]  # the locked hypothesis, rerun there, fits better
