@@ -49,7 +49,7 @@ RUN_FLAGS = {"experiment": None, "intact": None, "damage": None, "checkpoint_eve
 
 CLOSED_LOOPS = ("closed-loop", "closed-loop-table")
 CLOSED_LOOP_STARTS = 2  # the closed loop's default --starts (resampled, with lock noise)
-CLOSED_LOOP_LOCK_NOISE_DEG = 0.25  # its default --lock-noise: the diagnosed angle was up to 0.15 deg off
+CLOSED_LOOP_LOCK_NOISE_DEG = 0.25  # its default --lock-noise: the diagnosed angle is up to ~0.1 deg off
 # Run-level flags a run saved before they existed ran with (not today's default).
 SAVED_BEFORE = {"lock_refinements": 0}
 # The sensor-noise flags of --experiment detect -> plant.SensorNoise fields.
@@ -173,9 +173,10 @@ def closed_loop_defaults(given: dict) -> dict:
   """A closed loop's evolution settings: the given ones, the rest robust to a chaotic plant.
 
   From one start, a recovery evolved in the self-model owes much of its distance to that
-  exact start (a tenth of a degree of a seized hip's angle took up to 4/5 of it on the
-  plant); drawn afresh every generation, with the lock angle jittered, it cannot
-  (benchmarks/RESULTS.md, 2026-12-15). ``--starts 1`` is the paper's one start.
+  exact start: with the seized hips' angles 0.07 deg off, 9 of 10 reached less than 0.9 of
+  it on the plant; from starts drawn afresh every generation, with the lock angle
+  jittered, 14 of 15 seized and limp recoveries reached 0.9 or more (benchmarks/RESULTS.md,
+  2026-12-15). ``--starts 1`` is the paper's one start.
   """
   starts = given.get("starts", CLOSED_LOOP_STARTS)
   several = {"resample_starts": True, "lock_noise_deg": CLOSED_LOOP_LOCK_NOISE_DEG} if starts > 1 else {}

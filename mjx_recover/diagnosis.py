@@ -86,9 +86,9 @@ class DiagnosisConfig:
       scores its own joint's encoder with.
     lock_refinements: how many times a locked hypothesis' angle is moved by its own
       encoder's mean residual over the window and the hypothesis run again
-      (:func:`score_bank`; with encoders). The readings' mean alone sat 0.09-0.15 deg
-      from a seized hip's angle, enough to halve the distance a recovery reaches on the
-      plant (benchmarks/RESULTS.md, 2026-12-15).
+      (:func:`score_bank`; with encoders). Over seed 7's 16 seized joints the readings'
+      mean sat 0.147 deg from the seized angle on average, one step 0.034, three 0.032:
+      what is left is where the joint sits in its own lock (benchmarks/RESULTS.md).
     still_factor: an encoder whose readings over the ranking window spread less than
       this x the lock's residual spread reads a still joint, which :func:`rank` takes as
       locked (or, on its stop, limp).
@@ -352,44 +352,44 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
   # same data it is scored on); without, the self-model's estimate at the window's start.
   angles = np.stack([obs[i, t0:t0 + window + 1, ch.encoders].mean(0) if s == "all" else q[robot.joint_qpos]
                      for (i, s, t0, _), q in zip(jobs, qs)])
-  b = len(jobs)
   wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0, _ in jobs])
   wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0, _ in jobs])
   encoders = np.array([s == "all" for _, s, _, _ in jobs])
 
-  def predict(hyp: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Residuals (B, len(hyp), window, D) of the hypotheses ``hyp``, locked ones at ``angles``."""
-    n = len(hyp)
-    fields = {k: v[:, hyp].reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles).items()}
-    qh = np.repeat(qs[:, None], n, axis=1)
-    vh = np.repeat(vs[:, None], n, axis=1)
-    sync = np.repeat(encoders[:, None, None], n, 1) & np.ones((1, n, robot.num_joints), bool)
+  def predict(hyp: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Residuals (len(rows), len(hyp), window, D) of the hypotheses ``hyp`` on the jobs
+    ``rows``, locked ones at ``angles``."""
+    n, b = len(hyp), len(rows)
+    fields = {k: v[:, hyp].reshape((-1,) + v.shape[2:]) for k, v in bank.locked_at(robot, angles[rows]).items()}
+    qh = np.repeat(qs[rows, None], n, axis=1)
+    vh = np.repeat(vs[rows, None], n, axis=1)
+    sync = np.repeat(encoders[rows, None, None], n, 1) & np.ones((1, n, robot.num_joints), bool)
     for k, joint in enumerate(bank.locked_joint[hyp]):
       if joint:
         # A locked hypothesis starts with its joint still at the lock angle, and the
         # encoders do not re-synchronise that joint (a noisy reading would throw it
         # against its own lock, about a millimetre-radian wide).
-        qh[:, k, robot.joint_qpos[joint - 1]] = angles[:, joint - 1]
+        qh[:, k, robot.joint_qpos[joint - 1]] = angles[rows, joint - 1]
         vh[:, k, robot.joint_dof[joint - 1]] = 0.0
         sync[:, k, joint - 1] = False
     rep = functools.partial(np.repeat, repeats=n, axis=0)
     pred = tracker(fields, np.tile(bank.encoder_mask[hyp], (b, 1)), np.tile(bank.touch_mask[hyp], (b, 1)),
-                   qh.reshape(b * n, -1), vh.reshape(b * n, -1), rep(wctrl), rep(wobs),
+                   qh.reshape(b * n, -1), vh.reshape(b * n, -1), rep(wctrl[rows]), rep(wobs[rows]),
                    sync.reshape(b * n, -1), gain)[0]
-    return residuals(rep(wobs), pred, ch).reshape(b, n, window, -1)
+    return residuals(rep(wobs[rows]), pred, ch).reshape(b, n, window, -1)
 
-  r = predict(np.arange(h), angles)
+  r = predict(np.arange(h), np.arange(len(jobs)))
   # The readings' mean is not the lock angle: the joint rests against one side of its
   # lock, and bends against it under load. A locked hypothesis at angle a reads a plus
   # that same offset, so its own encoder's mean residual (observed - predicted) is how
   # far a is off: one Gauss-Newton step on the angle (d prediction / d a = 1), then the
-  # locked hypotheses run again there.
-  locked = np.flatnonzero(bank.locked_joint)
-  for _ in range(refinements):
+  # locked hypotheses run again there (on the jobs with encoders: the others have no reading).
+  locked, seen = np.flatnonzero(bank.locked_joint), np.flatnonzero(encoders)
+  for _ in range(refinements if len(seen) and len(locked) else 0):
     for k in locked:
       joint = bank.locked_joint[k]
-      angles[encoders, joint - 1] += r[encoders, k, :, ch.encoders.start + joint - 1].mean(-1)
-    r[:, locked] = predict(locked, angles)
+      angles[seen, joint - 1] += r[seen, k, :, ch.encoders.start + joint - 1].mean(-1)
+    r[np.ix_(seen, locked)] = predict(locked, seen)
   scores = []
   for k, (_, sensors, _, c) in enumerate(jobs):
     scale = np.repeat(c.scale[None], h, 0)
