@@ -934,13 +934,10 @@ def _main(args, stop: StopRequest, procs: Processes) -> int:
     detecting = detecting._replace(faults=parse_faults("--damage", args.damage, robot))
   elif args.experiment == "closed-loop-table":
     detecting = detecting._replace(faults=[d.faults[0] for d in ex.amputations(robot)])
-  elif detecting is None and any(getattr(args, f) is not None
-                                 for f in ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "lock_refinements",
-                                           *NOISE_FLAGS)):
+  elif detecting is None and any(getattr(args, f) is not None for f in (
+      "scenarios", "fault_time", "intact_episodes", "diagnosis_window", "lock_refinements", *NOISE_FLAGS)):
     raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window, --lock-refinements and "
-                     "--noise-* go with "
-                     "--experiment detect "
-                     "or closed-loop")
+                     "--noise-* go with --experiment detect or closed-loop")
   if args.experiment != "repertoire" and any(getattr(args, f"repertoire_{k}") is not None
                                              for k in ("bins", "batch", "iterations")):
     raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
