@@ -36,16 +36,23 @@ for stage in $stages; do
            --table2-generations 10 --table2-chunk 5 --table2-backend mjx-warp --jsonl "$out/results_e2e.jsonl" \
            --results-md "$out/row_e2e.md" 2>&1 | tee "$out/e2e.txt" | grep -v "^Module" | tail -8 ;;
     launch) # benchmarks/gpu_paper.sh in the background (setsid: it outlives this call while the
-            # machine stays warm); `wait` stages collect what it has written so far.
+            # machine stays warm); `wait` stages collect what it has written so far. LAUNCH=STAGES
+            # runs those stages of this script instead (e.g. LAUNCH=closed CLOSED_S=1500: a closed
+            # loop longer than one call), their output under /tmp/paper.
             rm -rf /tmp/paper; mkdir -p /tmp/paper
-            setsid nohup bash benchmarks/gpu_paper.sh /tmp/paper > /tmp/paper/sh.log 2>&1 < /dev/null &
+            if [ -n "${LAUNCH:-}" ]; then
+              OUT=/tmp/paper setsid nohup bash -c "bash benchmarks/gpu_warp.sh $LAUNCH; echo finished >> /tmp/paper/done" \
+                > /tmp/paper/sh.log 2>&1 < /dev/null &
+            else
+              setsid nohup bash benchmarks/gpu_paper.sh /tmp/paper > /tmp/paper/sh.log 2>&1 < /dev/null &
+            fi
             sleep 5; cat /tmp/paper/sh.log ;;
     wait) deadline=${DEADLINE:-$(( $(date +%s) + 540 ))}  # epoch s; until then or the chain's end
           while [ "$(date +%s)" -lt "$deadline" ] && ! grep -q finished /tmp/paper/done 2>/dev/null; do sleep 10; done
           cat /tmp/paper/done 2>/dev/null
-          for f in /tmp/paper/*.log; do echo "== $f"; tr '\r' '\n' < $f | grep -v "gen/s\]$\|it/s\]$" | tail -n 3; done
+          for f in /tmp/paper/*.log /tmp/paper/*.txt; do echo "== $f"; tr '\r' '\n' < $f | grep -v "gen/s\]$\|it/s\]$" | tail -n 3; done
           (cd /tmp/paper && tar czf "$out/paper.tgz" --exclude=checkpoints --exclude=cache --exclude='*.gif' \
-             $(ls -d */ 2>/dev/null) *.log done 2>/dev/null); ls -la "$out" ;;
+             $(ls -d */ 2>/dev/null) *.log *.txt done 2>/dev/null); ls -la "$out" ;;
     intact) timeout 560 python3 -m mjx_recover.run --experiment intact --backend mjx-warp --out "$out/intact" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/intact.txt" | tail -8
             rm -rf "$out/intact/checkpoints" ;;
