@@ -731,7 +731,8 @@ def run_closed_loop(robot, cfg: ex.Config, intact: ex.Intact, plan: DetectPlan, 
   print(table)
   if primary():
     rs.write_text(out / "closed_loop.md", table)
-  return {"closed_loop": rows, "closed_loop_plant_intact_distance_x": plant_intact,
+  return {"closed_loop": rows, "closed_loop_transfer": report.transfer_at_target(rows),
+          "closed_loop_plant_intact_distance_x": plant_intact,
           "closed_loop_plant_intact_distance_x_new_starts": plant_intact_fresh,
           "fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms, "rows": res.rows}}
 

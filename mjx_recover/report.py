@@ -143,6 +143,35 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
   return "\n".join(lines) + "\n"
 
 
+TRANSFER_TARGET = 0.9  # issue 13: the plant reaches at least 0.9 of what the self-model promised
+
+
+def transfer_at_target(rows: list[dict], target: float = TRANSFER_TARGET) -> dict:
+  """How many of the recoveries evolved on the right hypothesis reach ``target`` transfer,
+  from the GA's starts and from new ones, and the lowest of each (damage, run, ratio)."""
+  right = [r for r in rows if r["diagnosed_correctly"] and r["transfer_ratio"] is not None]
+  out = {"target": target, "recoveries": len(right)}
+  for key, name in (("transfer_ratio", "starts"), ("transfer_ratio_new_starts", "new_starts")):
+    vals = [r for r in right if r.get(key) is not None]
+    low = min(vals, key=lambda r: r[key], default=None)
+    out[f"at_target_{name}"] = sum(r[key] >= target for r in vals)
+    out[f"lowest_{name}"] = None if low is None else {"damage": low["damage"], "run": low["run"],
+                                                      "transfer_ratio": low[key]}
+  return out
+
+
+def _target_line(t: dict) -> str:
+  if not t["recoveries"]:
+    return f"No recovery was evolved on the right hypothesis: transfer target {t['target']:g} not measured."
+
+  def low(name):
+    lo = t[f"lowest_{name}"]
+    return "-" if lo is None else f"lowest {lo['transfer_ratio']:.3f}, {lo['damage']} run {lo['run']}"
+  return (f"Transfer of at least {t['target']:g} (the target) for {t['at_target_starts']} of {t['recoveries']} "
+          f"recoveries evolved on the right hypothesis ({low('starts')}); from new starts "
+          f"{t['at_target_new_starts']} of {t['recoveries']} ({low('new_starts')}).")
+
+
 def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: float,
                          plant_intact_new: float) -> str:
   """One row per damage: detection, diagnosis, and the recovered controllers in the
@@ -185,4 +214,5 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
                  f"{stat('transfer_ratio', group)} | {stat('recovery_ratio', group, pct=True)} | "
                  f"{stat('plant_distance_x_new_starts', group)} | "
                  f"{stat('recovery_ratio_new_starts', group, pct=True)} | {stat('transfer_ratio_new_starts', group)} |")
+  lines += ["", _target_line(transfer_at_target(rows))]
   return "\n".join(lines) + "\n"

@@ -229,4 +229,29 @@ def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pi
                       r["plant_distance_x_new_starts"] / r["model_distance_x_new_starts"])
     assert r["model_distance_x_new_starts"] != r["model_distance_x"]
     assert r["transfer_ratio"] > 0.5  # the self-model's lost segment is close to the real amputation
-  assert "| lost:1 | yes |" in (out / "closed_loop.md").read_text()
+  table = (out / "closed_loop.md").read_text()
+  assert "| lost:1 | yes |" in table
+  target = summary["closed_loop_transfer"]
+  assert target["recoveries"] == 2 and target["target"] == 0.9
+  assert target["at_target_starts"] == sum(r["transfer_ratio"] >= 0.9 for r in rows)
+  low = min(rows, key=lambda r: r["transfer_ratio_new_starts"])
+  assert target["lowest_new_starts"] == {"damage": "lost:1", "run": low["run"],
+                                         "transfer_ratio": low["transfer_ratio_new_starts"]}
+  assert f"for {target['at_target_starts']} of 2 recoveries" in table
+
+
+def test_the_transfer_target_counts_only_recoveries_evolved_on_the_right_hypothesis():
+  from mjx_recover import report
+
+  def row(damage, run, right, transfer, new):
+    return {"damage": damage, "run": run, "diagnosed_correctly": right, "transfer_ratio": transfer,
+            "transfer_ratio_new_starts": new}
+  rows = [row("locked:2", 0, True, 0.95, 0.85), row("locked:2", 1, True, 0.742, 0.93),
+          row("limp:3", 0, False, 0.2, 0.2),  # recovered on the wrong hypothesis: not the target's
+          row("lost:4", None, True, None, None)]  # not detected: nothing recovered
+  t = report.transfer_at_target(rows)
+  assert t["recoveries"] == 2 and t["at_target_starts"] == 1 and t["at_target_new_starts"] == 1
+  assert t["lowest_starts"] == {"damage": "locked:2", "run": 1, "transfer_ratio": 0.742}
+  assert t["lowest_new_starts"] == {"damage": "locked:2", "run": 0, "transfer_ratio": 0.85}
+  assert "for 1 of 2 recoveries" in report._target_line(t)
+  assert "not measured" in report._target_line(report.transfer_at_target(rows[2:]))
