@@ -175,8 +175,9 @@ def closed_loop_defaults(given: dict) -> dict:
   From one start, a recovery evolved in the self-model owes much of its distance to that
   exact start: with the seized hips' angles 0.07 deg off, 9 of 10 reached less than 0.9 of
   it on the plant; from starts drawn afresh every generation, with the lock angle
-  jittered, 14 of 15 seized and limp recoveries reached 0.9 or more (benchmarks/RESULTS.md,
-  2026-12-15). ``--starts 1`` is the paper's one start.
+  jittered, 74 of 75 seized, limp and lost recoveries reached 0.9 or more (15 on a CPU, 60
+  on an H100; benchmarks/RESULTS.md, 2026-12-15 and 2026-12-17). ``--starts 1`` is the
+  paper's one start.
   """
   starts = given.get("starts", CLOSED_LOOP_STARTS)
   several = {"resample_starts": True, "lock_noise_deg": CLOSED_LOOP_LOCK_NOISE_DEG} if starts > 1 else {}
