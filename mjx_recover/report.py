@@ -154,6 +154,7 @@ def transfer_at_target(rows: list[dict], target: float = TRANSFER_TARGET) -> dic
   for key, name in (("transfer_ratio", "starts"), ("transfer_ratio_new_starts", "new_starts")):
     vals = [r for r in right if r.get(key) is not None]
     low = min(vals, key=lambda r: r[key], default=None)
+    out[f"measured_{name}"] = len(vals)  # a self-model that went nowhere has no ratio
     out[f"at_target_{name}"] = sum(r[key] >= target for r in vals)
     out[f"lowest_{name}"] = None if low is None else {"damage": low["damage"], "run": low["run"],
                                                       "transfer_ratio": low[key]}
@@ -167,9 +168,9 @@ def _target_line(t: dict) -> str:
   def low(name):
     lo = t[f"lowest_{name}"]
     return "-" if lo is None else f"lowest {lo['transfer_ratio']:.3f}, {lo['damage']} run {lo['run']}"
-  return (f"Transfer of at least {t['target']:g} (the target) for {t['at_target_starts']} of {t['recoveries']} "
+  return (f"Transfer of at least {t['target']:g} (the target) for {t['at_target_starts']} of {t['measured_starts']} "
           f"recoveries evolved on the right hypothesis ({low('starts')}); from new starts "
-          f"{t['at_target_new_starts']} of {t['recoveries']} ({low('new_starts')}).")
+          f"{t['at_target_new_starts']} of {t['measured_new_starts']} ({low('new_starts')}).")
 
 
 def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: float,

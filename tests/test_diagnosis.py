@@ -248,10 +248,12 @@ def test_the_transfer_target_counts_only_recoveries_evolved_on_the_right_hypothe
             "transfer_ratio_new_starts": new}
   rows = [row("locked:2", 0, True, 0.95, 0.85), row("locked:2", 1, True, 0.742, 0.93),
           row("limp:3", 0, False, 0.2, 0.2),  # recovered on the wrong hypothesis: not the target's
-          row("lost:4", None, True, None, None)]  # not detected: nothing recovered
+          row("lost:4", None, True, None, None),  # not detected: nothing recovered
+          row("locked:2", 2, True, 1.02, None)]  # its self-model went nowhere from the new starts
   t = report.transfer_at_target(rows)
-  assert t["recoveries"] == 2 and t["at_target_starts"] == 1 and t["at_target_new_starts"] == 1
+  assert t["recoveries"] == 3 and t["measured_starts"] == 3 and t["measured_new_starts"] == 2
+  assert t["at_target_starts"] == 2 and t["at_target_new_starts"] == 1
   assert t["lowest_starts"] == {"damage": "locked:2", "run": 1, "transfer_ratio": 0.742}
   assert t["lowest_new_starts"] == {"damage": "locked:2", "run": 0, "transfer_ratio": 0.85}
-  assert "for 1 of 2 recoveries" in report._target_line(t)
-  assert "not measured" in report._target_line(report.transfer_at_target(rows[2:]))
+  assert "for 2 of 3 recoveries" in report._target_line(t) and "from new starts 1 of 2" in report._target_line(t)
+  assert "not measured" in report._target_line(report.transfer_at_target(rows[2:4]))
