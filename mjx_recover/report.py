@@ -149,12 +149,12 @@ TRANSFER_TARGET = 0.9  # issue 13: the plant reaches at least 0.9 of what the se
 def transfer_at_target(rows: list[dict], target: float = TRANSFER_TARGET) -> dict:
   """How many of the recoveries evolved on the right hypothesis reach ``target`` transfer,
   from the GA's starts and from new ones, and the lowest of each (damage, run, ratio)."""
-  right = [r for r in rows if r["diagnosed_correctly"] and r["transfer_ratio"] is not None]
+  right = [r for r in rows if r["diagnosed_correctly"] and r["run"] is not None]  # detected and recovered
   out = {"target": target, "recoveries": len(right)}
   for key, name in (("transfer_ratio", "starts"), ("transfer_ratio_new_starts", "new_starts")):
     vals = [r for r in right if r.get(key) is not None]
     low = min(vals, key=lambda r: r[key], default=None)
-    out[f"measured_{name}"] = len(vals)  # a self-model that went nowhere has no ratio
+    out[f"measured_{name}"] = len(vals)  # a self-model that went nowhere gives no ratio
     out[f"at_target_{name}"] = sum(r[key] >= target for r in vals)
     out[f"lowest_{name}"] = None if low is None else {"damage": low["damage"], "run": low["run"],
                                                       "transfer_ratio": low[key]}

@@ -249,9 +249,10 @@ def test_the_transfer_target_counts_only_recoveries_evolved_on_the_right_hypothe
   rows = [row("locked:2", 0, True, 0.95, 0.85), row("locked:2", 1, True, 0.742, 0.93),
           row("limp:3", 0, False, 0.2, 0.2),  # recovered on the wrong hypothesis: not the target's
           row("lost:4", None, True, None, None),  # not detected: nothing recovered
-          row("locked:2", 2, True, 1.02, None)]  # its self-model went nowhere from the new starts
+          row("locked:2", 2, True, 1.02, None),  # its self-model went nowhere from the new starts
+          row("locked:2", 3, True, None, None)]  # and from the GA's starts
   t = report.transfer_at_target(rows)
-  assert t["recoveries"] == 3 and t["measured_starts"] == 3 and t["measured_new_starts"] == 2
+  assert t["recoveries"] == 4 and t["measured_starts"] == 3 and t["measured_new_starts"] == 2
   assert t["at_target_starts"] == 2 and t["at_target_new_starts"] == 1
   assert t["lowest_starts"] == {"damage": "locked:2", "run": 1, "transfer_ratio": 0.742}
   assert t["lowest_new_starts"] == {"damage": "locked:2", "run": 0, "transfer_ratio": 0.85}
