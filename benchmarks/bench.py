@@ -41,12 +41,13 @@ TABLE2_SECONDS = 10.0
 
 def _peer_worker(args):
   genomes, seconds = args
-  from mjx_recover import experiment as ex
-  from mjx_recover import mujoco_backend as mb
-  from mjx_recover.robot import load_robot
+  from mjx_recover.config import Config
+  from mjx_recover.evolution import evaluators
+  from mjx_recover.sim import mujoco_backend as mb
+  from mjx_recover.sim.robot import load_robot
   robot = load_robot()
-  cfg = ex.Config(episode_seconds=seconds)
-  from mjx_recover.rollout import Layout
+  cfg = Config(episode_seconds=seconds)
+  from mjx_recover.sim.rollout import Layout
   layout = Layout.of(robot)
   import mujoco
   data = mujoco.MjData(robot.mj_model)
@@ -94,12 +95,13 @@ def mjx_throughput(sizes, seconds: float, impl: str = "jax"):
   """One row per batch size: env-steps/s, ms per physics step, compile time, finite
   fraction, of the MJX implementation ``impl`` ("jax" or "warp")."""
   import jax
-  from mjx_recover import damage as dmg
-  from mjx_recover import experiment as ex
-  from mjx_recover.robot import load_robot
+  from mjx_recover.sim import damage as dmg
+  from mjx_recover.config import Config
+  from mjx_recover.evolution import evaluators
+  from mjx_recover.sim.robot import load_robot
   robot = load_robot()
-  cfg = ex.Config(episode_seconds=seconds)
-  ev = ex.Evaluator(robot, cfg, "distance_x", impl=impl)
+  cfg = Config(episode_seconds=seconds)
+  ev = evaluators.Evaluator(robot, cfg, "distance_x", impl=impl)
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   run = jax.jit(ev._rollouts)
   rows = []
@@ -176,7 +178,7 @@ def main():
   p.add_argument("--table2-chunk", type=int, default=10)
   args = p.parse_args()
   if "warp" in args.impls:
-    from mjx_recover.config import warp_available
+    from mjx_recover.sim.backends import warp_available
     warp_available()  # Warp's runtime first, then JAX's GPU client
   import jax
   import mujoco

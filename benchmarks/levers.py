@@ -49,9 +49,10 @@ def measure(name: str, sizes, seconds: float) -> dict:
   import jax
   import mujoco
 
-  from mjx_recover import damage as dmg
-  from mjx_recover import experiment as ex
-  from mjx_recover.robot import load_robot
+  from mjx_recover.sim import damage as dmg
+  from mjx_recover.config import Config
+  from mjx_recover.evolution import evaluators
+  from mjx_recover.sim.robot import load_robot
   options, changes, _ = VARIANTS[name]
   robot = load_robot()
   opt = robot.mj_model.opt
@@ -61,8 +62,8 @@ def measure(name: str, sizes, seconds: float) -> dict:
     if key == "disableflags":
       value = opt.disableflags | getattr(mujoco.mjtDisableBit, f"mjDSBL_{value}")
     setattr(opt, key, value)
-  cfg = ex.Config(episode_seconds=seconds, backend="mjx", **changes)
-  ev = ex.Evaluator(robot, cfg, "distance_x")
+  cfg = Config(episode_seconds=seconds, backend="mjx", **changes)
+  ev = evaluators.Evaluator(robot, cfg, "distance_x")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   run = jax.jit(ev._rollouts)
   rows = {}

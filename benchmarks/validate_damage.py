@@ -16,8 +16,8 @@ import numpy as np
 from mujoco import mjx
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from mjx_recover import damage as dmg  # noqa: E402
-from mjx_recover.robot import load_robot  # noqa: E402
+from mjx_recover.sim import damage as dmg  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 STEPS = 300
 

@@ -16,10 +16,10 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
-from mjx_recover import experiment as ex  # noqa: E402
-from mjx_recover import mujoco_backend as mb  # noqa: E402
-from mjx_recover.robot import load_robot  # noqa: E402
-from mjx_recover.rollout import Layout  # noqa: E402
+from mjx_recover.config import Config  # noqa: E402
+from mjx_recover.sim import mujoco_backend as mb  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
+from mjx_recover.sim.rollout import Layout  # noqa: E402
 
 # name -> (model options, config changes). "converged" runs the solver to convergence:
 # the reference every variant is compared with. "qpos0_hinge" is not an option: it
@@ -56,7 +56,7 @@ def main():
         m.opt.disableflags |= v
       else:
         setattr(m.opt, k, v)
-    cfg = ex.Config(**changes)
+    cfg = Config(**changes)
     finite, low, dist = [], [], []
     for seconds in HORIZONS:
       episode = cfg.replace(episode_seconds=seconds).episode

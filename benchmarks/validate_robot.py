@@ -11,9 +11,10 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from mjx_recover import damage as dmg  # noqa: E402
-from mjx_recover import experiment as ex  # noqa: E402
-from mjx_recover.robot import load_robot  # noqa: E402
+from mjx_recover.sim import damage as dmg  # noqa: E402
+from mjx_recover.config import Config  # noqa: E402
+from mjx_recover.evolution import evaluators  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 
 def main():
@@ -22,7 +23,7 @@ def main():
   p.add_argument("--batch", type=int, default=250)
   args = p.parse_args()
   robot = load_robot()
-  ev = ex.Evaluator(robot, ex.Config(), "distance_x")
+  ev = evaluators.Evaluator(robot, Config(), "distance_x")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   finite, low, dist = [], [], []
   for start in range(0, args.genomes, args.batch):

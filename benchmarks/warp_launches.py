@@ -17,9 +17,10 @@ import sys
 import jax
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from mjx_recover import damage as dmg  # noqa: E402
-from mjx_recover import experiment as ex  # noqa: E402
-from mjx_recover.robot import load_robot  # noqa: E402
+from mjx_recover.sim import damage as dmg  # noqa: E402
+from mjx_recover.config import Config  # noqa: E402
+from mjx_recover.evolution import evaluators  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 
 def main():
@@ -38,7 +39,7 @@ def main():
 
   context.launch = warp.launch = counted  # launch_tiled goes through launch
   robot = load_robot()
-  ev = ex.Evaluator(robot, ex.Config(episode_seconds=args.seconds), "distance_x", impl="warp")
+  ev = evaluators.Evaluator(robot, Config(episode_seconds=args.seconds), "distance_x", impl="warp")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   g = jax.random.uniform(jax.random.key(0), (1, args.worlds, 32), minval=-1, maxval=1)
   run = jax.jit(ev._rollouts)

@@ -21,10 +21,11 @@ import mujoco
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from benchmarks.bench import time_rollouts  # noqa: E402
-from mjx_recover import damage as dmg  # noqa: E402
-from mjx_recover import experiment as ex  # noqa: E402
-from mjx_recover import rollout as ro  # noqa: E402
-from mjx_recover.robot import load_robot  # noqa: E402
+from mjx_recover.sim import damage as dmg  # noqa: E402
+from mjx_recover.config import Config  # noqa: E402
+from mjx_recover.evolution import evaluators  # noqa: E402
+from mjx_recover.sim import rollout as ro  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 
 def variant(robot, iterations=None, ls=None, disable=0):
@@ -58,7 +59,7 @@ def main():
     else:
       os.environ.pop("MJX_RECOVER_WARP_GRAPH", None)
     ro.WARP_MIN_ITERATIONS = min(8, change.get("iterations", 8))
-    ev = ex.Evaluator(variant(robot, **change), ex.Config(episode_seconds=args.seconds), "distance_x",
+    ev = evaluators.Evaluator(variant(robot, **change), Config(episode_seconds=args.seconds), "distance_x",
                       impl="warp")
     sc = dmg.stack([dmg.scenario(ev.robot, dmg.INTACT)])
     run = jax.jit(ev._rollouts)

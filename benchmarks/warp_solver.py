@@ -18,7 +18,7 @@ import numpy as np
 from mujoco import mjx
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from mjx_recover.robot import load_robot  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 SETTINGS = [(4, 8), (6, 12), (8, 8), (8, 16), (10, 20)]
 

@@ -1,37 +1,82 @@
-"""The settings of an experiment, and which simulator runs its rollouts."""
+"""Every setting of a run, as one frozen tree: the CLI, notebooks and tests share it.
+
+:class:`Config` holds the evolution's settings (the paper's Table 1 by default: its
+values come from :mod:`mjx_recover.paper`) and, nested, the paper's detector
+(``detection``), the plant trials of fault diagnosis (``faults``: fault time, episodes,
+sensor noise, the diagnosis' own settings) and the behaviour repertoire
+(``repertoire``). :class:`RunSpec` is what one command asked for: an experiment, its
+config and the run-level choices; it is saved whole to a results folder's run.json.
+Every default is stated once, here or in the part's own dataclass.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
-import jax
-
-from mjx_recover import controller as ctl
-from mjx_recover import ga
-from mjx_recover import rollout as ro
-from mjx_recover.robot import DEFAULT_XML
+from mjx_recover import paper
+from mjx_recover.evolution import ga
+from mjx_recover.evolution.repertoire import RepertoireConfig
+from mjx_recover.faults.detection import DetectionConfig
+from mjx_recover.faults.diagnosis import DiagnosisConfig
+from mjx_recover.faults.plant import SensorNoise
+from mjx_recover.sim import controller as ctl
+from mjx_recover.sim import rollout as ro
+from mjx_recover.sim.backends import BACKENDS
+from mjx_recover.sim.robot import DEFAULT_XML
 
 RECOVERY_INITS = ("random", "intact", "repertoire")
-BACKENDS = ("auto", "mjx", "mjx-warp", "mujoco")
+FORMAT = 2  # of run.json; 1: flat, before the config tree (read by RunSpec.from_json)
+
+# The closed loops' evolution: 2 starts, resampled every generation, a seized joint jittered
+# by up to 0.25 deg (the diagnosis estimates its angle to about 0.1 deg); Config.closed_loop.
+CLOSED_LOOP_STARTS = 2
+CLOSED_LOOP_LOCK_NOISE_DEG = 0.25
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultTrials:
+  """The plant trials of fault detection and diagnosis (``--experiment detect`` and the
+  closed loops).
+
+  Attributes:
+    fault_time: seconds into a plant episode at which the fault strikes.
+    intact_episodes: intact plant episodes that calibrate the detector, and as many
+      again that measure its false alarms.
+    noise: the plant's sensor noise.
+    diagnosis: the residual detector's and the hypothesis bank's settings.
+  """
+
+  fault_time: float = 1.0
+  intact_episodes: int = 100
+  noise: SensorNoise = dataclasses.field(default_factory=SensorNoise)
+  diagnosis: DiagnosisConfig = dataclasses.field(default_factory=DiagnosisConfig)
+
+  def __post_init__(self):
+    if not (isinstance(self.fault_time, (int, float)) and self.fault_time > 0):
+      raise ValueError(f"fault_time must be positive, got {self.fault_time}")
+    if not isinstance(self.intact_episodes, int) or self.intact_episodes < 1:
+      raise ValueError(f"intact_episodes must be at least 1, got {self.intact_episodes}")
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
   """Every setting of an experiment: one source for the CLI, notebooks and tests.
 
-  Defaults are the paper's (Table 1) with this package's robot and episode.
+  Defaults are the paper's (Table 1) with this package's robot and episode. The flat
+  fields are the evolution's (what a checkpoint is checked against); the nested parts
+  are the detectors' and the repertoire's.
   """
 
   xml: str = str(DEFAULT_XML)
   seed: int = 0
-  population: int = 50
-  generations: int = 300
+  population: int = paper.POPULATION
+  generations: int = paper.GENERATIONS
   runs: int = 1  # independent intact-gait runs; the best one is kept
-  recovery_runs: int = 5  # independent recovery runs per damage scenario
+  recovery_runs: int = paper.RUNS  # independent recovery runs per damage scenario
   episode_seconds: float = 10.0
   control_substeps: int = 2
-  crossover_rate: float = 0.9
-  mutation_rate: float = 0.05
+  crossover_rate: float = paper.CROSSOVER_RATE
+  mutation_rate: float = paper.MUTATION_RATE
   mutation_sigma: float = 1.0
   clip: bool = True
   hidden: int = 0
@@ -65,6 +110,11 @@ class Config:
   # offset within this many degrees (the diagnosis estimates the angle to about 0.1 deg,
   # and a recovered gait can depend on the exact angle).
   lock_noise_deg: float = 0.0
+  # The nested parts: the paper's whole-episode detector, the plant trials of fault
+  # diagnosis, the behaviour repertoire.
+  detection: DetectionConfig = dataclasses.field(default_factory=DetectionConfig)
+  faults: FaultTrials = dataclasses.field(default_factory=FaultTrials)
+  repertoire: RepertoireConfig = dataclasses.field(default_factory=RepertoireConfig)
 
   def __post_init__(self):
     for name in ("population", "generations", "runs", "recovery_runs", "chunk", "control_substeps",
@@ -126,15 +176,59 @@ class Config:
     return dataclasses.replace(self, **changes)
 
   def to_dict(self) -> dict:
+    """The whole tree as JSON-able dicts."""
     return dataclasses.asdict(self)
+
+  def evolution_dict(self) -> dict:
+    """The flat (evolution) settings: what a checkpoint's config is compared with."""
+    return {k: v for k, v in self.to_dict().items() if k not in _PARTS}
 
   @classmethod
   def from_dict(cls, raw: dict) -> Config:
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(raw) - known
-    if unknown:
-      raise ValueError(f"unknown config keys: {sorted(unknown)}")
-    return cls(**raw)
+    """The inverse of :meth:`to_dict`; a part left out keeps its defaults (a flat dict of
+    a run saved before the parts existed)."""
+    return _build(cls, raw, "config")
+
+  def with_path(self, path: str, value) -> Config:
+    """A copy with the setting at dotted ``path`` (``"population"``,
+    ``"faults.noise.encoder_rad"``) replaced."""
+    head, _, rest = path.partition(".")
+    if not rest:
+      return dataclasses.replace(self, **{head: value})
+    return dataclasses.replace(self, **{head: _with_path(getattr(self, head), rest, value)})
+
+  def at_path(self, path: str):
+    """The setting at dotted ``path``."""
+    node = self
+    for name in path.split("."):
+      node = getattr(node, name)
+    return node
+
+  @classmethod
+  def closed_loop(cls, **changes) -> Config:
+    """:meth:`preset` of the closed loops: see there."""
+    return cls.preset(closed_loop=True, **changes)
+
+  @classmethod
+  def preset(cls, quick: bool = False, closed_loop: bool = False, **changes) -> Config:
+    """The config of a preset with ``changes`` (dotted paths allowed) on top.
+
+    ``quick``: :meth:`quick`'s small budget. ``closed_loop``: the closed loops' evolution,
+    robust to a chaotic plant (from one start, a recovery evolved in the self-model owes
+    much of its distance to that exact start): ``CLOSED_LOOP_STARTS`` starts, resampled
+    every generation, a seized joint jittered by ``CLOSED_LOOP_LOCK_NOISE_DEG``, unless
+    ``changes`` say otherwise (``starts=1`` is the paper's one start, without either).
+    """
+    if closed_loop:
+      starts = changes.get("starts", CLOSED_LOOP_STARTS)
+      several = {"resample_starts": True, "lock_noise_deg": CLOSED_LOOP_LOCK_NOISE_DEG} if starts > 1 else {}
+      changes = {**several, "starts": starts, **changes}
+    flat = {k: v for k, v in changes.items() if "." not in k}
+    cfg = cls.quick(**flat) if quick else cls(**flat)
+    for path, value in changes.items():
+      if "." in path:
+        cfg = cfg.with_path(path, value)
+    return cfg
 
   @classmethod
   def quick(cls, **changes) -> Config:
@@ -148,39 +242,99 @@ class Config:
                   "chunk": 5, **changes})
 
 
-def warp_available() -> bool:
-  """Whether ``warp`` imports (MJX's Warp implementation needs it); initialises it.
+_PARTS = {"detection": DetectionConfig, "faults": FaultTrials, "repertoire": RepertoireConfig}
 
-  Warp's runtime starts here, before JAX's GPU client where this is called first (tried
-  against "Warp error: unknown stream", whose cause turned out to be Warp's stream table:
-  rollout.keep_jax_streams_registered).
+
+def _with_path(node, path: str, value):
+  head, _, rest = path.partition(".")
+  return dataclasses.replace(node, **{head: value if not rest else _with_path(getattr(node, head), rest, value)})
+
+
+def _build(cls, raw: dict, where: str):
+  """``cls`` from a dict of its fields, nested dataclasses from nested dicts."""
+  if not isinstance(raw, dict):
+    raise ValueError(f"{where} must be a mapping, got {raw!r}")
+  fields = {f.name: f for f in dataclasses.fields(cls)}
+  unknown = set(raw) - set(fields)
+  if unknown:
+    raise ValueError(f"unknown {where} keys: {sorted(unknown)}")
+  kwargs = {}
+  for name, value in raw.items():
+    kind = _nested(cls, name)
+    kwargs[name] = _build(kind, value, f"{where}.{name}") if kind is not None else value
+  return cls(**kwargs)
+
+
+def _nested(cls, name: str):
+  """The dataclass type of field ``name`` of ``cls`` when it is one, else None."""
+  default = next(f for f in dataclasses.fields(cls) if f.name == name).default_factory
+  return default if default is not dataclasses.MISSING and dataclasses.is_dataclass(default) else None
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+  """What one command asked for (saved to a results folder's run.json; ``--resume``
+  reads it back).
+
+  Attributes:
+    experiment: a name of :data:`mjx_recover.experiments.EXPERIMENTS`.
+    config: every setting.
+    intact: an earlier results folder whose intact gait is reused (None: evolve one).
+    damage: the damage text of ``recover``, ``upper-bound`` and ``closed-loop``.
+    scenarios: the single faults of ``detect`` (None: every joint lost, limp, locked).
+    repertoire: an earlier repertoire folder, for ``recovery_init="repertoire"``.
+    checkpoint_every: generations between checkpoints (None: the default).
+    video: also render GIFs and Fig. 8 strips.
   """
-  try:
-    import warp
-  except ImportError:
-    return False
-  warp.config.quiet = True
-  warp.init()
-  return True
+
+  experiment: str = "pipeline"
+  config: Config = dataclasses.field(default_factory=Config)
+  intact: str | None = None
+  damage: str | None = None
+  scenarios: str | None = None
+  repertoire: str | None = None
+  checkpoint_every: int | None = None
+  video: bool | None = None
+
+  def to_json(self) -> dict:
+    return {"format": FORMAT, **{f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                                 if f.name != "config"}, "config": self.config.to_dict()}
+
+  @classmethod
+  def from_json(cls, raw: dict) -> RunSpec:
+    """A spec from run.json, of this format or of format 1 (flat: the run-level flags
+    beside a flat config); a newer format is refused."""
+    raw = dict(raw)
+    version = raw.pop("format", 1)
+    if version > FORMAT:
+      raise ValueError(f"run.json format {version} is newer than this mjx_recover's ({FORMAT}); upgrade it")
+    config = raw.pop("config")
+    if version == 1:
+      return cls._from_format_1(raw, config)
+    return cls(config=Config.from_dict(config), **raw)
+
+  @classmethod
+  def _from_format_1(cls, raw: dict, config: dict) -> RunSpec:
+    run = {k: raw.pop(k, None) for k in ("experiment", "intact", "damage", "scenarios", "repertoire",
+                                         "checkpoint_every", "video")}
+    cfg = Config.from_dict(config)
+    for flag, value in raw.items():
+      if flag not in FORMAT_1_PATHS:
+        raise ValueError(f"run.json (format 1): unknown setting {flag!r}")
+      if value is not None:
+        cfg = cfg.with_path(FORMAT_1_PATHS[flag], value)
+    # Runs saved before the lock-angle refinement existed ran without it.
+    if "lock_refinements" not in raw and run["experiment"] in ("detect", "closed-loop", "closed-loop-table"):
+      cfg = cfg.with_path("faults.diagnosis.lock_refinements", 0)
+    return cls(config=cfg, **run)
 
 
-def resolve_backend(name: str) -> str:
-  """"mjx", "mjx-warp" or "mujoco" for ``name``.
-
-  "auto" is MJX-Warp on one NVIDIA GPU where ``warp`` imports (the paper's whole
-  experiment in 539 s on an H200, 3.4x the 16-process C MuJoCo pool; MJX-JAX about 1,750 s
-  on an H100; benchmarks/RESULTS.md), MJX-JAX on other accelerators, several GPUs or
-  several processes (the Warp path runs on one device), and C MuJoCo on a CPU: on a 2-core
-  CPU the C MuJoCo pool runs about 16x more env-steps per second than MJX-JAX.
-  """
-  if name not in BACKENDS:
-    raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
-  if name == "mjx-warp" and not warp_available():
-    raise ValueError("--backend mjx-warp needs NVIDIA Warp: pip install -e '.[cuda]' on a GPU "
-                     "(or pip install warp-lang for its CPU backend)")
-  if name != "auto":
-    return name
-  if jax.default_backend() == "cpu" and jax.process_count() == 1:
-    return "mujoco"
-  one_gpu = jax.default_backend() == "gpu" and jax.device_count() == 1
-  return "mjx-warp" if one_gpu and warp_available() else "mjx"
+# Format 1's run-level flags that are config settings now.
+FORMAT_1_PATHS = {
+    "fault_time": "faults.fault_time", "intact_episodes": "faults.intact_episodes",
+    "diagnosis_window": "faults.diagnosis.window_s", "lock_refinements": "faults.diagnosis.lock_refinements",
+    "noise_encoder": "faults.noise.encoder_rad", "noise_position": "faults.noise.position_m",
+    "noise_orientation": "faults.noise.orientation_rad", "noise_gyro": "faults.noise.gyro_rad_s",
+    "noise_touch": "faults.noise.touch_flip", "repertoire_bins": "repertoire.bins",
+    "repertoire_batch": "repertoire.batch", "repertoire_iterations": "repertoire.iterations",
+}

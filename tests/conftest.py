@@ -18,8 +18,9 @@ import pytest  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["MJX_RECOVER_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-from mjx_recover import experiment as ex  # noqa: E402
-from mjx_recover.robot import load_robot  # noqa: E402
+from mjx_recover.config import Config  # noqa: E402
+from mjx_recover.evolution import evaluators  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 # 2 s episodes (100 control steps, one per sample), 8 genomes, 4 generations in chunks of 2.
 TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2)
@@ -34,7 +35,7 @@ def robot():
 
 @pytest.fixture(scope="session")
 def tiny_cfg():
-  return ex.Config(**TINY)
+  return Config(**TINY)
 
 
 @pytest.fixture(scope="session")
@@ -51,7 +52,7 @@ def pipeline_run(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def intact_evaluator(robot, tiny_cfg):
-  return ex.Evaluator(robot, tiny_cfg, "distance_x")
+  return evaluators.Evaluator(robot, tiny_cfg, "distance_x")
 
 
 class CompileCounter:

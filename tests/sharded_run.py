@@ -16,11 +16,12 @@ import sys
 import jax
 import numpy as np
 
-from mjx_recover import checkpoint as ck
+from mjx_recover.storage import checkpoint as ck
 from mjx_recover import cli
-from mjx_recover import damage as dmg
-from mjx_recover import experiment as ex
-from mjx_recover.robot import load_robot
+from mjx_recover.sim import damage as dmg
+from mjx_recover.config import Config
+from mjx_recover.evolution import evaluators
+from mjx_recover.sim.robot import load_robot
 
 TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2, backend="mjx")
 CLI_ARGS = ["-m", "mjx_recover.run", "--experiment", "intact", "--population", "8", "--generations", "4",
@@ -33,7 +34,7 @@ def genomes() -> np.ndarray:
   return np.random.default_rng(0).uniform(-1, 1, (1, GENOMES, 32)).astype(np.float32)
 
 
-def fitness(ev: ex.Evaluator, x: np.ndarray) -> np.ndarray:
+def fitness(ev: evaluators.Evaluator, x: np.ndarray) -> np.ndarray:
   sc = ev.place(dmg.stack([dmg.scenario(ev.robot, dmg.INTACT)]))
   return np.asarray(jax.jit(ev._fitness)(sc, None, ev.place(x)))
 
@@ -51,5 +52,5 @@ def interrupted(finished, folder):
 if __name__ == "__main__":
   if cli.main(["--resume", sys.argv[1]]) != 0:
     sys.exit("the resumed CLI job failed")
-  ev = ex.Evaluator(load_robot(), ex.Config(**TINY), "distance_x")
+  ev = evaluators.Evaluator(load_robot(), Config(**TINY), "distance_x")
   print(json.dumps({"devices": jax.device_count(), "mesh": ev.mesh.size, "fitness": fitness(ev, genomes()).tolist()}))

@@ -15,7 +15,7 @@ import sys
 import pytest
 
 from mjx_recover import cli
-from mjx_recover.robot import DEFAULT_XML
+from mjx_recover.sim.robot import DEFAULT_XML
 
 
 def robot_copy(tmp_path, edit):
@@ -44,7 +44,7 @@ CASES = {
     "negative sensor noise": (lambda t: ["--experiment", "detect", "--noise-position", "-0.01"],
                               "position_m must be a finite number >= 0"),
     "negative lock refinements": (lambda t: ["--experiment", "detect", "--lock-refinements", "-1"],
-                                  "lock_refinements must be a whole number >= 0"),
+                                  "--lock-refinements must be a whole number >= 0"),
     "unknown joint number": (lambda t: ["--experiment", "recover", "--damage", "9"], "9"),
     "population 0": (lambda t: ["--population", "0"], "population must be at least 2"),
     "population 1": (lambda t: ["--population", "1"], "population must be at least 2"),
@@ -58,7 +58,7 @@ CASES = {
     "starts 0": (lambda t: ["--starts", "0"], "starts must be at least 1"),
     "starts where nothing evolves": (lambda t: ["--experiment", "detect", "--starts", "4"],
                                      "--experiment detect evolves nothing"),
-    "negative start noise": (lambda t: ["--start-noise", "-1"], "start_noise_deg must be a number of degrees"),
+    "negative start noise": (lambda t: ["--start-noise", "-1"], "--start-noise must be a number of degrees"),
     "resampling one start": (lambda t: ["--resample-starts"], "it needs starts of 2 or more"),
     "lock noise on one start": (lambda t: ["--lock-noise", "0.2"], "it needs starts of 2 or more"),
     "checkpoint interval 0": (lambda t: ["--checkpoint-every", "0"], "--checkpoint-every must be at least 1"),
@@ -106,6 +106,6 @@ def test_bad_input_exits_2_from_the_shell(tmp_path):
 
 
 def test_odd_population_is_handled_not_refused():
-  from mjx_recover import experiment as ex
-  cfg = ex.Config(population=7)
+  from mjx_recover.config import Config
+  cfg = Config(population=7)
   assert (cfg.ga.survivors, cfg.ga.offspring) == (3, 4)  # P // 2 survive, P - P // 2 are bred

@@ -7,10 +7,15 @@ import pytest
 from conftest import TINY, TINY_ARGS
 
 from mjx_recover import cli
-from mjx_recover import damage as dmg
-from mjx_recover import experiment as ex
-from mjx_recover import mujoco_backend as mb
-from mjx_recover.rollout import Layout
+from mjx_recover import config as configs
+from mjx_recover.cli import args as cli_args
+from mjx_recover.cli.progress import Work
+from mjx_recover.sim import damage as dmg
+from mjx_recover.config import Config
+from mjx_recover import paper
+from mjx_recover.evolution import evaluators
+from mjx_recover.sim import mujoco_backend as mb
+from mjx_recover.sim.rollout import Layout
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +25,7 @@ def intact_run(pipeline_run):
 
 def c_distance(robot, damage: str, genome) -> float:
   """Distance along +X of ``genome`` on the damaged body, re-simulated in C MuJoCo."""
-  cfg = ex.Config(**TINY)
+  cfg = Config(**TINY)
   sc = dmg.scenario(robot, dmg.parse(damage, robot))
   m = mb.scenario_model(robot.mj_model, sc.fields)
   traj = mb.rollout(m, genome, layout=Layout.of(robot), controller=cfg.controller,
@@ -37,8 +42,8 @@ def test_table2_is_computed_from_the_saved_controllers(intact_run, robot):
   # joints 5-8, our knees with its lower joints 1-4, the same leg order.
   assert [r["paper_joint"] for r in rows] == [5, 6, 7, 8, 1, 2, 3, 4]
   for r in rows:
-    assert ex.PAPER_SEGMENTS[r["paper_joint"]] == r["segment"], r["name"]
-    assert r["paper_recovery_ratio"] == ex.PAPER_TABLE2[r["paper_joint"]][2]
+    assert paper.SEGMENTS[r["paper_joint"]] == r["segment"], r["name"]
+    assert r["paper_recovery_ratio"] == paper.TABLE2[r["paper_joint"]][2]
   assert "| 1 | hip_front_left | upper |" in (intact_run / "table2.md").read_text()
   saved = np.load(intact_run / "recovery.npz")
   assert saved["genomes"].shape == (8, 2, 32)
@@ -94,22 +99,22 @@ def test_existing_results_are_refused_and_kept(intact_run, capsys):
 
 def test_the_closed_loops_evolve_from_resampled_starts_unless_told_otherwise():
   def config(*flags, experiment="closed-loop"):
-    return cli.config_from_args(cli.build_parser().parse_args(["--experiment", experiment, *flags]))
+    return cli_args.spec_from_args(cli.build_parser().parse_args(["--experiment", experiment, *flags])).config
 
   def evolution(cfg):
     return cfg.starts, cfg.resample_starts, cfg.lock_noise_deg
 
-  robust = (cli.CLOSED_LOOP_STARTS, True, cli.CLOSED_LOOP_LOCK_NOISE_DEG)
+  robust = (configs.CLOSED_LOOP_STARTS, True, configs.CLOSED_LOOP_LOCK_NOISE_DEG)
   assert evolution(config()) == evolution(config(experiment="closed-loop-table")) == robust
   assert evolution(config("--starts", "1")) == (1, False, 0.0)  # the paper's one start
-  assert evolution(config("--starts", "4")) == (4, True, cli.CLOSED_LOOP_LOCK_NOISE_DEG)
-  assert evolution(config("--no-resample-starts", "--lock-noise", "0")) == (cli.CLOSED_LOOP_STARTS, False, 0.0)
+  assert evolution(config("--starts", "4")) == (4, True, configs.CLOSED_LOOP_LOCK_NOISE_DEG)
+  assert evolution(config("--no-resample-starts", "--lock-noise", "0")) == (configs.CLOSED_LOOP_STARTS, False, 0.0)
   assert evolution(config(experiment="recover")) == evolution(config(experiment="table2")) == (1, False, 0.0)
 
 
 def test_the_start_up_work_line_counts_every_rollout_of_the_run():
-  cfg = ex.Config(**TINY)  # population 8 (4 offspring a generation), 4 generations, 2 recovery runs
-  work = cli.Work.of(cfg, physics_steps=200, evolve_intact=True, recovery="table 2", scenarios=8,
+  cfg = Config(**TINY)  # population 8 (4 offspring a generation), 4 generations, 2 recovery runs
+  work = Work.of(cfg, physics_steps=200, evolve_intact=True, recovery="table 2", scenarios=8,
                      calibration=32)
   intact = 8 + 4 * 4 + 1  # initial population, offspring, the best one re-simulated
   detection = 2 * (8 + 32)  # before and after recovery: the damages and the perturbed starts
@@ -121,12 +126,12 @@ def test_the_start_up_work_line_counts_every_rollout_of_the_run():
   assert work.left("intact gait", 0.5) == (intact / 2 + detection + table2) * 200
   assert work.left("table 2", 1.0) == 0
   assert work.seconds_left("intact gait", 0.5, 1000.0) == work.left("intact gait", 0.5) / 1000.0
-  loaded = cli.Work.of(cfg, 200, evolve_intact=False, recovery="recover lost:5", scenarios=1, calibration=32)
+  loaded = Work.of(cfg, 200, evolve_intact=False, recovery="recover lost:5", scenarios=1, calibration=32)
   assert list(loaded.phases) == ["detection", "recover lost:5"]
   # On an accelerator: batched episodes left (the intact gait's 4 generations, its initial
   # population and re-simulation; detection's 2; recovery's 4 + 3), each at the current
   # phase's seconds per episode.
-  gpu = cli.Work.of(cfg, 200, evolve_intact=True, recovery="table 2", scenarios=8, calibration=32,
+  gpu = Work.of(cfg, 200, evolve_intact=True, recovery="table 2", scenarios=8, calibration=32,
                     latency_bound=True)
   assert gpu.rounds == {"intact gait": 6, "detection": 2, "table 2": 7}
   per_round = intact * 200 / 6 / 1000.0
@@ -153,7 +158,7 @@ def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tm
 def test_recovery_with_the_upright_term(intact_run, robot, tmp_path):
   """--upright reaches the GA: of the same controllers, those on a robot sliding on its back
   score worse with the term, those on the upright robot the same; the CLI stores the choice."""
-  from mjx_recover import fitness as fit
+  from mjx_recover.evolution import fitness as fit
   baseline = np.load(intact_run / "intact.npz")["baseline_xy"]
   flipped = robot.mj_model.qpos0.copy()
   flipped[robot.root_qpos[2]] = 0.3
@@ -161,7 +166,7 @@ def test_recovery_with_the_upright_term(intact_run, robot, tmp_path):
   flipped[robot.root_qpos[3:7]] = [np.cos(np.pi / 3), 0, np.sin(np.pi / 3), 0]
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT), dmg.scenario(robot, dmg.INTACT, qpos=flipped)])
   genomes = np.repeat(np.random.default_rng(0).uniform(-1, 1, (1, 4, 32)), 2, 0).astype(np.float32)
-  ev = ex.make_evaluator(robot, ex.Config(**TINY, upright=True, processes=1), "recovery")
+  ev = evaluators.make_evaluator(robot, Config(**TINY, upright=True, processes=1), "recovery")
   try:
     with_term = np.asarray(ev._fitness(sc, np.stack([baseline, baseline]), genomes))  # the GA's fitness
     traj = ev.pool.rollouts(sc, genomes)

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_recover import controller as ctl
+from mjx_recover.sim import controller as ctl
 
 PAPER = ctl.ControllerConfig()
 

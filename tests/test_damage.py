@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from mjx_recover import damage as dmg
+from mjx_recover.sim import damage as dmg
 
 # Batched MJX "lost segment" (float32) against the MjSpec-amputated model in C MuJoCo,
 # over 1 s. (Typically 1e-6 m at 1 s; once the torso starts hitting the floor edge-first,
@@ -115,10 +115,11 @@ def test_a_locked_joint_holds_its_body_at_the_lock_angle(robot):
   the reference pose while its encoder read the angle (it did, before 2026-12-15)."""
   import mujoco
 
-  from mjx_recover import experiment as ex
-  from mjx_recover import mujoco_backend as mb
-  from mjx_recover import plant as pl
-  from mjx_recover.rollout import EpisodeConfig, Layout
+  from mjx_recover.config import Config
+  from mjx_recover.sim import poses
+  from mjx_recover.sim import mujoco_backend as mb
+  from mjx_recover.faults import plant as pl
+  from mjx_recover.sim.rollout import EpisodeConfig, Layout
 
   def posed(model, qpos):
     d = mujoco.MjData(model)
@@ -139,9 +140,9 @@ def test_a_locked_joint_holds_its_body_at_the_lock_angle(robot):
   np.testing.assert_allclose(posed(pl.faulty_model(robot, dmg.Fault("locked", 4), np.radians(-20)), pose), want,
                              atol=1e-9)
   # A C backend episode from a perturbed pose starts with the body in that pose.
-  perturbed = ex.perturbed_poses(robot, 1, 5.0, [0])[0]
+  perturbed = poses.perturbed_poses(robot, 1, 5.0, [0])[0]
   seen = []
-  mb.rollout(robot.mj_model, np.zeros(32), layout=Layout.of(robot), controller=ex.Config().controller,
+  mb.rollout(robot.mj_model, np.zeros(32), layout=Layout.of(robot), controller=Config().controller,
              episode=EpisodeConfig(seconds=2.0), qpos=perturbed,
              on_control_step=lambda k, d: seen.append(d.xpos.copy()) if k == 0 else None)
   np.testing.assert_allclose(seen[0], posed(robot.mj_model, perturbed), atol=1e-9)

@@ -40,7 +40,8 @@ import pytest
 from sharded_run import CLI_ARGS, GENOMES, PER_DEVICE, TINY, fitness, genomes, interrupted
 
 from mjx_recover import cli
-from mjx_recover import experiment as ex
+from mjx_recover.config import Config
+from mjx_recover.evolution import evaluators
 
 
 def free_port() -> int:
@@ -114,7 +115,7 @@ def test_two_devices_shard_exactly_and_resume_a_one_device_checkpoint(robot, two
   np.testing.assert_array_equal(best[:2], reference[:2])
   assert np.all(np.diff(best) >= 0)
   # Sharded rollouts compute the per-device batches' physics, up to float rounding.
-  ev = ex.Evaluator(robot, ex.Config(**TINY), "distance_x")
+  ev = evaluators.Evaluator(robot, Config(**TINY), "distance_x")
   x = genomes()
   blocks = np.concatenate([fitness(ev, x[:, i:i + PER_DEVICE]) for i in range(0, GENOMES, PER_DEVICE)], axis=1)
   diff = np.abs(np.array(sharded["fitness"]) - blocks)

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from conftest import TINY
 
-from mjx_recover import controller as ctl
-from mjx_recover import damage as dmg
-from mjx_recover import diagnosis as dg
-from mjx_recover import plant as pl
-from mjx_recover.rollout import EpisodeConfig
+from mjx_recover.sim import controller as ctl
+from mjx_recover.sim import damage as dmg
+from mjx_recover.faults import diagnosis as dg
+from mjx_recover.faults import plant as pl
+from mjx_recover.sim.rollout import EpisodeConfig
 
 
 def test_plant_and_self_model_agree_on_an_intact_rollout(robot):
@@ -241,7 +241,7 @@ def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pi
 
 
 def test_the_transfer_target_counts_only_recoveries_evolved_on_the_right_hypothesis():
-  from mjx_recover import report
+  from mjx_recover.storage import report
 
   def row(damage, run, right, transfer, new):
     return {"damage": damage, "run": run, "diagnosed_correctly": right, "transfer_ratio": transfer,

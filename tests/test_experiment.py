@@ -4,10 +4,16 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_recover import checkpoint as ck
-from mjx_recover import damage as dmg
-from mjx_recover import experiment as ex
-from mjx_recover.evolve import Interrupted
+from mjx_recover.storage import checkpoint as ck
+from mjx_recover.sim import damage as dmg
+from mjx_recover.config import Config
+from mjx_recover.experiments.intact import Intact
+from mjx_recover.evolution import evaluators
+from mjx_recover.evolution import ga
+from mjx_recover.evolution import evolve
+from mjx_recover.evolution import starts
+from mjx_recover.experiments import recovery
+from mjx_recover.evolution.evolve import Interrupted
 
 
 @pytest.fixture(scope="module")
@@ -17,9 +23,9 @@ def evolved(robot, tiny_cfg, intact_evaluator, compile_counter):
   jax.config.update("jax_enable_compilation_cache", False)  # count real compilations
   try:
     first = len(compile_counter.names)
-    res = ex.evolve(intact_evaluator, sc, ex.run_keys(0, 1, 3, stream=0))
+    res = evolve.evolve(intact_evaluator, sc, ga.run_keys(0, 1, 3, stream=0))
     second = len(compile_counter.names)
-    again = ex.evolve(intact_evaluator, sc, ex.run_keys(0, 1, 3, stream=0))
+    again = evolve.evolve(intact_evaluator, sc, ga.run_keys(0, 1, 3, stream=0))
   finally:
     jax.config.update("jax_enable_compilation_cache", True)
   names = compile_counter.names
@@ -31,7 +37,7 @@ def test_generations_run_as_one_compiled_chunk(evolved, tiny_cfg, intact_evaluat
   # 4 generations in chunks of 2, two experiments: the chunk ran four times but exists
   # once (the first experiment compiled it unless an earlier test of this session had);
   # the initial evaluation is the only other program with physics.
-  assert ex.chunk_length(tiny_cfg.generations, tiny_cfg.chunk) == 2
+  assert evolve.chunk_length(tiny_cfg.generations, tiny_cfg.chunk) == 2
   assert res.history.best.shape == (4, 1, 3)
   assert compiled_first.count("jit(_evolve_chunk)") <= 1, compiled_first
   assert compiled_again == [], compiled_again
@@ -58,14 +64,14 @@ def test_same_seed_is_bit_identical(evolved, intact_evaluator):
   sc, res, again, _ = evolved
   np.testing.assert_array_equal(np.asarray(again.states.population), np.asarray(res.states.population))
   np.testing.assert_array_equal(np.asarray(again.states.fitness), np.asarray(res.states.fitness))
-  other = ex.evolve(intact_evaluator, sc, ex.run_keys(1, 1, 3, stream=0))
+  other = evolve.evolve(intact_evaluator, sc, ga.run_keys(1, 1, 3, stream=0))
   assert not np.array_equal(np.asarray(other.states.population), np.asarray(res.states.population))
 
 
 def test_fitness_is_the_simulated_distance(evolved, intact_evaluator):
   """The GA's stored fitness equals a fresh simulation of the genome it belongs to."""
   sc, res, _, _ = evolved
-  genomes, fitness = ex.best_of(res.states)
+  genomes, fitness = ga.best_of(res.states)
   traj = intact_evaluator.simulate(sc, genomes)  # (1, 3) runs
   np.testing.assert_allclose(traj.xy[..., -1, 0] - traj.start_xy[..., 0], fitness, rtol=1e-5, atol=1e-6)
 
@@ -79,7 +85,7 @@ def test_fitness_is_the_simulated_distance(evolved, intact_evaluator):
 ])
 def test_bad_config_is_refused(field, value, message):
   with pytest.raises(ValueError, match=message):
-    ex.Config(**{field: value})
+    Config(**{field: value})
 
 
 def test_recovery_through_mjx(robot, tiny_cfg, intact_evaluator):
@@ -93,9 +99,9 @@ def test_recovery_through_mjx(robot, tiny_cfg, intact_evaluator):
   genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
   # (1, 3): the shape test_fitness_is_the_simulated_distance compiled already (one program fewer)
   traj = jax.tree.map(lambda a: a[0, 0], intact_evaluator.simulate(sc, np.broadcast_to(genome, (1, 3, 32))))
-  intact = ex.Intact(genome, traj.relative_xy, float(traj.displacement[0]), traj.touch)
+  intact = Intact(genome, traj.relative_xy, float(traj.displacement[0]), traj.touch)
   damages = [dmg.parse("2", robot), dmg.parse("7", robot)]
-  rec = ex.recover(robot, cfg, intact, damages)
+  rec = recovery.recover(robot, cfg, intact, damages)
   assert rec.genomes.shape == (2, 2, 32) and rec.error.shape == (2, 2)
   best = rec.evolve.history.best  # (generations, scenarios, runs), fitness = -error
   assert np.all(np.diff(best, axis=0) >= 0)
@@ -106,7 +112,7 @@ def test_recovery_through_mjx(robot, tiny_cfg, intact_evaluator):
   # XLA:CPU: last bits differ, and the chaotic gait can amplify them to a few per cent).
   rel = np.abs(-best[-1] - rec.error) / rec.error
   assert np.median(rel) < 1e-3 and rel.max() < 0.1, rel
-  rows = ex.table2_rows(robot, rec, intact)
+  rows = recovery.table2_rows(robot, rec, intact)
   assert [r["joint"] for r in rows] == [2, 7]
   assert rows[0]["mean_distance_x"] == pytest.approx(float(np.mean(rec.distance_x[0])))
 
@@ -116,8 +122,8 @@ def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():
   its last two samples. Without the term (the paper's fitness) it matches the baseline
   exactly; with it, those two samples cost what a robot that never moved would."""
   import jax.numpy as jnp
-  from mjx_recover import fitness as fit
-  from mjx_recover.rollout import Trajectory
+  from mjx_recover.evolution import fitness as fit
+  from mjx_recover.sim.rollout import Trajectory
   baseline = jnp.stack([jnp.linspace(0.1, 1.0, 10), jnp.zeros(10)], -1)
   up = jnp.ones(10).at[-2:].set(-1.0)
   traj = Trajectory(xy=baseline + 5.0, start_xy=jnp.full(2, 5.0), touch=None, min_height=jnp.float32(0),
@@ -136,18 +142,18 @@ def test_several_starts_score_each_genome_by_its_mean_over_them(robot, tiny_cfg)
   the perturbed poses come from the seed."""
   cfg = tiny_cfg.replace(starts=3)
   damages = [dmg.INTACT, dmg.parse("locked:4:-20", robot)]
-  poses = ex.start_poses(robot, cfg)
+  poses = starts.start_poses(robot, cfg)
   np.testing.assert_array_equal(poses[0], robot.mj_model.qpos0)
   hinge = np.degrees(poses[1:, robot.joint_qpos] - robot.mj_model.qpos0[robot.joint_qpos])
   assert 0 < np.abs(hinge).max() <= cfg.start_noise_deg
-  np.testing.assert_array_equal(ex.start_poses(robot, cfg.replace(seed=0)), poses)
-  assert not np.array_equal(ex.start_poses(robot, cfg.replace(seed=1)), poses)
-  sc = ex.start_scenarios(robot, cfg, damages)
+  np.testing.assert_array_equal(starts.start_poses(robot, cfg.replace(seed=0)), poses)
+  assert not np.array_equal(starts.start_poses(robot, cfg.replace(seed=1)), poses)
+  sc = starts.start_scenarios(robot, cfg, damages)
   qpos = np.asarray(sc.data0.qpos)  # (2 damages x 3 starts, nq)
   np.testing.assert_allclose(qpos[:3, robot.joint_qpos], poses[:, robot.joint_qpos], atol=1e-6)
   np.testing.assert_allclose(qpos[3:, robot.joint_qpos[3]], np.radians(-20.0), atol=1e-6)
   genomes = np.asarray(jax.random.uniform(jax.random.key(3), (2, 1, 3, 32), minval=-1, maxval=1))
-  with ex.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
+  with evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
     f = np.asarray(ev._fitness(sc, None, genomes))  # (2, 1, 3)
     each = np.stack([np.asarray(ev.pool.rollouts(jax.tree.map(lambda a: a[i:i + 1], sc),
                                                  genomes[i // 3][None]).displacement[0, ..., 0])
@@ -164,11 +170,11 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
   when interrupted and resumed. A restarted scenario is the scenario built from that
   pose, in C and (forward-computed) MJX."""
   from mujoco import mjx
-  from mjx_recover.evaluators import restarted
+  from mjx_recover.evolution.evaluators import restarted
   cfg = tiny_cfg.replace(population=4, generations=2, chunk=1, starts=2, resample_starts=True)
   damages = [dmg.INTACT, dmg.parse("locked:4:-20", robot)]
-  at = ex.generation_starts(robot, cfg, damages)
-  sc = ex.start_scenarios(robot, cfg, damages)
+  at = starts.generation_starts(robot, cfg, damages)
+  sc = starts.start_scenarios(robot, cfg, damages)
   np.testing.assert_allclose(at(0).qpos, np.asarray(sc.data0.qpos), atol=1e-6)
   np.testing.assert_allclose(at(0).jnt_range, np.asarray(sc.fields["jnt_range"]), atol=1e-6)
   np.testing.assert_array_equal(at(1).qpos[::2], at(2).qpos[::2])  # each damage's own start
@@ -184,23 +190,23 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
   mine, theirs = forward(restarted(sc, at(2))), built.data0
   for name in ("qpos", "xpos", "sensordata"):
     np.testing.assert_allclose(getattr(mine, name), getattr(theirs, name), atol=1e-5, err_msg=name)
-  with ex.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
-    res = ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0), restarts=at)
+  with evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
+    res = evolve.evolve(ev, sc, ga.run_keys(0, 2, 1, stream=0), restarts=at)
     pop = np.asarray(res.states.population)  # (2, 1, 4, G)
     again = np.asarray(ev._fitness(built, None, pop))
     first = np.asarray(ev._fitness(sc, None, pop))
     # Interrupted after generation 1 and resumed: generation 2 draws the same starts.
     cks = ck.Checkpoints(tmp_path, "recovery", {"config": {"seed": 0}}, every=1)
     with pytest.raises(Interrupted):
-      ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0), restarts=at, checkpoints=cks,
+      evolve.evolve(ev, sc, ga.run_keys(0, 2, 1, stream=0), restarts=at, checkpoints=cks,
                 should_stop=iter([False, True]).__next__)  # polled before each chunk
     assert cks.steps() == [0, 1]
-    resumed = ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0), restarts=at, checkpoints=cks)
+    resumed = evolve.evolve(ev, sc, ga.run_keys(0, 2, 1, stream=0), restarts=at, checkpoints=cks)
   np.testing.assert_allclose(np.asarray(res.states.fitness), again, rtol=1e-5, atol=1e-6)
   assert np.abs(again - first).max() > 1e-4  # generation 2's starts are not generation 0's
-  assert res.env_steps == ex.evolution_rollouts(cfg, 2, 1) * cfg.episode.physics_steps(robot.timestep)
+  assert res.env_steps == evolve.evolution_rollouts(cfg, 2, 1) * cfg.episode.physics_steps(robot.timestep)
   with pytest.raises(ValueError, match="restarts"):
-    ex.evolve(ev, sc, ex.run_keys(0, 2, 1, stream=0))
+    evolve.evolve(ev, sc, ga.run_keys(0, 2, 1, stream=0))
   assert resumed.resumed_from == 1
   for name in ("population", "fitness"):
     np.testing.assert_array_equal(np.asarray(getattr(resumed.states, name)), np.asarray(getattr(res.states, name)))
@@ -212,18 +218,18 @@ def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_
   angle itself, and resampled starts draw new angles; other faults are untouched."""
   cfg = tiny_cfg.replace(starts=3, lock_noise_deg=0.3, resample_starts=True)
   damages = [dmg.parse("locked:4:-20", robot), dmg.parse("lost:5", robot)]
-  each = ex.start_damages(robot, cfg, damages)
+  each = starts.start_damages(robot, cfg, damages)
   angles = [d.faults[0].value for d in each[:3]]
   assert angles[0] == -20.0 and all(0 < abs(a + 20.0) <= 0.3 for a in angles[1:]) and angles[1] != angles[2]
   assert each[3:] == [damages[1]] * 3
-  sc = ex.start_scenarios(robot, cfg, damages)
+  sc = starts.start_scenarios(robot, cfg, damages)
   jid = robot.mj_model.joint(robot.spec.joints[3].name).id
   np.testing.assert_allclose(np.degrees(np.asarray(sc.fields["jnt_range"])[:3, jid].mean(-1)), angles, atol=1e-4)
   adr = robot.joint_qpos[3]
   np.testing.assert_allclose(np.degrees(np.asarray(sc.data0.qpos)[:3, adr]), angles, atol=1e-4)
   # Resampled: generation g draws its own offsets; the own start stays at the angle.
-  again = ex.generation_starts(robot, cfg, damages)(5)
-  drawn = [d.faults[0].value for d in ex.start_damages(robot, cfg, damages, 5)[:3]]
+  again = starts.generation_starts(robot, cfg, damages)(5)
+  drawn = [d.faults[0].value for d in starts.start_damages(robot, cfg, damages, 5)[:3]]
   assert drawn[0] == -20.0 and all(0 < abs(a + 20.0) <= 0.3 for a in drawn[1:]) and drawn[1:] != angles[1:]
   np.testing.assert_allclose(np.degrees(again.qpos[:3, adr]), drawn, atol=1e-4)
   np.testing.assert_allclose(np.degrees(again.jnt_range[:3, jid].mean(-1)), drawn, atol=1e-4)

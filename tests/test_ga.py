@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_recover import ga
+from mjx_recover.evolution import ga
 
 G = 32
 

@@ -26,7 +26,7 @@ def test_the_wheel_installs_and_runs_the_main_job_from_another_folder(tmp_path):
   assert install.returncode == 0, install.stderr[-2000:]
   elsewhere = tmp_path / "elsewhere"
   elsewhere.mkdir()
-  where = subprocess.run([str(python), "-c", "import mjx_recover.robot as r; print(r.__file__, r.DEFAULT_XML)"],
+  where = subprocess.run([str(python), "-c", "import mjx_recover.sim.robot as r; print(r.__file__, r.DEFAULT_XML)"],
                          capture_output=True, text=True, cwd=elsewhere, check=True).stdout.split()
   assert where[0].startswith(site) and where[1].startswith(site), where  # not the checkout's copy
   run = subprocess.run([str(python), "-m", "mjx_recover.run", "--quick", "--generations", "1", "--population", "4",

@@ -5,14 +5,14 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_recover import damage as dmg
-from mjx_recover import experiment as ex
-from mjx_recover import programs
-from mjx_recover.robot import load_robot
+from mjx_recover.sim import damage as dmg
+from mjx_recover.evolution import evaluators
+from mjx_recover.storage import programs
+from mjx_recover.sim.robot import load_robot
 
 
 def simulate(robot, cfg):
-  ev = ex.Evaluator(robot, cfg, "distance_x")
+  ev = evaluators.Evaluator(robot, cfg, "distance_x")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   x = np.random.default_rng(3).uniform(-1, 1, (1, 4, 32)).astype(np.float32)
   return ev.simulate(sc, x)

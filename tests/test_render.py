@@ -7,14 +7,14 @@ from conftest import TINY, TINY_ARGS
 from PIL import Image
 
 from mjx_recover import cli
-from mjx_recover import damage as dmg
-from mjx_recover import experiment as ex
-from mjx_recover import render
+from mjx_recover.sim import damage as dmg
+from mjx_recover.config import Config
+from mjx_recover.sim import render
 
 
 @pytest.fixture(scope="module")
 def walk(robot):
-  cfg = ex.Config(**TINY)
+  cfg = Config(**TINY)
   genome = np.random.default_rng(3).uniform(-1, 1, 32)
   return cfg, genome, render.frames(robot, dmg.INTACT, genome, cfg.controller, cfg.episode, fps=10, seconds=1.0)
 

@@ -8,7 +8,7 @@ import pytest
 from conftest import TINY_ARGS
 
 from mjx_recover import cli
-from mjx_recover import repertoire as rp
+from mjx_recover.evolution import repertoire as rp
 
 
 def test_archive_keeps_the_best_genome_per_cell():

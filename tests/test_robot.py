@@ -10,8 +10,8 @@ import pytest
 from conftest import c_open_loop
 from mujoco import mjx
 
-from mjx_recover import damage as dmg
-from mjx_recover.robot import DEFAULT_XML, RobotError, description_for, load_robot
+from mjx_recover.sim import damage as dmg
+from mjx_recover.sim.robot import DEFAULT_XML, RobotError, description_for, load_robot
 
 # Float32 MJX against float64 C MuJoCo, same model and open-loop controls, 2 s.
 TORSO_TOL_M = 1e-4

@@ -4,9 +4,10 @@ import jax
 import numpy as np
 import pytest
 
-from mjx_recover import damage as dmg
-from mjx_recover import experiment as ex
-from mjx_recover import mujoco_backend as mb
+from mjx_recover.sim import damage as dmg
+from mjx_recover.config import Config
+from mjx_recover.evolution import evaluators
+from mjx_recover.sim import mujoco_backend as mb
 
 # The lower legs are capsules of 2 cm radius; no geom may sink deeper than 3 cm.
 MAX_PENETRATION_M = 0.03
@@ -15,8 +16,8 @@ MAX_PENETRATION_M = 0.03
 @pytest.fixture(scope="module")
 def full_episode(robot):
   """24 random genomes over the default 10 s episode, touch recorded (one program)."""
-  cfg = ex.Config()
-  ev = ex.Evaluator(robot, cfg, "distance_x")
+  cfg = Config()
+  ev = evaluators.Evaluator(robot, cfg, "distance_x")
   genomes = np.asarray(jax.random.uniform(jax.random.key(0), (1, 24, 32), minval=-1, maxval=1))
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   return cfg, ev, genomes[0], jax.tree.map(lambda a: a[0], ev.simulate(sc, genomes))
@@ -58,7 +59,7 @@ def test_closed_loop_matches_c_mujoco_over_one_second(full_episode, robot):
 
 
 def test_short_episode_is_refused(robot):
-  from mjx_recover.rollout import EpisodeConfig, EpisodeError
+  from mjx_recover.sim.rollout import EpisodeConfig, EpisodeError
   with pytest.raises(EpisodeError, match="at least 100"):
     EpisodeConfig(seconds=1.0).control_steps(robot.timestep)
   with pytest.raises(EpisodeError, match="multiple of 2 s"):
@@ -68,8 +69,8 @@ def test_short_episode_is_refused(robot):
 def test_uprightness_of_a_standing_and_an_upside_down_robot(robot):
   """A still controller (all weights 0: every joint held mid-range) on its feet stays
   upright on every sample; the same robot dropped on its back stays upside down."""
-  cfg = ex.Config(episode_seconds=2.0)
-  from mjx_recover.rollout import Layout
+  cfg = Config(episode_seconds=2.0)
+  from mjx_recover.sim.rollout import Layout
   standing = mb.rollout(robot.mj_model, np.zeros(32), layout=Layout.of(robot), controller=cfg.controller,
                         episode=cfg.episode)
   assert standing.upright_fraction == 1.0 and not standing.upside_down

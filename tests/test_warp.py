@@ -13,11 +13,11 @@ import pytest
 from conftest import c_open_loop
 from mujoco import mjx
 
-from mjx_recover import damage as dmg
-from mjx_recover import evaluators as ev
-from mjx_recover import mujoco_backend as mb
-from mjx_recover import rollout as ro
-from mjx_recover.config import warp_available
+from mjx_recover.sim import damage as dmg
+from mjx_recover.evolution import evaluators as ev
+from mjx_recover.sim import mujoco_backend as mb
+from mjx_recover.sim import rollout as ro
+from mjx_recover.sim.backends import warp_available
 
 pytestmark = pytest.mark.skipif(not warp_available(), reason="NVIDIA Warp is not installed "
                                 "(pip install -e '.[test]' brings its CPU build)")
@@ -94,8 +94,8 @@ def test_warp_evaluator_gives_each_scenario_its_own_body(robot, tiny_cfg):
 @pytest.mark.skipif(not _gpu(), reason="1,000 rollouts of 10 s need a CUDA GPU "
                     "(python -m pytest tests/test_warp.py there)")
 def test_warp_random_genomes_stay_finite_and_above_the_floor(robot):
-  from mjx_recover import experiment as ex
-  e = ev.Evaluator(robot, ex.Config(), "distance_x", impl="warp")
+  from mjx_recover.config import Config
+  e = ev.Evaluator(robot, Config(), "distance_x", impl="warp")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   g = jax.random.uniform(jax.random.key(0), (1, 1000, 32), minval=-1, maxval=1)
   traj = e.simulate(sc, g)

@@ -29,11 +29,12 @@ import math
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_recover.robot import Robot, RobotError
+from mjx_recover.sim.robot import Robot, RobotError
 
 KINDS = ("lost", "limp", "locked", "weak")
 FIELDS = ("body_mass", "body_inertia", "geom_margin", "actuator_gainprm", "actuator_biasprm",
@@ -253,6 +254,22 @@ def stack(scenarios: list[Scenario]) -> Scenario:
   return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *scenarios)
 
 
+class Restart(NamedTuple):
+  """New starts for scenarios (S leading; ``resample_starts``): the pose (S, nq) each
+  starts from at rest, and its joint ranges (S, njnt, 2), which place a locked joint."""
+
+  qpos: jax.Array
+  jnt_range: jax.Array
+
+
+def restarted(scenarios: Scenario, start: Restart) -> Scenario:
+  """``scenarios`` from the poses and joint ranges of ``start``; the rest of ``data0`` is
+  stale until forward-computed."""
+  fields = {**scenarios.fields, "jnt_range": jnp.asarray(start.jnt_range, scenarios.fields["jnt_range"].dtype)}
+  return scenarios._replace(fields=fields,
+                            data0=scenarios.data0.replace(qpos=jnp.asarray(start.qpos, scenarios.data0.qpos.dtype)))
+
+
 def apply(model: mjx.Model, fields: dict) -> mjx.Model:
   """The model with a scenario's field values (inside vmap: one scenario's slice)."""
   return model.replace(**{k: v.astype(getattr(model, k).dtype) for k, v in fields.items()})
@@ -291,7 +308,7 @@ def amputated_open_loop(robot: Robot, damage: Damage, ctrl: np.ndarray, impl: st
     impl: the MJX implementation compared against, whose solver settings the C model
       takes (``rollout.solver_model``).
   """
-  from mjx_recover.rollout import solver_model
+  from mjx_recover.sim.rollout import solver_model
   am = solver_model(amputated_model(robot, damage), impl)
   keep = [robot.mj_model.actuator(am.actuator(i).name).id for i in range(am.nu)]
   d = mujoco.MjData(am)
@@ -308,3 +325,32 @@ def _sites_below(robot: Robot, body: str) -> set[str]:
   m = robot.mj_model
   bodies = set(robot.subtree_bodies(body).tolist())
   return {m.site(i).name for i in range(m.nsite) if m.site_bodyid[i] in bodies}
+
+
+# The scenario sets the experiments use, and the columns that name a scenario in a table.
+
+
+def amputations(robot: Robot) -> list:
+  """The paper's eight scenarios: joint k broken, the body below it lost."""
+  return [Damage((Fault("lost", j.number),)) for j in robot.spec.joints]
+
+
+def _joint_of(robot: Robot, damage: Damage):
+  """The joint of a single-fault damage (None for several faults)."""
+  return robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
+
+
+def scenario_columns(robot: Robot, damage: Damage) -> dict:
+  """The columns that name a scenario in every table: joint, name, segment, damage."""
+  joint = _joint_of(robot, damage)
+  return {"joint": joint.number if joint else None, "name": joint.name if joint else damage.name,
+          "segment": joint.segment if joint else None, "damage": damage.name}
+
+
+FAULT_KINDS = ("lost", "limp", "locked")  # the single-joint plant faults that detection is measured on
+
+
+def single_faults(robot: Robot, kinds=FAULT_KINDS) -> list[Fault]:
+  """Every joint with every kind of fault (a locked joint seizes at the angle it has then)."""
+  return [Fault(kind, j.number, None) for kind in kinds
+          for j in robot.spec.joints]

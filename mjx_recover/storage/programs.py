@@ -35,10 +35,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mjx_recover import results
+from mjx_recover.storage import results
 
 SUBFOLDER = "mjx_recover_programs"
-_PACKAGE = pathlib.Path(__file__).resolve().parent
+_PACKAGE = pathlib.Path(__file__).resolve().parents[1]
 
 
 def folder() -> Optional[pathlib.Path]:
@@ -71,8 +71,8 @@ def environment_digest() -> bytes:
   """A hash of this package's source, the versions and the devices programs are built for."""
   from importlib import metadata
   h = hashlib.sha256()
-  for path in sorted(_PACKAGE.glob("*.py")):
-    h.update(path.name.encode() + path.read_bytes())
+  for path in sorted(_PACKAGE.rglob("*.py")):
+    h.update(path.relative_to(_PACKAGE).as_posix().encode() + path.read_bytes())
   devices = jax.devices()
   h.update(json.dumps({
       "jax": jax.__version__, "jaxlib": metadata.version("jaxlib"), "mujoco": mujoco.__version__,

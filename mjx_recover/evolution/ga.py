@@ -29,10 +29,11 @@ batched with ``jax.vmap``; every call site gets its own PRNG key.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class GAParams(NamedTuple):
@@ -151,3 +152,66 @@ def best(state: GAState) -> tuple[jax.Array, jax.Array]:
   """The fittest genome (G,) and its fitness."""
   i = jnp.argmax(state.fitness)
   return state.population[i], state.fitness[i]
+
+
+# Stacks of independent runs: arrays with leading axes (S, R), S scenarios x R runs.
+
+
+class Stats(NamedTuple):
+  """Per-generation statistics, each (S, R)."""
+
+  best: jax.Array
+  mean: jax.Array  # over finite fitnesses
+  diverged: jax.Array  # offspring whose rollout went non-finite
+
+
+def ask_all(states: GAState, params: GAParams, gcfg: GAConfig) -> tuple[jax.Array, GAState]:
+  """:func:`ask` of every (scenario, run): offspring (S, R, O, G)."""
+  return jax.vmap(jax.vmap(ask, in_axes=(0, None, None)), in_axes=(0, None, None))(states, params, gcfg)
+
+
+def tell_all(states: GAState, offspring: jax.Array, f: jax.Array) -> tuple[GAState, Stats]:
+  """:func:`tell` of every (scenario, run), and the generation's statistics."""
+  states = jax.vmap(jax.vmap(tell))(states, offspring, f)
+  finite = jnp.isfinite(states.fitness)
+  mean = jnp.sum(jnp.where(finite, states.fitness, 0), -1) / jnp.maximum(jnp.sum(finite, -1), 1)
+  return states, Stats(best=jnp.max(states.fitness, -1), mean=mean, diverged=jnp.sum(~jnp.isfinite(f), -1))
+
+
+def tell_rescored(states: GAState, offspring: jax.Array, f: jax.Array
+                  ) -> tuple[GAState, jax.Array, jax.Array]:
+  """The arguments of :func:`tell_all` when survivors and offspring were scored together
+  (``resample_starts``): ``f`` (S, R, P) replaces the survivors' fitness."""
+  k = states.population.shape[-2]
+  return states._replace(fitness=sanitize(jnp.asarray(f[..., :k], jnp.float32))), offspring, f[..., k:]
+
+
+def initial_populations(keys: jax.Array, gcfg: GAConfig, seed_genome: Optional[jax.Array]
+                        ) -> tuple[jax.Array, jax.Array]:
+  """Random populations (S, R, P, G) from (S, R) keys, and the keys that follow.
+
+  ``seed_genome`` (G,) takes slot 0 of every population; (S, K, G) the first K slots of
+  every run of scenario s.
+  """
+  k_pop, k_next = jnp.moveaxis(jax.vmap(jax.vmap(jax.random.split))(keys), 2, 0)
+  pop = jax.vmap(jax.vmap(lambda k: init_population(k, gcfg)))(k_pop)
+  if seed_genome is not None and seed_genome.ndim == 1:
+    pop = pop.at[:, :, 0].set(seed_genome)
+  elif seed_genome is not None:
+    pop = pop.at[:, :, :seed_genome.shape[1]].set(seed_genome[:, None].astype(pop.dtype))
+  return pop, k_next
+
+
+def run_keys(seed: int, scenarios: int, runs: int, stream: int) -> jax.Array:
+  """(S, R) independent keys: run r of scenario s of stream ``stream`` (0 intact, 1 recovery)."""
+  base = jax.random.fold_in(jax.random.key(seed), stream)
+  return jax.vmap(lambda s: jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(base, s), r))(
+      jnp.arange(runs)))(jnp.arange(scenarios))
+
+
+def best_of(states: GAState) -> tuple[np.ndarray, np.ndarray]:
+  """Best genome (S, R, G) and fitness (S, R) of every run."""
+  population, fitness = np.asarray(states.population), np.asarray(states.fitness)
+  i = np.argmax(fitness, axis=-1)
+  genomes = np.take_along_axis(population, i[..., None, None], axis=-2)[..., 0, :]
+  return genomes, np.take_along_axis(fitness, i[..., None], axis=-1)[..., 0]

@@ -27,7 +27,7 @@ def _robots() -> pathlib.Path:
   installed = importlib.resources.files("mjx_recover") / "xml"
   if installed.is_dir():
     return pathlib.Path(str(installed))
-  return pathlib.Path(__file__).resolve().parent.parent / "xml"
+  return pathlib.Path(__file__).resolve().parents[2] / "xml"
 
 
 DEFAULT_XML = _robots() / "quadruped.xml"

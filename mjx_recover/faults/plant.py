@@ -31,10 +31,10 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from mjx_recover import controller as ctl
-from mjx_recover import damage as dmg
-from mjx_recover.robot import Robot
-from mjx_recover.rollout import EpisodeConfig
+from mjx_recover.sim import controller as ctl
+from mjx_recover.sim import damage as dmg
+from mjx_recover.sim.robot import Robot
+from mjx_recover.sim.rollout import EpisodeConfig
 
 
 @dataclasses.dataclass(frozen=True)

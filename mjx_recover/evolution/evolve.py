@@ -16,71 +16,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_recover import damage as dmg
-from mjx_recover import ga
+from mjx_recover.sim import damage as dmg
+from mjx_recover.evolution import ga
+from mjx_recover.evolution.ga import Stats
 from mjx_recover.config import Config
 
 if TYPE_CHECKING:
-  from mjx_recover.checkpoint import Snapshot
-  from mjx_recover.evaluators import Restart
-
-
-class Stats(NamedTuple):
-  """Per-generation statistics, each (S, R)."""
-
-  best: jax.Array
-  mean: jax.Array  # over finite fitnesses
-  diverged: jax.Array  # offspring whose rollout went non-finite
-
-
-def ask_all(states: ga.GAState, params: ga.GAParams, gcfg: ga.GAConfig) -> tuple[jax.Array, ga.GAState]:
-  """:func:`ga.ask` of every (scenario, run): offspring (S, R, O, G)."""
-  return jax.vmap(jax.vmap(ga.ask, in_axes=(0, None, None)), in_axes=(0, None, None))(states, params, gcfg)
-
-
-def tell_all(states: ga.GAState, offspring: jax.Array, f: jax.Array) -> tuple[ga.GAState, Stats]:
-  """:func:`ga.tell` of every (scenario, run), and the generation's statistics."""
-  states = jax.vmap(jax.vmap(ga.tell))(states, offspring, f)
-  finite = jnp.isfinite(states.fitness)
-  mean = jnp.sum(jnp.where(finite, states.fitness, 0), -1) / jnp.maximum(jnp.sum(finite, -1), 1)
-  return states, Stats(best=jnp.max(states.fitness, -1), mean=mean, diverged=jnp.sum(~jnp.isfinite(f), -1))
+  from mjx_recover.storage.checkpoint import Snapshot
 
 
 def scored_per_generation(cfg: Config) -> int:
   """Genomes of a run scored each generation: the offspring, or with ``resample_starts``
   the whole population (the survivors again, from the generation's new starts)."""
   return cfg.population if cfg.resample_starts else cfg.ga.offspring
-
-
-def tell_rescored(states: ga.GAState, offspring: jax.Array, f: jax.Array
-                  ) -> tuple[ga.GAState, jax.Array, jax.Array]:
-  """The arguments of :func:`tell_all` when survivors and offspring were scored together
-  (``resample_starts``): ``f`` (S, R, P) replaces the survivors' fitness."""
-  k = states.population.shape[-2]
-  return states._replace(fitness=ga.sanitize(jnp.asarray(f[..., :k], jnp.float32))), offspring, f[..., k:]
-
-
-def initial_populations(keys: jax.Array, gcfg: ga.GAConfig, seed_genome: Optional[jax.Array]
-                        ) -> tuple[jax.Array, jax.Array]:
-  """Random populations (S, R, P, G) from (S, R) keys, and the keys that follow.
-
-  ``seed_genome`` (G,) takes slot 0 of every population; (S, K, G) the first K slots of
-  every run of scenario s.
-  """
-  k_pop, k_next = jnp.moveaxis(jax.vmap(jax.vmap(jax.random.split))(keys), 2, 0)
-  pop = jax.vmap(jax.vmap(lambda k: ga.init_population(k, gcfg)))(k_pop)
-  if seed_genome is not None and seed_genome.ndim == 1:
-    pop = pop.at[:, :, 0].set(seed_genome)
-  elif seed_genome is not None:
-    pop = pop.at[:, :, :seed_genome.shape[1]].set(seed_genome[:, None].astype(pop.dtype))
-  return pop, k_next
-
-
-def run_keys(seed: int, scenarios: int, runs: int, stream: int) -> jax.Array:
-  """(S, R) independent keys: run r of scenario s of stream ``stream`` (0 intact, 1 recovery)."""
-  base = jax.random.fold_in(jax.random.key(seed), stream)
-  return jax.vmap(lambda s: jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(base, s), r))(
-      jnp.arange(runs)))(jnp.arange(scenarios))
 
 
 def evolution_rollouts(cfg: Config, scenarios: int, runs: int) -> int:
@@ -94,12 +42,15 @@ def chunk_length(generations: int, chunk: int) -> int:
 
 
 class Progress(NamedTuple):
+  """One chunk's report to :func:`evolve`'s ``progress`` callback (fitness as maximised)."""
+
   generation: int
   generations: int
   best: float
   mean: float
   steps_per_s: float
   diverged: int
+  fitness: str = "distance_x"  # the evaluator's fitness kind: "recovery" is minus the trajectory error
 
 
 class Interrupted(Exception):
@@ -124,7 +75,7 @@ class EvolveResult(NamedTuple):
 
 def _snapshot(generation, states, f0, history, env_steps, baseline, generations):
   """A checkpoint of the loop's state; the history is padded to ``generations`` rows."""
-  from mjx_recover.checkpoint import Snapshot
+  from mjx_recover.storage.checkpoint import Snapshot
   hist = []
   for k in Stats._fields:
     h = np.concatenate([getattr(x, k) for x in history])
@@ -136,7 +87,7 @@ def _snapshot(generation, states, f0, history, env_steps, baseline, generations)
 
 def _snapshot_like(cfg: Config, keys: jax.Array, baseline) -> Snapshot:
   """The shapes and dtypes of a checkpoint of this evolution."""
-  from mjx_recover.checkpoint import Snapshot
+  from mjx_recover.storage.checkpoint import Snapshot
   s, r = keys.shape
   p, g, n = cfg.population, cfg.ga.genome_size, cfg.generations
   sds = jax.ShapeDtypeStruct
@@ -150,7 +101,7 @@ def _snapshot_like(cfg: Config, keys: jax.Array, baseline) -> Snapshot:
 def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
            progress: Optional[Callable[[Progress], None]] = None, checkpoints=None,
            should_stop: Optional[Callable[[], bool]] = None, params: Optional[ga.GAParams] = None,
-           restarts: Optional[Callable[[int], Restart]] = None) -> EvolveResult:
+           restarts: Optional[Callable[[int], dmg.Restart]] = None) -> EvolveResult:
   """Evolves every (scenario, run) for ``cfg.generations``; host-side driver.
 
   Impure: it times, calls ``progress`` after every chunk, and blocks on the device.
@@ -222,7 +173,7 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
     history = [Stats(*(np.asarray(getattr(restored, k))[:done] for k in Stats._fields))]
     env_steps = restored.env_steps
     if base is not None and not np.array_equal(np.asarray(restored.baseline), np.asarray(base)):
-      from mjx_recover.checkpoint import CheckpointError
+      from mjx_recover.storage.checkpoint import CheckpointError
       raise CheckpointError(f"the checkpoint in {checkpoints.path} was evolved against another intact "
                             "baseline trajectory than this run's")
 
@@ -249,16 +200,11 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
       dt = time.perf_counter() - t
       progress(Progress(generation=done, generations=cfg.generations,
                         best=float(np.max(stats.best[-1])), mean=float(np.mean(stats.mean[-1])),
-                        steps_per_s=per_gen_steps * length / dt, diverged=int(stats.diverged.sum())))
+                        steps_per_s=per_gen_steps * length / dt, diverged=int(stats.diverged.sum()),
+                        fitness=ev.kind))
   run_s = time.perf_counter() - t_run
   hist = Stats(*(np.concatenate([getattr(h, name) for h in history]) for name in Stats._fields))
   return EvolveResult(states=states, initial_fitness=f0, history=hist, compile_s=compile_s,
                       run_s=run_s, env_steps=env_steps, resumed_from=0 if restored is None else restored.generation)
 
 
-def best_of(states: ga.GAState) -> tuple[np.ndarray, np.ndarray]:
-  """Best genome (S, R, G) and fitness (S, R) of every run."""
-  population, fitness = np.asarray(states.population), np.asarray(states.fitness)
-  i = np.argmax(fitness, axis=-1)
-  genomes = np.take_along_axis(population, i[..., None, None], axis=-2)[..., 0, :]
-  return genomes, np.take_along_axis(fitness, i[..., None], axis=-1)[..., 0]

@@ -30,8 +30,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjx_recover import controller as ctl
-from mjx_recover.robot import Robot
+from mjx_recover.sim import controller as ctl
+from mjx_recover.sim.robot import Robot
 
 
 IMPLS = ("jax", "warp")

@@ -16,8 +16,8 @@ from typing import Callable, Optional
 import mujoco
 import numpy as np
 
-from mjx_recover import controller as ctl
-from mjx_recover.rollout import EpisodeConfig, Layout, Trajectory, lowest_point, up_axis_z
+from mjx_recover.sim import controller as ctl
+from mjx_recover.sim.rollout import EpisodeConfig, Layout, Trajectory, lowest_point, up_axis_z
 
 
 def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
@@ -118,7 +118,7 @@ _WORKER: dict = {}
 def _init_worker(xml: str, controller: ctl.ControllerConfig, episode: EpisodeConfig):
   import signal
   signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (it checkpoints)
-  from mjx_recover.robot import load_robot
+  from mjx_recover.sim.robot import load_robot
   robot = load_robot(xml)
   _WORKER.update(model=robot.mj_model, layout=Layout.of(robot), controller=controller,
                  episode=episode, models={})

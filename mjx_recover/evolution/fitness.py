@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mjx_recover.rollout import Trajectory
+from mjx_recover.sim.rollout import Trajectory
 
 KINDS = ("distance_x", "recovery")
 

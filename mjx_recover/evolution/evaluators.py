@@ -10,21 +10,22 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import NamedTuple, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from mjx_recover import damage as dmg
-from mjx_recover import fitness as fit
-from mjx_recover import ga
-from mjx_recover import programs
-from mjx_recover import rollout as ro
-from mjx_recover.config import Config, resolve_backend
-from mjx_recover.evolve import Stats, ask_all, initial_populations, tell_all, tell_rescored
-from mjx_recover.robot import Robot, description_for
+from mjx_recover.sim import damage as dmg
+from mjx_recover.evolution import fitness as fit
+from mjx_recover.evolution import ga
+from mjx_recover.storage import programs
+from mjx_recover.sim import rollout as ro
+from mjx_recover.config import Config
+from mjx_recover.sim.backends import resolve_backend
+from mjx_recover.evolution.ga import Stats, ask_all, initial_populations, tell_all, tell_rescored
+from mjx_recover.sim.robot import Robot, description_for
 
 
 def score(kind: str, traj: ro.Trajectory, baseline: Optional[jax.Array], upright: bool = False
@@ -47,22 +48,6 @@ def mean_over_starts(starts: int, f: jax.Array) -> jax.Array:
   """Fitness (S x starts, ...) as (S, ...): the mean over each scenario's start poses (a
   rollout that diverged from any of them leaves its genome's fitness non-finite)."""
   return f if starts == 1 else f.reshape((-1, starts) + f.shape[1:]).mean(1)
-
-
-class Restart(NamedTuple):
-  """New starts for scenarios (S leading; ``resample_starts``): the pose (S, nq) each
-  starts from at rest, and its joint ranges (S, njnt, 2), which place a locked joint."""
-
-  qpos: jax.Array
-  jnt_range: jax.Array
-
-
-def restarted(scenarios: dmg.Scenario, start: Restart) -> dmg.Scenario:
-  """``scenarios`` from the poses and joint ranges of ``start``; the rest of ``data0`` is
-  stale until forward-computed."""
-  fields = {**scenarios.fields, "jnt_range": jnp.asarray(start.jnt_range, scenarios.fields["jnt_range"].dtype)}
-  return scenarios._replace(fields=fields,
-                            data0=scenarios.data0.replace(qpos=jnp.asarray(start.qpos, scenarios.data0.qpos.dtype)))
 
 
 class _Programs:
@@ -245,12 +230,12 @@ class Evaluator(_Programs):
     return jax.tree.map(lambda a: a.reshape((s, n) + a.shape[1:]), traj)
 
   def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array,
-               restart: Optional[Restart] = None) -> jax.Array:
+               restart: Optional[dmg.Restart] = None) -> jax.Array:
     """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses
     (those of ``restart``, S x starts of them, when given)."""
     genomes, baseline = over_starts(self.cfg.starts, genomes, baseline)
     if restart is not None:
-      scenarios = restarted(scenarios, restart)
+      scenarios = dmg.restarted(scenarios, restart)
     traj = self._rollouts(scenarios, genomes, forward=restart is not None)
     f = score(self.kind, traj, baseline, self.cfg.upright)
     return mean_over_starts(self.cfg.starts, f)
@@ -263,7 +248,7 @@ class Evaluator(_Programs):
     return ga.GAState(population=pop, fitness=f, key=k_next), f
 
   def _evolve_chunk(self, states: ga.GAState, scenarios: dmg.Scenario, baseline, params: ga.GAParams,
-                    restarts: Optional[Restart], length: int) -> tuple[ga.GAState, Stats]:
+                    restarts: Optional[dmg.Restart], length: int) -> tuple[ga.GAState, Stats]:
     """``length`` generations; ``restarts``: each one's :class:`Restart` (leading axis
     ``length``), from which survivors and offspring are scored together (None: offspring only)."""
     def generation(states, q):
@@ -314,7 +299,7 @@ class PoolEvaluator(_Programs):
 
   def __init__(self, robot: Robot, cfg: Config, kind: str, processes: Optional[int] = None):
     super().__init__(robot, cfg, kind)
-    from mjx_recover import mujoco_backend as mb
+    from mjx_recover.sim import mujoco_backend as mb
     self.pool = mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes)
     gcfg = cfg.ga
     self._initial = jax.jit(lambda keys, seed: initial_populations(keys, gcfg, seed))
@@ -324,7 +309,7 @@ class PoolEvaluator(_Programs):
 
   def _fitness(self, scenarios, baseline, genomes, restart=None) -> jax.Array:
     genomes, baseline = over_starts(self.cfg.starts, np.asarray(genomes), baseline, np)
-    traj = self.pool.rollouts(scenarios if restart is None else restarted(scenarios, restart), genomes)
+    traj = self.pool.rollouts(scenarios if restart is None else dmg.restarted(scenarios, restart), genomes)
     return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
 
   def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,

@@ -55,9 +55,9 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from mjx_recover import damage as dmg
-from mjx_recover.plant import Channels
-from mjx_recover.robot import Robot
+from mjx_recover.sim import damage as dmg
+from mjx_recover.faults.plant import Channels
+from mjx_recover.sim.robot import Robot
 
 SENSOR_SETS = ("all", "torso")  # every sensor; torso pose, IMU and touch only (no encoders)
 BATCH = 64  # (hypothesis, sequence) pairs per compiled call of the self-model

@@ -15,12 +15,12 @@ The false-alarm rate is measured on a second, independent set of perturbed start
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
-from mjx_recover import damage as dmg
-from mjx_recover.robot import Robot
+from mjx_recover.sim import damage as dmg
+from mjx_recover.sim.poses import perturbed_pose
+from mjx_recover.sim.robot import Robot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,22 +34,10 @@ class DetectionConfig:
   seed: int = 12345
 
 
-def perturbed_pose(robot: Robot, rng: np.random.Generator, cfg: DetectionConfig) -> np.ndarray:
-  """The model's initial pose with every hinge and the torso yaw slightly perturbed."""
-  q = np.array(robot.mj_model.qpos0, copy=True)
-  q[robot.joint_qpos] += np.radians(rng.uniform(-cfg.joint_noise_deg, cfg.joint_noise_deg,
-                                                robot.num_joints))
-  yaw = math.radians(rng.uniform(-cfg.yaw_noise_deg, cfg.yaw_noise_deg))
-  w, x, y, z = q[robot.root_qpos[3:7]]
-  c, s = math.cos(yaw / 2), math.sin(yaw / 2)  # (c, 0, 0, s) * (w, x, y, z)
-  q[robot.root_qpos[3:7]] = (c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w)
-  return q
-
-
 def intact_perturbations(robot: Robot, cfg: DetectionConfig) -> list[dmg.Scenario]:
   """Calibration scenarios, then hold-out scenarios: the intact body, perturbed starts."""
   rng = np.random.default_rng(cfg.seed)
-  return [dmg.scenario(robot, dmg.INTACT, qpos=perturbed_pose(robot, rng, cfg))
+  return [dmg.scenario(robot, dmg.INTACT, qpos=perturbed_pose(robot, rng, cfg.joint_noise_deg, cfg.yaw_noise_deg))
           for _ in range(cfg.calibration + cfg.holdout)]
 
 

@@ -25,10 +25,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_recover import damage as dmg
-from mjx_recover import fitness as fit
-from mjx_recover import ga
-from mjx_recover import rollout as ro
+from mjx_recover.sim import damage as dmg
+from mjx_recover.evolution import fitness as fit
+from mjx_recover.evolution import ga
+from mjx_recover.sim import rollout as ro
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,7 +211,7 @@ def seeds(archive: Archive, ranked: np.ndarray, k: int) -> np.ndarray:
 
 
 def save(path, result: RepertoireResult, rcfg: RepertoireConfig) -> None:
-  from mjx_recover import results as rs
+  from mjx_recover.storage import results as rs
   a = result.archive
   rs.write_npz(path, genomes=a.genomes, fitness=a.fitness, descriptors=a.descriptors,
                coverage=result.coverage, best=result.best, bins=np.int32(rcfg.bins))

@@ -20,10 +20,10 @@ from typing import Optional
 import mujoco
 import numpy as np
 
-from mjx_recover import damage as dmg
-from mjx_recover import mujoco_backend as mb
-from mjx_recover.robot import Robot
-from mjx_recover.rollout import EpisodeConfig, Layout
+from mjx_recover.sim import damage as dmg
+from mjx_recover.sim import mujoco_backend as mb
+from mjx_recover.sim.robot import Robot
+from mjx_recover.sim.rollout import EpisodeConfig, Layout
 
 
 class RenderError(RuntimeError):
@@ -72,7 +72,7 @@ def write_gif(path: pathlib.Path, video: np.ndarray, fps: float = 25.0) -> None:
   """Writes frames (T, H, W, 3) as a looping GIF, atomically."""
   from PIL import Image
 
-  from mjx_recover import results as rs
+  from mjx_recover.storage import results as rs
   images = [Image.fromarray(f) for f in video]
   buf = io.BytesIO()
   images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps),
@@ -92,7 +92,7 @@ def strips_png(path: pathlib.Path, rows: dict[str, np.ndarray], count: int = 6) 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  from mjx_recover import results as rs
+  from mjx_recover.storage import results as rs
   images = [strip(v, count) for v in rows.values()]
   h, w = images[0].shape[:2]
   fig, axes = plt.subplots(len(images), 1, figsize=(w / 100, len(images) * (h / 100 + 0.3)), squeeze=False)

@@ -7,7 +7,7 @@ import io
 
 import numpy as np
 
-from mjx_recover.experiment import PAPER_INTACT_DISTANCE
+from mjx_recover import paper
 
 CSV_FIELDS = ("joint", "name", "segment", "damage", "unadapted_distance_x", "mean_distance_x",
               "std_distance_x", "recovery_ratio", "mean_trajectory_error", "upright_fraction",
@@ -22,7 +22,7 @@ def _num(x, fmt="{:.3f}"):
 def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright: bool = False) -> str:
   term = " (fitness with the upright term: an upside-down sample costs at least standing still)" if upright else ""
   lines = [
-      f"Intact gait: {intact_distance:.3f} m along +X (paper: {PAPER_INTACT_DISTANCE} units). "
+      f"Intact gait: {intact_distance:.3f} m along +X (paper: {paper.INTACT_DISTANCE} units). "
       f"Recovery: {runs} runs per joint{term}; distance = the recovered controller on the damaged body; "
       f"upright = share of the 100 samples with the torso's up axis above the horizontal (mean of runs).",
       "",
@@ -31,13 +31,13 @@ def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright
       "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
   ]
   for r in rows:
-    paper = "-" if r["paper_mean_distance"] is None else \
+    theirs = "-" if r["paper_mean_distance"] is None else \
         f"{r['paper_mean_distance']:.3f} ± {r['paper_std_distance']:.3f}"
     lines.append(
         f"| {_num(r['joint'], '{}')} | {r['name']} | {r['segment'] or '-'} "
         f"| {r['unadapted_distance_x']:.3f} | {r['mean_distance_x']:.3f} ± {r['std_distance_x']:.3f} "
         f"| {100 * r['recovery_ratio']:.1f} % | {100 * r['upright_fraction']:.0f} % "
-        f"| {r['upside_down_runs']} of {runs} | {_num(r.get('paper_joint'), '{}')} | {paper} "
+        f"| {r['upside_down_runs']} of {runs} | {_num(r.get('paper_joint'), '{}')} | {theirs} "
         f"| {_num(r['paper_recovery_ratio'] and 100 * r['paper_recovery_ratio'], '{:.1f} %')} |")
   return "\n".join(lines) + "\n"
 

@@ -1,0 +1,86 @@
+"""The start poses every genome is scored from, and the damages it is scored on there.
+
+One start (``Config.starts == 1``) is the paper's. With more, each genome's fitness is the
+mean over the model's own start and ``starts - 1`` perturbed ones, laid out damage-major
+(S x starts scenarios), optionally drawn afresh every generation (``resample_starts``) and
+with a seized joint's angle jittered (``lock_noise_deg``).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from mjx_recover.config import Config
+from mjx_recover.sim import damage as dmg
+from mjx_recover.sim.poses import perturbed_poses
+from mjx_recover.sim.robot import Robot
+
+
+def start_poses(robot: Robot, cfg: Config, generation: int = 0) -> np.ndarray:
+  """(cfg.starts, nq) the poses every genome is scored from: the model's own, then
+  ``starts - 1`` with every hinge and the torso yaw offset by up to ``start_noise_deg``
+  (drawn from the seed; one set for every scenario and run, and for every generation
+  unless ``resample_starts``, which draws generation g's from the seed and g)."""
+  return np.concatenate([robot.mj_model.qpos0[None], perturbed_poses(robot, cfg.starts - 1, cfg.start_noise_deg,
+                                                                     _stream(cfg, 0x57A7, generation))])
+
+
+def _stream(cfg: Config, tag: int, generation: int) -> list[int]:
+  """The random stream of what the starts draw (``tag``): the seed's, and with
+  ``resample_starts`` each generation after the first its own (generation 0 keeps the seed's)."""
+  return [cfg.seed, tag] + ([generation] if generation else [])
+
+
+def start_damages(robot: Robot, cfg: Config, damages: list, generation: int = 0) -> list:
+  """The (S x starts) damages the GA scores on, damage-major: each damage at every start;
+  with ``lock_noise_deg``, start k >= 1 seizes each locked joint at its angle plus offset k
+  (uniform within that many degrees, inside the joint's range; from the seed, and with
+  ``resample_starts`` from the generation too), so that a recovery cannot owe its distance
+  to the exact lock angle the diagnosis estimated."""
+  offsets = np.random.default_rng(_stream(cfg, 0x10CC, generation)).uniform(
+      -cfg.lock_noise_deg, cfg.lock_noise_deg, cfg.starts - 1)
+
+  def seized(fault: dmg.Fault, offset: float) -> dmg.Fault:
+    if fault.kind != "locked" or not offset:
+      return fault
+    return dmg.Fault("locked", fault.joint,
+                     float(np.degrees(dmg.seizable(robot, fault.joint, np.radians(fault.value + offset)))))
+
+  return [d if k == 0 else dmg.Damage(tuple(seized(f, offsets[k - 1]) for f in d.faults))
+          for d in damages for k in range(cfg.starts)]
+
+
+def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
+  """The (S x starts) scenarios of :func:`start_damages`, each from its pose of
+  :func:`start_poses` (the first is the damage's own start, as in the paper)."""
+  poses = start_poses(robot, cfg)
+  return dmg.stack([dmg.scenario(robot, d, qpos=poses[i % cfg.starts])
+                    for i, d in enumerate(start_damages(robot, cfg, damages))])
+
+
+def generation_starts(robot: Robot, cfg: Config, damages: list):
+  """With ``resample_starts``, :func:`evolve`'s ``restarts``: generation g's starts
+  (:class:`mjx_recover.sim.damage.Restart`, S x starts each), laid out as
+  :func:`start_scenarios` (each damage's own first, as it is); None without."""
+  if not cfg.resample_starts:
+    return None
+
+  def at(generation: int) -> dmg.Restart:
+    poses = start_poses(robot, cfg, generation)
+    each = start_damages(robot, cfg, damages, generation)
+    return dmg.Restart(qpos=np.stack([dmg.start_pose(robot, d, poses[i % cfg.starts]) for i, d in enumerate(each)]),
+                   jnt_range=np.stack([dmg.joint_ranges(robot, d) for d in each]))
+
+  return at
+
+
+def by_start(tree, starts: int):
+  """Arrays (S x starts, ...) of :func:`start_scenarios` as (S, starts, ...)."""
+  return jax.tree.map(lambda a: a.reshape((-1, starts) + a.shape[1:]), tree)
+
+
+def fresh_poses(robot: Robot, count: int, seed: int) -> np.ndarray:
+  """(count, nq) randomised starts the GA never saw (every hinge and the torso yaw
+  within 1 degree, as the plant's episodes of :func:`diagnose` start)."""
+  return perturbed_poses(robot, count, 1.0, [seed, 0xF5E5])

@@ -1,0 +1,197 @@
+"""Fault detection and diagnosis on the plant: a genuinely damaged C MuJoCo body, seen
+through noisy sensors, tracked by the intact self-model; a residual detector raises the
+alarm and a bank of damage hypotheses names the fault (:mod:`mjx_recover.faults`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+from mjx_recover.config import Config
+from mjx_recover.experiments.context import RunContext
+from mjx_recover.experiments.intact import Intact
+from mjx_recover.faults import diagnosis as dg
+from mjx_recover.faults import plant as pl
+from mjx_recover.sim import damage as dmg
+from mjx_recover.sim import rollout as ro
+from mjx_recover.sim.poses import perturbed_pose
+from mjx_recover.sim.robot import Robot
+from mjx_recover.storage import report
+
+
+def faults(robot: Robot, scenarios: Optional[str], flag: str = "--scenarios") -> list[dmg.Fault]:
+  """Single faults from ``KIND:JOINT,...`` (KIND lost, limp or locked; a bare joint is
+  lost); None: every joint with every kind (a locked joint seizes at the angle it has then)."""
+  if scenarios is None:
+    return dmg.single_faults(robot)
+  out = []
+  for item in scenarios.split(","):
+    kind, _, joint = item.strip().rpartition(":")
+    kind = kind or "lost"
+    if kind not in dmg.FAULT_KINDS or not joint:
+      raise ValueError(f"{flag} {item.strip()!r}: each scenario is KIND:JOINT with KIND one of "
+                       f"{', '.join(dmg.FAULT_KINDS)} (e.g. lost:5)")
+    number = dmg.parse(f"lost:{joint}", robot).faults[0].joint
+    out.append(dmg.Fault(kind, number, None))
+  return out
+
+
+def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: list) -> dict:
+  """Residual detection and diagnosis of every planned fault; writes diagnosis.md."""
+  t = time.perf_counter()
+  episodes = cfg.faults.intact_episodes
+  ctx.say(f"fault diagnosis: {len(planned)} faults x (noise, noise-free) on the plant, "
+          f"{episodes} + {episodes} intact episodes at each noise level")
+  res = diagnose(robot, cfg, intact.genome, planned)
+  summary = report.diagnosis_summary(res.rows)
+  ctx.table("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
+  return {"fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms,
+                              "thresholds": {k: (c.threshold * c.reach[c.use]).tolist()
+                                             for k, c in res.calibration.items()},
+                              "persistence_thresholds": {k: (c.threshold * c.persist_reach[c.use]).tolist()
+                                                         for k, c in res.calibration.items()},
+                              "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
+
+
+class DiagnosisResult(NamedTuple):
+  """Detection and diagnosis on the plant; see :func:`diagnose`."""
+
+  rows: list[dict]  # one per fault x noise x sensor set
+  # "all", "torso" (noisy), "all, noise-free", "torso, noise-free" ->
+  false_alarms: dict  # {"rate", "episodes", "alarms"} on that level's intact hold-out
+  calibration: dict  # the same keys -> diagnosis.Calibration
+  settings: dict
+
+
+def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, detect_s: float = 1.0,
+             levels=("noise", "noise-free")) -> DiagnosisResult:
+  """Residual detection and hypothesis-bank diagnosis of ``faults`` on the plant.
+
+  Each fault strikes a plant episode at ``cfg.faults.fault_time``, once with the sensors'
+  noise (``cfg.faults.noise``) and once without (``levels``); ``cfg.faults.intact_episodes``
+  intact episodes at the same noise level calibrate and as many measure false alarms
+  (from ``cfg.seed``): a robot calibrates its detector
+  with the sensors it has, so the noise-free faults are judged against noise-free intact
+  runs (a noisy calibration would hide their residuals under the noise's share). Every
+  start is randomised (hinges and torso yaw, as the paper's detector's perturbed starts,
+  ``cfg.detection``). Each episode is tracked by the intact self-model with every sensor
+  and with the torso and touch sensors only; each fault detected within ``detect_s`` is
+  then diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
+  ``cfg.faults.diagnosis.window_s`` from the alarm. Impure: C MuJoCo plant runs, two MJX
+  programs.
+  """
+  trials = cfg.faults
+  dcfg, noise, fault_time, seed = trials.diagnosis, trials.noise, trials.fault_time, cfg.seed
+  calibration = holdout = trials.intact_episodes
+  if detect_s <= 0:
+    raise ValueError(f"detection time must be positive, got {detect_s}")
+  episode = ro.EpisodeConfig(seconds=fault_time + detect_s + dcfg.window_s,
+                             control_substeps=cfg.control_substeps, samples=1)
+  dt = episode.control_dt(robot.timestep)
+  steps = episode.control_steps(robot.timestep)
+  window = dg.window_steps(dcfg, dt)
+  rng = np.random.default_rng(seed)
+  jitter = cfg.detection
+
+  def plant_run(fault, sensors):
+    q0 = perturbed_pose(robot, rng, jitter.joint_noise_deg, jitter.yaw_noise_deg)
+    return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0)
+
+  sensor_noise = {"noise": noise, "noise-free": pl.NOISE_FREE}
+  episodes = calibration + holdout
+  intact_logs = [plant_run(None, noise) for _ in range(episodes)]
+  trials = [(f, level) for f in faults for level in levels]
+  fault_logs = [plant_run(f, sensor_noise[level]) for f, level in trials]
+  # Noise-free intact episodes last, so that the noisy ones and the faults' starts are
+  # those of a run without them.
+  calibrated = ["noise", "noise-free"] if "noise-free" in levels and "noise" in levels else ["noise"]
+  free_logs = [plant_run(None, pl.NOISE_FREE) for _ in range(episodes)] if len(calibrated) == 2 else []
+  logs = intact_logs + fault_logs + free_logs
+  first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs)}  # each level's intact episodes
+  ch = pl.Channels.of(robot)
+  tracker = dg.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
+  bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
+  obs = np.stack([x.obs for x in logs])
+  ctrl = np.stack([x.ctrl for x in logs])
+  tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain)
+  resid = {sensors: dg.residuals(obs, tracked[sensors][0], ch) for sensors in dg.SENSOR_SETS}
+  cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
+  for level in calibrated:
+    for sensors, r in resid.items():
+      i = first[level]
+      cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg,
+                                             sensor_noise[level].encoder_rad, dt)
+      alarms[level, sensors] = dg.first_alarm(dg.detector(r, c), c.threshold)
+      held = alarms[level, sensors][i + calibration:i + episodes] >= 0
+      false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
+                                                         "alarms": int(held.sum())}
+  judged = {level: level if level in calibrated else "noise" for level in levels}  # whose calibration
+
+  # The bank, from each detected fault's alarm on.
+  jobs = []  # (sequence, sensor set, window start, calibration), trials in order
+  for t, (log, (_, level)) in enumerate(zip(fault_logs, trials)):
+    for sensors in dg.SENSOR_SETS:
+      a = alarms[judged[level], sensors][len(intact_logs) + t]
+      if a >= log.fault_step - 1:
+        jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
+  scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
+                                         dcfg.lock_refinements)
+  locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, *_), a in zip(jobs, angles)}
+  still = {(i - len(intact_logs), s): spread[b] < dcfg.still_factor if s == "all" else None
+           for b, (i, s, *_) in enumerate(jobs)}
+  stops = dg.at_stop(robot, angles)
+  ranked = {key: dg.rank(scores[b], bank.names, still[key], stops[b]) for b, key in enumerate(still)}
+  hyps = dict(zip(bank.names, dg.hypotheses(robot, dcfg.weak_factor)))
+
+  def as_damage(name, t, sensors) -> str:
+    """The hypothesis as a damage text recovery can build (a locked joint at its angle)."""
+    d = hyps[name]
+    if d.faults and d.faults[0].kind == "locked":
+      joint = d.faults[0].joint
+      return f"locked:{joint}:{locked_deg[(t, sensors)][joint - 1]:.3f}"
+    return d.name
+
+  def still_joints(mask) -> list[int]:
+    return [] if mask is None else [int(j) + 1 for j in np.flatnonzero(mask)]
+
+  rows = []
+  for t, (fault, level) in enumerate(trials):
+    truth = dg.hypothesis_name(dmg.Damage((fault,)))
+    log = fault_logs[t]
+    for sensors in dg.SENSOR_SETS:
+      a = alarms[judged[level], sensors][len(intact_logs) + t]
+      top = ranked.get((t, sensors), [])
+      names = [name for name, _ in top]
+      rows.append({
+          "fault": truth, "noise": level, "sensors": sensors,
+          "detected": bool(a >= log.fault_step - 1),
+          "alarm_before_fault": bool(0 <= a < log.fault_step - 1),
+          "detection_delay_s": float((a + 1 - log.fault_step) * dt) if a >= log.fault_step - 1 else None,
+          "diagnosis": names[0] if names else None,
+          "diagnosis_damage": as_damage(names[0], t, sensors) if names else None,
+          "true_damage": truth if fault.kind != "locked" else (
+              f"locked:{fault.joint}:{np.degrees(log.true_qpos[log.fault_step][robot.joint_qpos[fault.joint - 1]]):.3f}"),
+          "top3": names[:3],
+          "diagnosed_correctly": bool(names and names[0] == truth),
+          "in_top3": truth in names[:3],
+          "scores": {name: value for name, value in top[:5]},
+          "still_encoders": still_joints(still.get((t, sensors))),
+      })
+  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
+              "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
+              "persist_s": dcfg.persist_s, "persist_quantile": dcfg.persist_quantile,
+              "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
+              "lock_slack_rad": dcfg.lock_slack_rad,
+              "lock_refinements": dcfg.lock_refinements, "still_factor": dcfg.still_factor,
+              "calibration_episodes": calibration, "holdout_episodes": holdout,
+              "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
+  return DiagnosisResult(rows=rows, false_alarms=false_alarms, settings=settings,
+                         calibration={_calibration_name(*key): c for key, c in cal.items()})
+
+
+def _calibration_name(level: str, sensors: str) -> str:
+  """"all", "torso" (noisy), "all, noise-free", "torso, noise-free"."""
+  return sensors if level == "noise" else f"{sensors}, {level}"

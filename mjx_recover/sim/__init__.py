@@ -1,0 +1,1 @@
+"""Simulation: the robot, its controller, MJX and C MuJoCo rollouts, damage, start poses, rendering."""

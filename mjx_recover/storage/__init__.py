@@ -1,0 +1,1 @@
+"""Storage: results files, checkpoints, stored compiled programs, tables and figures."""
