@@ -8,9 +8,12 @@ import numpy as np
 import pytest
 from conftest import TINY
 
+from mjx_recover.config import DiagnosisConfig
 from mjx_recover.sim import controller as ctl
 from mjx_recover.sim import damage as dmg
 from mjx_recover.faults import diagnosis as dg
+from mjx_recover.faults import observer
+from mjx_recover.faults import residuals
 from mjx_recover.faults import plant as pl
 from mjx_recover.sim.rollout import EpisodeConfig
 
@@ -21,7 +24,7 @@ def test_plant_and_self_model_agree_on_an_intact_rollout(robot):
   genome = np.random.default_rng(2).uniform(-1, 1, ctl.ControllerConfig().genome_size)
   log = pl.run(robot, genome, ctl.ControllerConfig(), episode, None, 0.0, pl.NOISE_FREE,
                np.random.default_rng(0))
-  tracker = dg.Tracker(robot, episode.control_substeps, resync_every=10_000, touch_threshold=1e-3, batch=2)
+  tracker = observer.Tracker(robot, episode.control_substeps, resync_every=10_000, touch_threshold=1e-3, batch=2)
   bank = dg.Bank.of(robot, [dmg.INTACT])
   n = 1
   pred = tracker({k: v[:1] for k, v in bank.fields.items()}, bank.encoder_mask, bank.touch_mask,
@@ -59,16 +62,16 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
   log = pl.run(robot, genome, controller, episode, dmg.Fault("locked", 4), 0.2, pl.NOISE_FREE,
                np.random.default_rng(0))
   seized = log.true_qpos[log.fault_step, robot.joint_qpos[3]]  # the plant's lock angle
-  tracker = dg.Tracker(robot, episode.control_substeps, resync_every=1,
+  tracker = observer.Tracker(robot, episode.control_substeps, resync_every=1,
                        touch_threshold=controller.touch_threshold, batch=2)
   bank = dg.Bank.of(robot, [dmg.INTACT, dmg.Damage((dmg.Fault("locked", 4, 0.0),))])
   obs, ctrl = log.obs[None], log.ctrl[None]
   window = 20  # control steps; the intact tracking runs as long, so one compiled program
   assert log.fault_step + 1 <= window
   tracked = dg.track_intact(tracker, bank, obs[:, :window + 1], ctrl[:, :window])
-  n = len(dg.components(robot, "all"))  # residual components
+  n = len(residuals.components(robot, "all"))  # residual components
   ones = np.ones(n)
-  cal = dg.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=dg.components(robot, "all"), reach=ones,
+  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=residuals.components(robot, "all"), reach=ones,
                        persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005)
   jobs = [(0, "all", log.fault_step + 1, cal)]
   off, scores = {}, {}
@@ -85,16 +88,16 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
 
 def test_cusum_accumulates_only_above_the_intact_mean():
   s = np.array([1.0, 1.0, 4.0, 4.0, 0.0, 0.0, 0.0])
-  g = dg.cusum(s, drift=1.0)
+  g = residuals.cusum(s, drift=1.0)
   np.testing.assert_allclose(g, [0, 0, 2, 4, 2, 0, 0])
-  assert dg.first_alarm(g, 3.0) == 3 and dg.first_alarm(g, 5.0) == -1
+  assert residuals.first_alarm(g, 3.0) == 3 and residuals.first_alarm(g, 5.0) == -1
 
 
 def test_the_running_quantile_ignores_a_burst_and_follows_a_steady_excess():
   z2 = np.zeros(40)
   z2[5:10] = 100.0  # a burst of 5 steps
   z2[20:] = 9.0  # a steady excess from step 20
-  p = dg.persistence(np.sqrt(z2)[:, None], np.ones(1), np.arange(1), steps=10, quantile=0.4)[0]
+  p = residuals.persistence(np.sqrt(z2)[:, None], np.ones(1), np.arange(1), steps=10, quantile=0.4)[0]
   np.testing.assert_allclose(p[:20], 0.0)  # 5 of 10 raised: the 40th percentile stays down
   # 6 of the last 10 raised at step 25: between the 4th and 5th smallest, 0.6 of the way
   assert p[25] == pytest.approx(0.6 * 9.0) and p[24] == 0.0
@@ -115,9 +118,9 @@ def test_a_steady_excess_alarms_where_a_larger_burst_does_not(robot):
   r[40, fault:, 0] *= 5.0  # the fault: component 0 at 5 x its noise from step 60 on
   found = {}
   for persist_s in (0.0, 0.6):
-    dcfg = dg.DiagnosisConfig(persist_s=persist_s)
-    cal = dg.calibrate(r[:30], robot, "all", dcfg, 0.002, dt)
-    alarm = dg.first_alarm(dg.detector(r, cal), cal.threshold)
+    dcfg = DiagnosisConfig(persist_s=persist_s)
+    cal = residuals.calibrate(r[:30], robot, "all", dcfg, 0.002, dt)
+    alarm = residuals.first_alarm(residuals.detector(r, cal), cal.threshold)
     assert np.all(alarm[30:40] == -1), alarm  # hold-out intact episodes
     found[persist_s] = alarm[40]
   assert found[0.0] == -1 or found[0.0] > fault + 50  # the CUSUM alone: not within 1 s
@@ -167,9 +170,9 @@ def test_a_hypothesis_that_predicts_a_component_closer_pays_its_normaliser():
   r = np.array([[0.1, 2.0]])  # one step, two components
   scale = np.array([1.0, 1.0])
   use = np.arange(2)
-  assert dg.statistic(r, scale, use) == pytest.approx((0.01 + 4.0) / 2)
+  assert residuals.statistic(r, scale, use) == pytest.approx((0.01 + 4.0) / 2)
   tight = np.array([0.1, 1.0])  # the first component predicted to within 0.1
-  assert dg.statistic(r, tight, use, log_scale=scale) == pytest.approx((1.0 + 2 * np.log(0.1) + 4.0) / 2)
+  assert residuals.statistic(r, tight, use, log_scale=scale) == pytest.approx((1.0 + 2 * np.log(0.1) + 4.0) / 2)
 
 
 def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipeline_run, tmp_path):

@@ -19,7 +19,7 @@ from mjx_recover.cli import args as cli_args
 from mjx_recover.cli.progress import ProgressBar, Work
 from mjx_recover.cli.runtime import (Processes, StopRequest, agreed, backend_line, device_info, device_line,
                                      primary, processes_from, setup_compilation_cache, start_processes, versions)
-from mjx_recover.config import RunSpec
+from mjx_recover.config.spec import RunSpec
 from mjx_recover.evolution.evolve import Interrupted
 from mjx_recover.experiments import intact as intact_gait
 from mjx_recover.experiments import videos

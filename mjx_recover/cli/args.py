@@ -7,8 +7,8 @@ import argparse
 import dataclasses
 import pathlib
 
-from mjx_recover.config import (CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_STARTS, RECOVERY_INITS, Config,
-                                RunSpec)
+from mjx_recover.config import CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_STARTS, RECOVERY_INITS, Config
+from mjx_recover.config.spec import RunSpec
 from mjx_recover.experiments import CLOSED_LOOPS, EXPERIMENTS
 from mjx_recover.sim.backends import BACKENDS
 from mjx_recover.storage import checkpoint as ck

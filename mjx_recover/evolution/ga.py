@@ -28,48 +28,13 @@ batched with ``jax.vmap``; every call site gets its own PRNG key.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-class GAParams(NamedTuple):
-  """Traced hyper-parameters (Table 1)."""
-
-  crossover_rate: float = 0.9
-  mutation_rate: float = 0.05
-  mutation_sigma: float = 1.0
-
-
-@dataclasses.dataclass(frozen=True)
-class GAConfig:
-  """Static sizes and choices (changing them recompiles)."""
-
-  population: int = 50
-  generations: int = 300
-  genome_size: int = 32
-  init_low: float = -1.0
-  init_high: float = 1.0
-  clip: bool = True
-
-  def __post_init__(self):
-    if self.population < 2:
-      raise ValueError(f"population must be at least 2 (two parents), got {self.population}")
-    if self.generations < 1:
-      raise ValueError(f"generations must be at least 1, got {self.generations}")
-    if self.genome_size < 1:
-      raise ValueError(f"genome_size must be at least 1, got {self.genome_size}")
-
-  @property
-  def survivors(self) -> int:
-    return self.population // 2
-
-  @property
-  def offspring(self) -> int:
-    return self.population - self.survivors
+from mjx_recover.config.parts import GAConfig, GAParams
 
 
 class GAState(NamedTuple):

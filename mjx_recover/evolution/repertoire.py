@@ -16,7 +16,6 @@ tensorflow-probability and their own JAX pins for what is here about forty lines
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 from typing import NamedTuple
@@ -25,31 +24,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjx_recover.config.parts import RepertoireConfig
 from mjx_recover.sim import damage as dmg
 from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import ga
 from mjx_recover.sim import rollout as ro
-
-
-@dataclasses.dataclass(frozen=True)
-class RepertoireConfig:
-  """MAP-Elites settings.
-
-  Attributes:
-    bins: cells per descriptor dimension (duty factor in [0, 1] cut into equal bins).
-    batch: genomes simulated per iteration (the first iteration's are random).
-    iterations: iterations after the random one.
-  """
-
-  bins: int = 5
-  batch: int = 1024
-  iterations: int = 100
-
-  def __post_init__(self):
-    for name in ("bins", "batch", "iterations"):
-      value = getattr(self, name)
-      if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"repertoire {name} must be a positive integer, got {value!r}")
 
 
 class Archive(NamedTuple):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple, Optional
 
-from mjx_recover.config import RunSpec
+from mjx_recover.config.spec import RunSpec
 from mjx_recover.experiments import closed_loop, detect, intact, recovery, repertoire, upper_bound
 from mjx_recover.experiments.context import RunContext, Step  # noqa: F401
 from mjx_recover.sim import damage as dmg

@@ -14,6 +14,8 @@ from mjx_recover.config import Config
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.intact import Intact
 from mjx_recover.faults import diagnosis as dg
+from mjx_recover.faults import observer
+from mjx_recover.faults import residuals
 from mjx_recover.faults import plant as pl
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import rollout as ro
@@ -112,19 +114,19 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   logs = intact_logs + fault_logs + free_logs
   first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs)}  # each level's intact episodes
   ch = pl.Channels.of(robot)
-  tracker = dg.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
+  tracker = observer.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
   tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain)
-  resid = {sensors: dg.residuals(obs, tracked[sensors][0], ch) for sensors in dg.SENSOR_SETS}
+  resid = {sensors: residuals.residuals(obs, tracked[sensors][0], ch) for sensors in observer.SENSOR_SETS}
   cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
   for level in calibrated:
     for sensors, r in resid.items():
       i = first[level]
-      cal[level, sensors] = c = dg.calibrate(r[i:i + calibration], robot, sensors, dcfg,
+      cal[level, sensors] = c = residuals.calibrate(r[i:i + calibration], robot, sensors, dcfg,
                                              sensor_noise[level].encoder_rad, dt)
-      alarms[level, sensors] = dg.first_alarm(dg.detector(r, c), c.threshold)
+      alarms[level, sensors] = residuals.first_alarm(residuals.detector(r, c), c.threshold)
       held = alarms[level, sensors][i + calibration:i + episodes] >= 0
       false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
                                                          "alarms": int(held.sum())}
@@ -133,7 +135,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   # The bank, from each detected fault's alarm on.
   jobs = []  # (sequence, sensor set, window start, calibration), trials in order
   for t, (log, (_, level)) in enumerate(zip(fault_logs, trials)):
-    for sensors in dg.SENSOR_SETS:
+    for sensors in observer.SENSOR_SETS:
       a = alarms[judged[level], sensors][len(intact_logs) + t]
       if a >= log.fault_step - 1:
         jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
@@ -161,7 +163,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   for t, (fault, level) in enumerate(trials):
     truth = dg.hypothesis_name(dmg.Damage((fault,)))
     log = fault_logs[t]
-    for sensors in dg.SENSOR_SETS:
+    for sensors in observer.SENSOR_SETS:
       a = alarms[judged[level], sensors][len(intact_logs) + t]
       top = ranked.get((t, sensors), [])
       names = [name for name, _ in top]

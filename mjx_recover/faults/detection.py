@@ -18,20 +18,10 @@ import dataclasses
 
 import numpy as np
 
+from mjx_recover.config.parts import DetectionConfig
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.poses import perturbed_pose
 from mjx_recover.sim.robot import Robot
-
-
-@dataclasses.dataclass(frozen=True)
-class DetectionConfig:
-  calibration: int = 16  # perturbed intact episodes that set the threshold
-  holdout: int = 16  # independent perturbed intact episodes that measure false alarms
-  joint_noise_deg: float = 1.0
-  yaw_noise_deg: float = 1.0
-  margin: float = 1.5
-  quantile: float = 0.9
-  seed: int = 12345
 
 
 def intact_perturbations(robot: Robot, cfg: DetectionConfig) -> list[dmg.Scenario]:

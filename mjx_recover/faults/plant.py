@@ -24,38 +24,17 @@ targets it sends are known exactly. Host-side, NumPy, sequential.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
+from mjx_recover.config.parts import SensorNoise
 from mjx_recover.sim import controller as ctl
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import Robot
 from mjx_recover.sim.rollout import EpisodeConfig
-
-
-@dataclasses.dataclass(frozen=True)
-class SensorNoise:
-  """Standard deviations of the plant's sensors (and the touch flip probability)."""
-
-  encoder_rad: float = 0.002  # about 0.1 deg: a 12-bit magnetic encoder
-  position_m: float = 0.002  # motion capture
-  orientation_rad: float = 0.005  # IMU attitude, per axis
-  gyro_rad_s: float = 0.02
-  # Probability a touch reading is wrong. Off by default: the touch-reflex gait runs on
-  # these readings, and 1 % flips take the paper-settings gait from 6.37 m to 0.55 m.
-  touch_flip: float = 0.0
-
-  def __post_init__(self):
-    for f in dataclasses.fields(self):
-      value = getattr(self, f.name)
-      if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-        raise ValueError(f"sensor noise {f.name} must be a finite number >= 0, got {value!r}")
-    if self.touch_flip > 0.5:
-      raise ValueError(f"touch_flip is a probability of at most 0.5, got {self.touch_flip}")
 
 
 NOISE_FREE = SensorNoise(0.0, 0.0, 0.0, 0.0, 0.0)

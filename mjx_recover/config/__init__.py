@@ -4,7 +4,7 @@
 values come from :mod:`mjx_recover.paper`) and, nested, the paper's detector
 (``detection``), the plant trials of fault diagnosis (``faults``: fault time, episodes,
 sensor noise, the diagnosis' own settings) and the behaviour repertoire
-(``repertoire``). :class:`RunSpec` is what one command asked for: an experiment, its
+(``repertoire``). :class:`mjx_recover.config.spec.RunSpec` is what one command asked for: an experiment, its
 config and the run-level choices; it is saved whole to a results folder's run.json.
 Every default is stated once, here or in the part's own dataclass.
 """
@@ -14,18 +14,14 @@ from __future__ import annotations
 import dataclasses
 
 from mjx_recover import paper
-from mjx_recover.evolution import ga
-from mjx_recover.evolution.repertoire import RepertoireConfig
-from mjx_recover.faults.detection import DetectionConfig
-from mjx_recover.faults.diagnosis import DiagnosisConfig
-from mjx_recover.faults.plant import SensorNoise
 from mjx_recover.sim import controller as ctl
 from mjx_recover.sim import rollout as ro
 from mjx_recover.sim.backends import BACKENDS
 from mjx_recover.sim.robot import DEFAULT_XML
+from mjx_recover.config.parts import (DetectionConfig, DiagnosisConfig, FaultTrials, GAConfig, GAParams,  # noqa: F401
+                                      RepertoireConfig, SensorNoise)
 
 RECOVERY_INITS = ("random", "intact", "repertoire")
-FORMAT = 2  # of run.json; 1: flat, before the config tree (read by RunSpec.from_json)
 
 # The closed loops' evolution: 2 starts, resampled every generation, a seized joint jittered
 # by up to 0.25 deg (the diagnosis estimates its angle to about 0.1 deg); Config.closed_loop.
@@ -33,29 +29,7 @@ CLOSED_LOOP_STARTS = 2
 CLOSED_LOOP_LOCK_NOISE_DEG = 0.25
 
 
-@dataclasses.dataclass(frozen=True)
-class FaultTrials:
-  """The plant trials of fault detection and diagnosis (``--experiment detect`` and the
-  closed loops).
-
-  Attributes:
-    fault_time: seconds into a plant episode at which the fault strikes.
-    intact_episodes: intact plant episodes that calibrate the detector, and as many
-      again that measure its false alarms.
-    noise: the plant's sensor noise.
-    diagnosis: the residual detector's and the hypothesis bank's settings.
-  """
-
-  fault_time: float = 1.0
-  intact_episodes: int = 100
-  noise: SensorNoise = dataclasses.field(default_factory=SensorNoise)
-  diagnosis: DiagnosisConfig = dataclasses.field(default_factory=DiagnosisConfig)
-
-  def __post_init__(self):
-    if not (isinstance(self.fault_time, (int, float)) and self.fault_time > 0):
-      raise ValueError(f"fault_time must be positive, got {self.fault_time}")
-    if not isinstance(self.intact_episodes, int) or self.intact_episodes < 1:
-      raise ValueError(f"intact_episodes must be at least 1, got {self.intact_episodes}")
+# The parts: the GA's static sizes and traced rates, and the repertoire's settings.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,13 +137,13 @@ class Config:
     return ro.EpisodeConfig(seconds=self.episode_seconds, control_substeps=self.control_substeps)
 
   @property
-  def ga(self) -> ga.GAConfig:
-    return ga.GAConfig(population=self.population, generations=self.generations,
+  def ga(self) -> GAConfig:
+    return GAConfig(population=self.population, generations=self.generations,
                        genome_size=self.controller.genome_size, clip=self.clip)
 
   @property
-  def ga_params(self) -> ga.GAParams:
-    return ga.GAParams(crossover_rate=self.crossover_rate, mutation_rate=self.mutation_rate,
+  def ga_params(self) -> GAParams:
+    return GAParams(crossover_rate=self.crossover_rate, mutation_rate=self.mutation_rate,
                        mutation_sigma=self.mutation_sigma)
 
   def replace(self, **changes) -> Config:
@@ -270,71 +244,3 @@ def _nested(cls, name: str):
   default = next(f for f in dataclasses.fields(cls) if f.name == name).default_factory
   return default if default is not dataclasses.MISSING and dataclasses.is_dataclass(default) else None
 
-
-@dataclasses.dataclass(frozen=True)
-class RunSpec:
-  """What one command asked for (saved to a results folder's run.json; ``--resume``
-  reads it back).
-
-  Attributes:
-    experiment: a name of :data:`mjx_recover.experiments.EXPERIMENTS`.
-    config: every setting.
-    intact: an earlier results folder whose intact gait is reused (None: evolve one).
-    damage: the damage text of ``recover``, ``upper-bound`` and ``closed-loop``.
-    scenarios: the single faults of ``detect`` (None: every joint lost, limp, locked).
-    repertoire: an earlier repertoire folder, for ``recovery_init="repertoire"``.
-    checkpoint_every: generations between checkpoints (None: the default).
-    video: also render GIFs and Fig. 8 strips.
-  """
-
-  experiment: str = "pipeline"
-  config: Config = dataclasses.field(default_factory=Config)
-  intact: str | None = None
-  damage: str | None = None
-  scenarios: str | None = None
-  repertoire: str | None = None
-  checkpoint_every: int | None = None
-  video: bool | None = None
-
-  def to_json(self) -> dict:
-    return {"format": FORMAT, **{f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                                 if f.name != "config"}, "config": self.config.to_dict()}
-
-  @classmethod
-  def from_json(cls, raw: dict) -> RunSpec:
-    """A spec from run.json, of this format or of format 1 (flat: the run-level flags
-    beside a flat config); a newer format is refused."""
-    raw = dict(raw)
-    version = raw.pop("format", 1)
-    if version > FORMAT:
-      raise ValueError(f"run.json format {version} is newer than this mjx_recover's ({FORMAT}); upgrade it")
-    config = raw.pop("config")
-    if version == 1:
-      return cls._from_format_1(raw, config)
-    return cls(config=Config.from_dict(config), **raw)
-
-  @classmethod
-  def _from_format_1(cls, raw: dict, config: dict) -> RunSpec:
-    run = {k: raw.pop(k, None) for k in ("experiment", "intact", "damage", "scenarios", "repertoire",
-                                         "checkpoint_every", "video")}
-    cfg = Config.from_dict(config)
-    for flag, value in raw.items():
-      if flag not in FORMAT_1_PATHS:
-        raise ValueError(f"run.json (format 1): unknown setting {flag!r}")
-      if value is not None:
-        cfg = cfg.with_path(FORMAT_1_PATHS[flag], value)
-    # Runs saved before the lock-angle refinement existed ran without it.
-    if "lock_refinements" not in raw and run["experiment"] in ("detect", "closed-loop", "closed-loop-table"):
-      cfg = cfg.with_path("faults.diagnosis.lock_refinements", 0)
-    return cls(config=cfg, **run)
-
-
-# Format 1's run-level flags that are config settings now.
-FORMAT_1_PATHS = {
-    "fault_time": "faults.fault_time", "intact_episodes": "faults.intact_episodes",
-    "diagnosis_window": "faults.diagnosis.window_s", "lock_refinements": "faults.diagnosis.lock_refinements",
-    "noise_encoder": "faults.noise.encoder_rad", "noise_position": "faults.noise.position_m",
-    "noise_orientation": "faults.noise.orientation_rad", "noise_gyro": "faults.noise.gyro_rad_s",
-    "noise_touch": "faults.noise.touch_flip", "repertoire_bins": "repertoire.bins",
-    "repertoire_batch": "repertoire.batch", "repertoire_iterations": "repertoire.iterations",
-}

@@ -1,0 +1,183 @@
+"""The nested parts of the config tree: the GA's sizes and rates, the paper's detector,
+the plant's sensor noise, the residual detector and bank, the plant trials, the
+repertoire. Frozen dataclasses (the GA's rates a NamedTuple pytree, traced)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+from mjx_recover import paper
+
+
+class GAParams(NamedTuple):
+  """Traced hyper-parameters (Table 1)."""
+
+  crossover_rate: float = paper.CROSSOVER_RATE
+  mutation_rate: float = paper.MUTATION_RATE
+  mutation_sigma: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class GAConfig:
+  """Static sizes and choices (changing them recompiles)."""
+
+  population: int = paper.POPULATION
+  generations: int = paper.GENERATIONS
+  genome_size: int = 32
+  init_low: float = -1.0
+  init_high: float = 1.0
+  clip: bool = True
+
+  def __post_init__(self):
+    if self.population < 2:
+      raise ValueError(f"population must be at least 2 (two parents), got {self.population}")
+    if self.generations < 1:
+      raise ValueError(f"generations must be at least 1, got {self.generations}")
+    if self.genome_size < 1:
+      raise ValueError(f"genome_size must be at least 1, got {self.genome_size}")
+
+  @property
+  def survivors(self) -> int:
+    return self.population // 2
+
+  @property
+  def offspring(self) -> int:
+    return self.population - self.survivors
+
+
+@dataclasses.dataclass(frozen=True)
+class RepertoireConfig:
+  """MAP-Elites settings.
+
+  Attributes:
+    bins: cells per descriptor dimension (duty factor in [0, 1] cut into equal bins).
+    batch: genomes simulated per iteration (the first iteration's are random).
+    iterations: iterations after the random one.
+  """
+
+  bins: int = 5
+  batch: int = 1024
+  iterations: int = 100
+
+  def __post_init__(self):
+    for name in ("bins", "batch", "iterations"):
+      value = getattr(self, name)
+      if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"repertoire {name} must be a positive integer, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectionConfig:
+  """The paper's whole-episode detector: a threshold of ``margin`` x the ``quantile`` of the
+  trajectory errors of perturbed intact starts (hinges and yaw within the noise)."""
+
+  calibration: int = 16  # perturbed intact episodes that set the threshold
+  holdout: int = 16  # independent perturbed intact episodes that measure false alarms
+  joint_noise_deg: float = 1.0
+  yaw_noise_deg: float = 1.0
+  margin: float = 1.5
+  quantile: float = 0.9
+  seed: int = 12345
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorNoise:
+  """Standard deviations of the plant's sensors (and the touch flip probability)."""
+
+  encoder_rad: float = 0.002  # about 0.1 deg: a 12-bit magnetic encoder
+  position_m: float = 0.002  # motion capture
+  orientation_rad: float = 0.005  # IMU attitude, per axis
+  gyro_rad_s: float = 0.02
+  # Probability a touch reading is wrong. Off by default: the touch-reflex gait runs on
+  # these readings, and 1 % flips take the paper-settings gait from 6.37 m to 0.55 m.
+  touch_flip: float = 0.0
+
+  def __post_init__(self):
+    for f in dataclasses.fields(self):
+      value = getattr(self, f.name)
+      if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"sensor noise {f.name} must be a finite number >= 0, got {value!r}")
+    if self.touch_flip > 0.5:
+      raise ValueError(f"touch_flip is a probability of at most 0.5, got {self.touch_flip}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DiagnosisConfig:
+  """Settings of the residual detector, the observer and the hypothesis bank
+  (:mod:`mjx_recover.faults`; how each value was chosen: benchmarks/RESULTS.md, "Fault
+  detection and diagnosis").
+
+  Attributes:
+    resync_every: control steps between re-synchronisations to the observed state.
+    detector_gain, bank_gain: how much of a re-synchronisation's position correction
+      (observed - predicted, over the interval since the last one) is added to the
+      velocities the sensors do not see, while detecting and while ranking hypotheses
+      (0: carried over from the prediction; 1: a finite-difference estimate).
+    lock_slack_rad: how far a locked joint's encoder may stray from the locked
+      hypothesis' prediction beyond the encoder's noise (the joint bends in its lock).
+    lock_refinements: how many times a locked hypothesis' angle is moved by its own
+      encoder's mean residual over the window and the hypothesis run again.
+    still_factor: an encoder whose readings over the ranking window spread less than
+      this x the lock's residual spread reads a still joint (locked, or on its stop limp).
+    drift: CUSUM drift ``k``: how far above its intact mean the statistic must sit to
+      accumulate.
+    margin: a component alarms when a statistic passes margin x its largest value over
+      the calibration episodes (each component its own level).
+    persist_s, persist_quantile: the second statistic of every component: the
+      ``persist_quantile`` quantile of its squared normalised residual over the last
+      ``persist_s`` seconds (0 s: CUSUM only); it catches a steady moderate excess (a
+      limp hip) that the CUSUM's level lets through.
+    window_s: seconds after the alarm over which the hypotheses are ranked.
+    weak_factor: the motor strength of the "weak" hypotheses.
+  """
+
+  resync_every: int = 1
+  detector_gain: float = 0.0
+  bank_gain: float = 1.0
+  lock_slack_rad: float = 0.005
+  lock_refinements: int = 1
+  still_factor: float = 3.0
+  drift: float = 1.0
+  margin: float = 2.0
+  persist_s: float = 0.6
+  persist_quantile: float = 0.4
+  window_s: float = 2.0
+  weak_factor: float = 0.5
+
+  def __post_init__(self):
+    if not isinstance(self.resync_every, int) or self.resync_every < 1:
+      raise ValueError(f"resync_every must be a whole number >= 1, got {self.resync_every!r}")
+    if not isinstance(self.lock_refinements, int) or self.lock_refinements < 0:
+      raise ValueError(f"lock_refinements must be a whole number >= 0, got {self.lock_refinements!r}")
+    if not (self.drift >= 0 and self.margin >= 1 and self.window_s > 0 and self.weak_factor >= 0
+            and min(self.detector_gain, self.bank_gain) >= 0 and self.lock_slack_rad > 0
+            and self.still_factor >= 0 and self.persist_s >= 0 and 0 <= self.persist_quantile <= 1):
+      raise ValueError("drift must be >= 0, margin >= 1, window_s > 0, weak_factor >= 0, the gains >= 0, "
+                       "lock_slack_rad > 0, still_factor >= 0, persist_s >= 0 and persist_quantile in [0, 1]")
+
+
+@dataclasses.dataclass(frozen=True)
+class FaultTrials:
+  """The plant trials of fault detection and diagnosis (``--experiment detect`` and the
+  closed loops).
+
+  Attributes:
+    fault_time: seconds into a plant episode at which the fault strikes.
+    intact_episodes: intact plant episodes that calibrate the detector, and as many
+      again that measure its false alarms.
+    noise: the plant's sensor noise.
+    diagnosis: the residual detector's and the hypothesis bank's settings.
+  """
+
+  fault_time: float = 1.0
+  intact_episodes: int = 100
+  noise: SensorNoise = dataclasses.field(default_factory=SensorNoise)
+  diagnosis: DiagnosisConfig = dataclasses.field(default_factory=DiagnosisConfig)
+
+  def __post_init__(self):
+    if not (isinstance(self.fault_time, (int, float)) and self.fault_time > 0):
+      raise ValueError(f"fault_time must be positive, got {self.fault_time}")
+    if not isinstance(self.intact_episodes, int) or self.intact_episodes < 1:
+      raise ValueError(f"intact_episodes must be at least 1, got {self.intact_episodes}")

@@ -1,0 +1,142 @@
+"""The self-model as an observer: batched MJX following the plant through its sensors.
+
+The self-model (batched MJX) follows the plant (:mod:`mjx_recover.plant`) through its
+observations. Every ``resync_every`` control steps it is re-synchronised to the
+observed state: the torso pose from motion capture and the IMU, the torso's angular
+velocity from the gyro, and (with every sensor) the joint angles from the encoders.
+What is not observed (the torso's linear velocity, the joint velocities, and with the
+torso-only sensor set the joint angles) it carries over from its own prediction,
+corrected as an observer can: each velocity gains ``gain`` x (observed - predicted
+position) / the interval since the last re-synchronisation (detection: none, the
+hypothesis bank: 1, a finite-difference estimate). Between
+re-synchronisations it predicts every observation from the motor targets the robot
+really sent. The default re-synchronises every control step (20 ms). (how the
+interval was chosen: benchmarks/RESULTS.md, "Fault detection and diagnosis").
+"""
+
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from mjx_recover.sim import damage as dmg
+from mjx_recover.faults.plant import Channels
+from mjx_recover.sim.robot import Robot
+
+
+SENSOR_SETS = ("all", "torso")  # every sensor; torso pose, IMU and touch only (no encoders)
+
+
+BATCH = 64  # (hypothesis, sequence) pairs per compiled call of the self-model
+
+
+@dataclasses.dataclass(frozen=True)
+class _Index:
+  """Static indices of the robot the tracking program gathers with."""
+
+  root_qpos: tuple[int, ...]
+  root_dof: int
+  joint_qpos: tuple[int, ...]
+  joint_dof: tuple[int, ...]
+  actuators: tuple[int, ...]
+  touch_adr: tuple[int, ...]
+  channels: Channels
+  substeps: int
+  resync_every: int
+  touch_threshold: float
+  interval: float  # s between re-synchronisations
+
+  @classmethod
+  def of(cls, robot: Robot, substeps: int, resync_every: int, touch_threshold: float) -> _Index:
+    m = robot.mj_model
+    root = int(np.flatnonzero(m.jnt_qposadr == robot.root_qpos[0])[0])
+    interval = resync_every * substeps * float(m.opt.timestep)
+    return cls(tuple(int(i) for i in robot.root_qpos), int(m.jnt_dofadr[root]),
+               tuple(int(i) for i in robot.joint_qpos), tuple(int(i) for i in robot.joint_dof),
+               tuple(int(i) for i in robot.actuator_ids), tuple(int(i) for i in robot.touch_adr),
+               Channels.of(robot), substeps, resync_every, touch_threshold, interval)
+
+
+def _track(model: mjx.Model, data0: mjx.Data, fields: dict, encoder_mask, touch_mask, qpos0, qvel0,
+           ctrl, obs, sync_joints, velocity_gain, idx: _Index) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """One hypothesis following one observation sequence: predictions (L, D), and the
+  self-model's qpos (L, nq) and qvel (L, nv) after each control step."""
+  m = dmg.apply(model, fields)
+  ch = idx.channels
+  root, joints, act = np.array(idx.root_qpos), np.array(idx.joint_qpos), np.array(idx.actuators)
+  linear = np.arange(idx.root_dof, idx.root_dof + 3)
+  gyro = np.arange(idx.root_dof + 3, idx.root_dof + 6)
+  joint_dof = np.array(idx.joint_dof)
+
+  def sync(d, o, gain):
+    # The observed pose replaces the predicted one; the unobserved velocities (torso
+    # linear, joints) are corrected by what the prediction missed since the last
+    # synchronisation, gain x (observed - predicted) / interval (none at the start).
+    quat = o[ch.quaternion] / jnp.linalg.norm(o[ch.quaternion])
+    missed_xyz = o[ch.position] - d.qpos[root[:3]]
+    missed_joints = jnp.where(sync_joints, o[ch.encoders] - d.qpos[joints], 0.0)
+    qpos = d.qpos.at[root].set(jnp.concatenate([o[ch.position], quat]))
+    qpos = qpos.at[joints].add(missed_joints)
+    qvel = d.qvel.at[gyro].set(o[ch.gyro]).at[linear].add(gain * missed_xyz)
+    return d.replace(qpos=qpos, qvel=qvel.at[joint_dof].add(gain * missed_joints))
+
+  def step(carry, x):
+    d, k = carry
+    u, o = x
+    gain = jnp.where(k > 0, velocity_gain / idx.interval, 0.0)
+    d = jax.lax.cond(k % idx.resync_every == 0, sync, lambda d, o, g: d, d, o, gain)
+    d = d.replace(ctrl=d.ctrl.at[act].set(u))
+    d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=idx.substeps)
+    touch = (d.sensordata[np.array(idx.touch_adr)] * touch_mask > idx.touch_threshold).astype(jnp.float32)
+    pred = jnp.concatenate([d.qpos[joints] * encoder_mask, d.qpos[root], d.qvel[gyro], touch])
+    return (d, k + 1), (pred, d.qpos, d.qvel)
+
+  d = data0.replace(qpos=qpos0, qvel=qvel0)
+  _, out = jax.lax.scan(step, (d, 0), (ctrl, obs[:-1]))
+  return out
+
+
+class Tracker:
+  """The batched self-model: many (hypothesis, observation sequence) pairs in one program.
+
+  Pairs run in chunks of ``batch`` (the last one padded), so that every call of one
+  window length runs one compiled program: XLA:CPU in jaxlib 0.10.2 hangs on some
+  larger batch shapes of MJX programs (README, known issues); 64 runs.
+  """
+
+  def __init__(self, robot: Robot, substeps: int, resync_every: int, touch_threshold: float,
+               batch: int = BATCH):
+    self.robot, self.batch = robot, batch
+    self.idx = _Index.of(robot, substeps, resync_every, touch_threshold)
+    self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
+    self.data0 = dmg.scenario(robot, dmg.INTACT).data0
+    batched = jax.vmap(functools.partial(_track, idx=self.idx), in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0, None))
+    self._run = jax.jit(batched)
+
+  def __call__(self, fields: dict, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints,
+               gain: float = 0.0):
+    """Predictions (N, L, D), qpos (N, L, nq), qvel (N, L, nv) for N pairs; every
+    argument has a leading N axis.
+
+    ``obs`` (N, L + 1, D) are the observations from the window's start; ``ctrl``
+    (N, L, nu) the motor targets sent; ``sync_joints`` (N, J) which joints the
+    encoders re-synchronise (every joint with the "all" sensor set, none with "torso";
+    a locked hypothesis keeps its locked joint at the lock angle); ``gain`` the
+    observer's velocity correction (:class:`DiagnosisConfig`), one for every pair.
+    """
+    args = (fields, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints)
+    n = len(sync_joints)
+    outs = []
+    for start in range(0, n, self.batch):  # one compiled shape: chunks, the last one padded
+      idx = np.minimum(np.arange(start, start + self.batch), n - 1)
+      *floats, sync = jax.tree.map(lambda a: np.asarray(a)[idx], args)
+      floats = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), floats)
+      out = self._run(self.model, self.data0, *floats, jnp.asarray(sync, bool), jnp.float32(gain))
+      outs.append(jax.tree.map(lambda a: np.asarray(a)[:n - start], out))
+    return tuple(np.concatenate(x) for x in zip(*outs))
