@@ -19,3 +19,11 @@ with _contextlib.redirect_stdout(_io.StringIO()):
   from mujoco import mjx as _mjx  # noqa: F401
 
 __version__ = "0.1.0"
+
+
+def load(folder):
+  """A results folder made by ``python -m mjx_recover.run``: its config, summary, intact
+  gait, Table 2 rows, arrays, and a replay of any saved controller
+  (:class:`mjx_recover.folder.Results`)."""
+  from mjx_recover.folder import load as _load
+  return _load(folder)

@@ -57,6 +57,7 @@ def assert_same_results(a, b):
       np.testing.assert_array_equal(np.asarray(x[k]), np.asarray(y[k]), err_msg=f"{phase}:{k}")
 
 
+@pytest.mark.slow
 def test_sigkill_mid_recovery_then_resume_is_bit_identical(pipeline_run, tmp_path):
   out = tmp_path / "killed"
   proc = start(out)
@@ -70,6 +71,7 @@ def test_sigkill_mid_recovery_then_resume_is_bit_identical(pipeline_run, tmp_pat
   assert_same_results(pipeline_run, out)
 
 
+@pytest.mark.slow
 def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(pipeline_run, tmp_path):
   out = tmp_path / "stopped"
   proc = start(out)
@@ -189,6 +191,7 @@ def test_foreign_or_wholly_unreadable_checkpoints_are_refused(tmp_path):
   assert files(root) == before  # nothing moved when there is nothing to resume from
 
 
+@pytest.mark.slow
 def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path):
   """The newest steps damaged every way (arrays; metadata and commit marker, the newest two);
   the resumed run saves them again. Each way on its own: the test above."""

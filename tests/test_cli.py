@@ -183,3 +183,20 @@ def test_recovery_with_the_upright_term(intact_run, robot, tmp_path):
   summary = json.loads((out / "summary.json").read_text())
   assert summary["config"]["upright"] is True and summary["recovery"]["upright"] is True
   assert "upright term" in (out / "table2.md").read_text()
+
+
+def test_a_results_folder_loads_in_one_call_and_replays_its_controllers(pipeline_run):
+  """mjx_recover.load gives the run's settings, gait and Table 2, and replaying a saved
+  recovered controller on its damaged body gives the distance the table reports (the C
+  backend re-simulates exactly)."""
+  import mjx_recover
+  res = mjx_recover.load(pipeline_run)
+  summary = json.loads((pipeline_run / "summary.json").read_text())
+  assert res.config.population == TINY["population"] and res.spec.experiment == "pipeline"
+  assert res.intact.distance_x == summary["intact"]["distance_x"]
+  row = next(r for r in res.table2 if r["damage"] == "lost:5")
+  replayed = res.replay(res.genome("lost:5", run=1), "lost:5")
+  assert abs(float(replayed.displacement[0]) - row["run_distances_x"][1]) < 1e-5
+  assert abs(float(res.replay(res.intact.genome).displacement[0]) - res.intact.distance_x) < 1e-5
+  with pytest.raises(ValueError, match="was not recovered"):
+    res.genome("lost:9")

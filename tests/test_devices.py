@@ -71,6 +71,7 @@ def two_devices(tmp_path_factory):
   return one, stopped, out, json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path, two_devices):
   _, stopped, ref, _ = two_devices
   out = tmp_path / "two_processes"
@@ -103,6 +104,7 @@ def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path
   assert sorted(p.name for p in (out / "checkpoints" / "intact").iterdir()) == ["0", "2", "4"]
 
 
+@pytest.mark.slow
 def test_two_devices_shard_exactly_and_resume_a_one_device_checkpoint(robot, two_devices):
   one, _, out, sharded = two_devices
   summary = json.loads((out / "summary.json").read_text())

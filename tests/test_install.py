@@ -1,5 +1,6 @@
 """A wheel of the package carries its robots: built, installed into a fresh venv, run elsewhere."""
 
+import pytest
 import pathlib
 import subprocess
 import sys
@@ -7,6 +8,7 @@ import sysconfig
 import venv
 
 
+@pytest.mark.slow
 def test_the_wheel_installs_and_runs_the_main_job_from_another_folder(tmp_path):
   root = pathlib.Path(__file__).resolve().parent.parent
   build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"),
