@@ -42,7 +42,6 @@ TABLE2_SECONDS = 10.0
 def _peer_worker(args):
   genomes, seconds = args
   from mjx_recover.config import Config
-  from mjx_recover.evolution import evaluators
   from mjx_recover.sim import mujoco_backend as mb
   from mjx_recover.sim.robot import load_robot
   robot = load_robot()
