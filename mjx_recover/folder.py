@@ -22,8 +22,6 @@ from mjx_recover.sim import rollout as ro
 from mjx_recover.sim.robot import Robot, load_robot
 from mjx_recover.storage import results as rs
 
-RUN_FILE = "run.json"
-
 
 class Results:
   """One results folder (read-only: nothing here writes to it).
@@ -40,7 +38,7 @@ class Results:
       self.summary = rs.read_json(self.path / rs.SUMMARY)
     except (OSError, ValueError) as e:
       raise rs.ResultsError(f"{self.path}: not a results folder ({rs.SUMMARY}: {e})") from None
-    run = self.path / RUN_FILE
+    run = self.path / rs.RUN
     self.spec = RunSpec.from_json(rs.read_json(run)) if run.exists() else RunSpec(
         experiment=self.summary.get("experiment", "pipeline"), config=Config.from_dict(self.summary["config"]))
 

@@ -14,7 +14,7 @@ from mjx_recover.sim.backends import BACKENDS
 from mjx_recover.storage import checkpoint as ck
 from mjx_recover.storage import results as rs
 
-RUN_FILE = "run.json"  # what was asked for; --resume reads it
+RUN_FILE = rs.RUN
 
 # Every flag that defines a run -> where it lands in the RunSpec ("config." + a Config
 # path, or a RunSpec field). --resume compares exactly these with the stored run.

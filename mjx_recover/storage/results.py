@@ -18,6 +18,7 @@ import numpy as np
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 SUMMARY = "summary.json"
+RUN = "run.json"  # what was asked for (a RunSpec); --resume reads it
 INTACT = "intact.npz"
 
 
