@@ -233,4 +233,7 @@ def resume_spec(args: argparse.Namespace) -> RunSpec:
       conflicts.append(f"--{dest.replace('_', '-')} {value} (the run has {saved!r})")
   if conflicts:
     raise ValueError(f"--resume {folder} continues with its stored settings; conflicting: " + "; ".join(conflicts))
+  if not ck.has_steps(folder):
+    raise ck.CheckpointError(f"--resume {folder}: no checkpoint there (the run stopped before its "
+                             "first one); start it again with --out and --overwrite")
   return spec
