@@ -18,6 +18,7 @@ import numpy as np
 
 from mjx_recover.storage import checkpoint as ck
 from mjx_recover import cli
+from mjx_recover.storage import results as rs
 from mjx_recover.sim import damage as dmg
 from mjx_recover.config import Config
 from mjx_recover.evolution import evaluators
@@ -44,7 +45,7 @@ def interrupted(finished, folder):
   shutil.copytree(finished, folder)
   shutil.rmtree(folder / ck.FOLDER / "intact" / str(TINY["generations"]))
   for path in folder.iterdir():
-    if path.name not in (cli.RUN_FILE, ck.FOLDER):
+    if path.name not in (rs.RUN, ck.FOLDER):
       path.unlink()
   return folder
 

@@ -33,8 +33,7 @@ from mjx_recover.storage import results as rs
 
 USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ck.CheckpointError, ValueError,
                FileNotFoundError, PermissionError)
-build_parser = cli_args.build_parser
-RUN_FILE = cli_args.RUN_FILE
+build_parser = cli_args.build_parser  # the parser, for tests and docs
 
 
 def main(argv=None) -> int:
@@ -137,7 +136,7 @@ def _results_folder(args, spec: RunSpec) -> pathlib.Path:
   if not primary():
     return pathlib.Path(args.out)
   out = rs.choose_folder(args.out, spec.experiment, args.overwrite)
-  rs.write_json(out / RUN_FILE, spec.to_json())
+  rs.write_json(out / rs.RUN, spec.to_json())
   return out
 
 

@@ -14,8 +14,6 @@ from mjx_recover.sim.backends import BACKENDS
 from mjx_recover.storage import checkpoint as ck
 from mjx_recover.storage import results as rs
 
-RUN_FILE = rs.RUN
-
 # Every flag that defines a run -> where it lands in the RunSpec ("config." + a Config
 # path, or a RunSpec field). --resume compares exactly these with the stored run.
 FLAGS = {
@@ -217,9 +215,9 @@ def resume_spec(args: argparse.Namespace) -> RunSpec:
   if not folder.is_dir():
     raise rs.ResultsError(f"--resume {folder}: no such folder")
   try:
-    spec = RunSpec.from_json(rs.read_json(folder / RUN_FILE))
+    spec = RunSpec.from_json(rs.read_json(folder / rs.RUN))
   except (OSError, KeyError, ValueError, TypeError) as e:
-    raise rs.ResultsError(f"--resume {folder}: not a readable mjx_recover run ({RUN_FILE}: {e})") from None
+    raise rs.ResultsError(f"--resume {folder}: not a readable mjx_recover run ({rs.RUN}: {e})") from None
   if args.quick:
     raise ValueError("--resume takes its settings from the run; drop --quick")
   if args.out is not None and pathlib.Path(args.out).resolve() != folder.resolve():

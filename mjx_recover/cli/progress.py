@@ -8,6 +8,7 @@ import time
 from mjx_recover.cli.runtime import primary
 from mjx_recover.config import Config
 from mjx_recover.evolution.evolve import evolution_rollouts
+from mjx_recover.experiments.context import Step
 
 
 class Work:
@@ -84,7 +85,7 @@ class ProgressBar:
   elsewhere (distance along +X; for recovery the trajectory error, positive, lower is
   better), env-steps/s and, with the run's :class:`Work`, the time left for the whole run
   (printed once as a line after the phase's first chunk). A
-  :class:`mjx_recover.experiments.Step` shows its own text instead."""
+  :class:`mjx_recover.experiments.context.Step` shows its own text instead."""
 
   def __init__(self, label: str, generations: int, work: Work | None = None):
     from tqdm import tqdm
@@ -93,7 +94,7 @@ class ProgressBar:
                     disable=not primary())
 
   def __call__(self, p):
-    if not hasattr(p, "generation"):  # a Step: (done, total, text)
+    if isinstance(p, Step):
       self.bar.n = p.done
       self.bar.set_postfix_str(p.text)
       self.bar.refresh()

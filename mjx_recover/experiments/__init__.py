@@ -12,7 +12,7 @@ from typing import Callable, NamedTuple, Optional
 
 from mjx_recover.config.spec import RunSpec
 from mjx_recover.experiments import closed_loop, detect, intact, recovery, repertoire, upper_bound
-from mjx_recover.experiments.context import RunContext, Step  # noqa: F401
+from mjx_recover.experiments.context import RunContext
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import Robot
 
@@ -79,6 +79,10 @@ def _closed_loop_plan(spec: RunSpec, robot: Robot) -> Plan:
   return Plan(closed_loop.label(faults), faults=tuple(faults))
 
 
+def _run_closed_loop(ctx, robot, spec, gait, plan) -> dict:
+  return closed_loop.run(ctx, robot, spec.config, gait, list(plan.faults))
+
+
 RECOVERY_FILES = "table2.md, table2.csv, recovery.npz, fig4b, fig6, fig7 per damage, recovery_curves.png"
 
 EXPERIMENTS = {
@@ -105,12 +109,9 @@ EXPERIMENTS = {
                              ctx, robot, spec.config, gait, list(plan.faults))),
     "closed-loop": Experiment("one --damage breaks the plant: detected, diagnosed, recovered in the "
                               "self-model, the recovery run on the plant", "closed_loop.md", _closed_loop_plan,
-                              lambda ctx, robot, spec, gait, plan: closed_loop.run(
-                                  ctx, robot, spec.config, gait, list(plan.faults))),
+                              _run_closed_loop),
     "closed-loop-table": Experiment("the closed loop for each of the 8 amputations", "closed_loop.md",
-                                    _closed_loop_plan,
-                                    lambda ctx, robot, spec, gait, plan: closed_loop.run(
-                                        ctx, robot, spec.config, gait, list(plan.faults))),
+                                    _closed_loop_plan, _run_closed_loop),
 }
 CLOSED_LOOPS = ("closed-loop", "closed-loop-table")
 

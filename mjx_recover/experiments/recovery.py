@@ -124,7 +124,7 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
   """One row per scenario, computed from the re-simulated recovered controllers."""
   rows = []
   for i, damage in enumerate(rec.damages):
-    joint = dmg._joint_of(robot, damage)
+    joint = dmg.joint_of(robot, damage)
     paired = joint.paper_joint if joint and damage.faults[0].kind == "lost" else None
     theirs = paper.TABLE2.get(paired)
     d = rec.distance_x[i]

@@ -335,14 +335,14 @@ def amputations(robot: Robot) -> list:
   return [Damage((Fault("lost", j.number),)) for j in robot.spec.joints]
 
 
-def _joint_of(robot: Robot, damage: Damage):
+def joint_of(robot: Robot, damage: Damage):
   """The joint of a single-fault damage (None for several faults)."""
   return robot.spec.joints[damage.faults[0].joint - 1] if len(damage.faults) == 1 else None
 
 
 def scenario_columns(robot: Robot, damage: Damage) -> dict:
   """The columns that name a scenario in every table: joint, name, segment, damage."""
-  joint = _joint_of(robot, damage)
+  joint = joint_of(robot, damage)
   return {"joint": joint.number if joint else None, "name": joint.name if joint else damage.name,
           "segment": joint.segment if joint else None, "damage": damage.name}
 
