@@ -166,10 +166,7 @@ class Config:
   def with_path(self, path: str, value) -> Config:
     """A copy with the setting at dotted ``path`` (``"population"``,
     ``"faults.noise.encoder_rad"``) replaced."""
-    head, _, rest = path.partition(".")
-    if not rest:
-      return dataclasses.replace(self, **{head: value})
-    return dataclasses.replace(self, **{head: _with_path(getattr(self, head), rest, value)})
+    return _with_path(self, path, value)
 
   def at_path(self, path: str):
     """The setting at dotted ``path``."""
@@ -228,8 +225,7 @@ def _build(cls, raw: dict, where: str):
   """``cls`` from a dict of its fields, nested dataclasses from nested dicts."""
   if not isinstance(raw, dict):
     raise ValueError(f"{where} must be a mapping, got {raw!r}")
-  fields = {f.name: f for f in dataclasses.fields(cls)}
-  unknown = set(raw) - set(fields)
+  unknown = set(raw) - {f.name for f in dataclasses.fields(cls)}
   if unknown:
     raise ValueError(f"unknown {where} keys: {sorted(unknown)}")
   kwargs = {}
