@@ -170,7 +170,7 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
   when interrupted and resumed. A restarted scenario is the scenario built from that
   pose, in C and (forward-computed) MJX."""
   from mujoco import mjx
-  from mjx_recover.evolution.evaluators import restarted
+  from mjx_recover.sim.damage import restarted
   cfg = tiny_cfg.replace(population=4, generations=2, chunk=1, starts=2, resample_starts=True)
   damages = [dmg.INTACT, dmg.parse("locked:4:-20", robot)]
   at = starts.generation_starts(robot, cfg, damages)

@@ -85,7 +85,7 @@ def _main(args, stop: StopRequest, procs: Processes, where: dict) -> int:
   if procs.count > 1:  # before anything starts JAX: jax.distributed must come first
     if cfg.backend == "mujoco":
       raise ValueError("--backend mujoco runs in one process; several processes need --backend mjx")
-    if args.out is None:
+    if args.out is None and not args.resume:
       raise ValueError("several processes need --out, a folder every process sees")
     if not args.resume:
       rs.choose_folder(args.out, spec.experiment, args.overwrite, create=False)  # before anyone writes
