@@ -97,7 +97,7 @@ def _main(args, stop: StopRequest, procs: Processes, where: dict) -> int:
   if spec.repertoire:
     from mjx_recover.evolution import repertoire as rp
     rp.load(pathlib.Path(spec.repertoire) / "repertoire.npz")  # a missing or bad one fails before any work
-  loaded = intact_gait.load(spec.intact, cfg) if spec.intact else None  # a bad one fails before any folder
+  loaded = intact_gait.load(spec.intact, cfg, robot) if spec.intact else None  # a bad one fails before any folder
   summary = {"experiment": spec.experiment, "device": device_info(), "versions": versions(),
              "backend": resolve_backend(cfg.backend), "config": cfg.to_dict()}
   out = _results_folder(args, spec)

@@ -129,7 +129,7 @@ class Evaluator(_Programs):
   rollout batch is sharded over them (a 1-D ``Mesh``, axis "batch"; padded to a
   multiple of the device count). The physics agrees with one device to float
   rounding; it is not bit-identical (XLA:CPU compiles per batch shape, and the gait
-  is chaotic: see tests/test_devices.py).
+  is chaotic: see tests/cli/test_devices.py).
 
   Attributes:
     robot, cfg: what it was built from.
@@ -172,7 +172,7 @@ class Evaluator(_Programs):
       name, raw, donate = self._stored[fn]
       if self._identity is None:
         description = description_for(self.robot.xml_path).read_bytes()
-        self._identity = programs.identity(self.robot.mj_model, description, self.cfg.to_dict(), self.kind)
+        self._identity = programs.identity(self.robot.mj_model, description, self.cfg.evolution_dict(), self.kind)
       exe = programs.compile_cached(name, raw, args, static, donate, self._identity)
       if exe is not None:
         return exe

@@ -17,7 +17,7 @@ from mjx_recover.evolution.starts import generation_starts, start_scenarios
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import rollout as ro
-from mjx_recover.sim.robot import Robot
+from mjx_recover.sim.robot import Robot, RobotError, load_robot
 from mjx_recover.storage import plots
 from mjx_recover.storage import results as rs
 
@@ -105,6 +105,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config) -> tuple[Intact, dict]:
           "run_distances_x": res.run_distances.tolist(),
           "final_xy": res.baseline_xy[-1].tolist(),
           "min_height": float(res.trajectory.min_height),
+          "robot": robot.fingerprint(),
           "file": rs.INTACT,
       },
       "resumed_from": ev.resumed_from,
@@ -120,8 +121,10 @@ INTACT_SETTINGS = ("episode_seconds", "control_substeps", "hidden", "bias", "osc
                    "touch_encoding")
 
 
-def load(folder: str, cfg: Config) -> tuple[Intact, dict]:
-  """Loads the intact gait of an earlier results folder, checking it fits ``cfg``."""
+def load(folder: str, cfg: Config, robot: Robot) -> tuple[Intact, dict]:
+  """Loads the intact gait of an earlier results folder, checking it fits ``cfg`` and was
+  evolved for this robot: the same files and physics wherever they lie (a folder saved
+  before robots had a fingerprint: the fingerprint of the MJCF at its stored path)."""
   path = pathlib.Path(folder)
   try:
     summary = rs.read_json(path / rs.SUMMARY)
@@ -135,9 +138,22 @@ def load(folder: str, cfg: Config) -> tuple[Intact, dict]:
       raise rs.ResultsError(
           f"--intact {path} was evolved with {key}={summary['config'].get(key)!r}, but this run "
           f"uses {getattr(cfg, key)!r}; pass the same setting or evolve a new intact gait")
-  if pathlib.Path(summary["config"]["xml"]).resolve() != pathlib.Path(cfg.xml).resolve():
-    raise rs.ResultsError(f"--intact {path} was evolved for {summary['config']['xml']}, not {cfg.xml}")
+  theirs = summary["intact"].get("robot") or _stored_fingerprint(summary["config"]["xml"])
+  ours = robot.fingerprint()
+  differ = [k for k in ours if theirs is None or theirs.get(k) != ours[k]]
+  if differ:
+    what = "its MJCF is not readable any more" if theirs is None else f"{', '.join(differ)} differ"
+    raise rs.ResultsError(f"--intact {path} was evolved for another robot than {cfg.xml} ({what}); "
+                          "evolve a new intact gait for this one")
   if intact.genome.shape != (cfg.controller.genome_size,):
     raise rs.ResultsError(f"--intact {path}: genome of {intact.genome.size} weights, expected "
                           f"{cfg.controller.genome_size}")
-  return intact, {"intact": {**summary["intact"], "loaded_from": str(path)}}
+  return intact, {"intact": {**summary["intact"], "loaded_from": str(path), "robot": ours}}
+
+
+def _stored_fingerprint(xml: str) -> Optional[dict]:
+  """The fingerprint of the robot at an old folder's stored MJCF path (None if it is gone)."""
+  try:
+    return load_robot(xml).fingerprint()
+  except (RobotError, OSError):
+    return None

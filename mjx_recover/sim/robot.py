@@ -11,6 +11,7 @@ description, not new code.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib.resources
 import json
 import os
@@ -136,6 +137,16 @@ class Robot:
   touch_adr: np.ndarray
   foot_sites: np.ndarray
   collision_geoms: np.ndarray
+  description_path: Optional[pathlib.Path] = None
+
+  def fingerprint(self) -> dict:
+    """What identifies this robot wherever its files lie: hashes of the MJCF's and the
+    description's bytes, and the solver settings its physics runs with."""
+    opt = self.mj_model.opt
+    return {"mjcf_sha256": _sha256(self.xml_path), "description_sha256": _sha256(self.description_path),
+            "timestep": float(opt.timestep), "integrator": int(opt.integrator), "cone": int(opt.cone),
+            "solver": int(opt.solver), "iterations": int(opt.iterations),
+            "ls_iterations": int(opt.ls_iterations), "tolerance": float(opt.tolerance)}
 
   @property
   def num_joints(self) -> int:
@@ -158,6 +169,10 @@ class Robot:
 
   def foot_index(self, site: str) -> int:
     return [f.site for f in self.spec.feet].index(site)
+
+
+def _sha256(path: Optional[pathlib.Path]) -> Optional[str]:
+  return None if path is None else hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
 
 
 def _is_below(parent: np.ndarray, body: int, root: int) -> bool:
@@ -209,7 +224,8 @@ def load_robot(xml_path: str | pathlib.Path = DEFAULT_XML,
   """
   xml_path = pathlib.Path(xml_path)
   _check_file(xml_path)
-  spec = RobotSpec.from_json(pathlib.Path(description) if description else description_for(xml_path))
+  description = pathlib.Path(description) if description else description_for(xml_path)
+  spec = RobotSpec.from_json(description)
   m = load_mj_model(xml_path)
 
   def lookup(kind: str, name: str) -> int:
@@ -251,4 +267,5 @@ def load_robot(xml_path: str | pathlib.Path = DEFAULT_XML,
       touch_adr=m.sensor_adr[sensor_ids].astype(np.int32),
       foot_sites=np.array([lookup("site", f.site) for f in spec.feet], np.int32),
       collision_geoms=collision.astype(np.int32),
+      description_path=description,
   )
