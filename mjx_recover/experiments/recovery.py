@@ -265,7 +265,11 @@ def _figures(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, rec: Re
                {"intact body, intact controller": intact.touch,
                 f"damaged ({name}), intact controller": rec.unadapted.touch[i],
                 f"damaged ({name}), recovered controller": rec.recovered.touch[i, best]},
-               feet, dt, seconds=min(cfg.episode_seconds, 4.0))
+               feet, dt, seconds=min(cfg.episode_seconds, 4.0), episode_seconds=cfg.episode_seconds,
+               up={f"damaged ({name}), intact controller": rec.unadapted.up[i],
+                   f"damaged ({name}), recovered controller": rec.recovered.up[i, best]})
   ctx.figure(plots.fitness_curves, "recovery_curves.png",
              {n: -rec.evolve.history.best[:, i] for i, n in enumerate(names)},
-             "trajectory error to the baseline (m)", "Recovery: best per generation")
+             "trajectory error to the baseline (m), lower is better", "Recovery: best per generation",
+             caption="The paper's fitness: the summed distance of 100 torso positions to the intact gait's. "
+                     "Line: the mean over the runs of each generation's best; band: the best to the worst run.")
