@@ -2,7 +2,7 @@
 
     python benchmarks/line_search_engines.py
 
-One fixed random control sequence (the one tests/test_robot.py uses) over 2 s on the
+One fixed random control sequence (the one tests/sim/test_robot.py uses) over 2 s on the
 intact robot; prints the largest torso-position difference between pairs of (engine,
 cap) and the first step where the two caps of one engine part by more than 0.1 mm.
 """

@@ -1,5 +1,5 @@
 """Where the engines' Newton solvers converge: C MuJoCo, MJX-JAX and MJX-Warp at several
-(iterations, line-search iterations), on tests/test_robot.py's open-loop controls (2 s).
+(iterations, line-search iterations), on tests/sim/test_robot.py's open-loop controls (2 s).
 
     python benchmarks/warp_solver.py      # needs warp-lang (its CPU build is enough)
 

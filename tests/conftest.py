@@ -6,10 +6,17 @@ JAX's persistent compilation cache (in a session temp folder) lets the CLI's ide
 programs load instead of compiling again.
 """
 
+import contextlib
+import fcntl
 import os
 import tempfile
 
-_CACHE = tempfile.mkdtemp(prefix="mjx_recover_test_cache_")
+# One cache for the whole test run, shared by the pytest-xdist workers (their run id is
+# the same), so that a program one worker compiled or stored the other loads.
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+_CACHE = (os.path.join(tempfile.gettempdir(), f"mjx_recover_test_cache_{_RUN}") if _RUN
+          else tempfile.mkdtemp(prefix="mjx_recover_test_cache_"))
+os.makedirs(_CACHE, exist_ok=True)
 os.environ.setdefault("MJX_RECOVER_CACHE_DIR", _CACHE)
 
 import jax  # noqa: E402
@@ -38,15 +45,30 @@ def tiny_cfg():
   return Config(**TINY)
 
 
+@contextlib.contextmanager
+def _locked(path):
+  """An exclusive lock on ``path`` (a file), across the test run's processes."""
+  with open(path, "w") as f:
+    fcntl.flock(f, fcntl.LOCK_EX)
+    try:
+      yield
+    finally:
+      fcntl.flock(f, fcntl.LOCK_UN)
+
+
 @pytest.fixture(scope="session")
 def pipeline_run(tmp_path_factory):
-  """The default pipeline (intact gait, detection, Table 2) at a tiny size, uninterrupted.
+  """The default pipeline (intact gait, detection, Table 2) at a tiny size, uninterrupted;
+  made once per test run and read by every worker (tests must not change it).
 
   On this CPU-only machine the default backend is C MuJoCo (the process pool).
   """
   from mjx_recover import cli
-  out = tmp_path_factory.mktemp("run") / "pipeline"
-  assert cli.main(["--out", str(out), *TINY_ARGS]) == 0
+  root = tmp_path_factory.getbasetemp().parent if _RUN else tmp_path_factory.getbasetemp()
+  out = root / "shared_pipeline_run"
+  with _locked(root / "shared_pipeline_run.lock"):
+    if not (out / "summary.json").exists() or "wall_s" not in (out / "summary.json").read_text():
+      assert cli.main(["--out", str(out), "--overwrite", *TINY_ARGS]) == 0
   return out
 
 

@@ -200,3 +200,25 @@ def test_a_results_folder_loads_in_one_call_and_replays_its_controllers(pipeline
   assert abs(float(res.replay(res.intact.genome).displacement[0]) - res.intact.distance_x) < 1e-5
   with pytest.raises(ValueError, match="was not recovered"):
     res.genome("lost:9")
+
+
+def test_an_intact_gait_is_reused_by_robot_content_not_by_path(pipeline_run, tmp_path):
+  """The same robot files elsewhere (another checkout or install) reuse the gait; a robot
+  whose physics differ is refused, naming what differs."""
+  from mjx_recover.experiments import intact as gait
+  from mjx_recover.sim.robot import DEFAULT_XML, load_robot
+  from mjx_recover.storage.results import ResultsError
+  elsewhere = tmp_path / "checkout" / "xml"
+  elsewhere.mkdir(parents=True)
+  for f in (DEFAULT_XML, DEFAULT_XML.with_suffix(".json")):
+    (elsewhere / f.name).write_bytes(f.read_bytes())
+  copy = elsewhere / DEFAULT_XML.name
+  cfg = Config(**TINY, xml=str(copy))
+  loaded, part = gait.load(str(pipeline_run), cfg, load_robot(copy))
+  assert loaded.distance_x == json.loads((pipeline_run / "summary.json").read_text())["intact"]["distance_x"]
+  assert part["intact"]["robot"] == load_robot().fingerprint()
+  text = copy.read_text()
+  assert 'timestep="0.01"' in text
+  copy.write_text(text.replace('timestep="0.01"', 'timestep="0.005"'))
+  with pytest.raises(ResultsError, match="another robot.*mjcf_sha256, timestep differ"):
+    gait.load(str(pipeline_run), cfg, load_robot(copy))

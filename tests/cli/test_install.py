@@ -10,7 +10,7 @@ import venv
 
 @pytest.mark.slow
 def test_the_wheel_installs_and_runs_the_main_job_from_another_folder(tmp_path):
-  root = pathlib.Path(__file__).resolve().parent.parent
+  root = pathlib.Path(__file__).resolve().parents[2]
   build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"),
                           str(root)], capture_output=True, text=True, timeout=600)
   assert build.returncode == 0, build.stderr[-2000:]

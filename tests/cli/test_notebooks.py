@@ -7,7 +7,7 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-NOTEBOOKS = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
+NOTEBOOKS = pathlib.Path(__file__).resolve().parents[2] / "notebooks"
 TINY = "POPULATION = 8\nGENERATIONS = 2\nEPISODE_SECONDS = 2.0\n"
 PARAMETERS = {
     "01_quickstart": TINY + "RENDER_SECONDS = 1.0",

@@ -1,13 +1,12 @@
 """Fault detection by residuals and diagnosis by a hypothesis bank, on a plant that is not the model."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from conftest import TINY
 
+from mjx_recover import cli
 from mjx_recover.config import DiagnosisConfig
 from mjx_recover.sim import controller as ctl
 from mjx_recover.sim import damage as dmg
@@ -175,14 +174,12 @@ def test_a_hypothesis_that_predicts_a_component_closer_pays_its_normaliser():
   assert residuals.statistic(r, tight, use, log_scale=scale) == pytest.approx((1.0 + 2 * np.log(0.1) + 4.0) / 2)
 
 
-def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipeline_run, tmp_path):
+def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipeline_run, tmp_path, capfd):
   out = tmp_path / "detect"
-  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "detect", "--intact",
-                         str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]), "--out", str(out),
-                         "--scenarios", "lost:1,lost:5", "--intact-episodes", "50", "--fault-time", "0.5",
-                         "--diagnosis-window", "0.5"],
-                        capture_output=True, text=True, timeout=600)
-  assert proc.returncode == 0, proc.stderr[-2000:]
+  code = cli.main(["--experiment", "detect", "--intact", str(pipeline_run), "--episode-seconds",
+                   str(TINY["episode_seconds"]), "--out", str(out), "--scenarios", "lost:1,lost:5",
+                   "--intact-episodes", "50", "--fault-time", "0.5", "--diagnosis-window", "0.5"])
+  assert code == 0, capfd.readouterr().err[-2000:]
   result = json.loads((out / "summary.json").read_text())["fault_diagnosis"]
   assert len(result["settings"]["hypotheses"]) == 33
   # The seeded intact hold-out stays below threshold. (Re-synchronised every step, the
@@ -208,15 +205,13 @@ def test_detect_through_the_cli_diagnoses_amputations_without_false_alarms(pipel
   assert sum(line.startswith("| lost:") for line in (out / "diagnosis.md").read_text().splitlines()) == 8
 
 
-def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pipeline_run, tmp_path):
+def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pipeline_run, tmp_path, capfd):
   out = tmp_path / "closed"
-  proc = subprocess.run([sys.executable, "-m", "mjx_recover.run", "--experiment", "closed-loop", "--damage",
-                         "lost:1", "--intact", str(pipeline_run), "--episode-seconds", str(TINY["episode_seconds"]),
-                         "--population", "8", "--generations", "2", "--chunk", "1", "--recovery-runs", "2",
-                         "--intact-episodes", "10", "--fault-time", "0.5", "--diagnosis-window", "0.5",
-                         "--out", str(out)],  # the closed loop's default: 2 starts, resampled
-                        capture_output=True, text=True, timeout=600)
-  assert proc.returncode == 0, proc.stderr[-2000:]
+  code = cli.main(["--experiment", "closed-loop", "--damage", "lost:1", "--intact", str(pipeline_run),
+                   "--episode-seconds", str(TINY["episode_seconds"]), "--population", "8", "--generations", "2",
+                   "--chunk", "1", "--recovery-runs", "2", "--intact-episodes", "10", "--fault-time", "0.5",
+                   "--diagnosis-window", "0.5", "--out", str(out)])  # the closed loop's default: 2 starts, resampled
+  assert code == 0, capfd.readouterr().err[-2000:]
   summary = json.loads((out / "summary.json").read_text())
   rows = summary["closed_loop"]
   assert [r["run"] for r in rows] == [0, 1]

@@ -5,6 +5,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import types
 import time
 
 import numpy as np
@@ -12,6 +13,7 @@ import orbax.checkpoint as ocp
 import pytest
 from conftest import TINY, TINY_ARGS
 
+from mjx_recover import cli
 from mjx_recover.storage import checkpoint as ck
 from mjx_recover.evolution import evaluators
 from mjx_recover.evolution import ga
@@ -87,10 +89,11 @@ def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(pipeline_run, tmp_pa
   assert_same_results(pipeline_run, out)
 
 
-def test_resume_refuses_conflicting_flags_and_empty_folders(pipeline_run, tmp_path):
+def test_resume_refuses_conflicting_flags_and_empty_folders(pipeline_run, tmp_path, capfd):
   def run(*args):
-    return subprocess.run([sys.executable, "-m", "mjx_recover.run", *args], capture_output=True,
-                          text=True, timeout=120)
+    """The command line in this process: its exit status and what it wrote to stderr."""
+    code = cli.main(list(args))
+    return types.SimpleNamespace(returncode=code, stderr=capfd.readouterr().err)
 
   before = {p: p.read_bytes() for p in pipeline_run.rglob("*") if p.is_file()}
   bad = run("--resume", str(pipeline_run), "--population", "10")

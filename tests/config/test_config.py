@@ -1,0 +1,71 @@
+"""The config tree: round trip, dotted paths, presets, and run.json of both formats."""
+
+import dataclasses
+
+import pytest
+
+from mjx_recover import paper
+from mjx_recover.config import CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_STARTS, Config
+from mjx_recover.config.spec import FORMAT, RunSpec
+
+
+def test_the_defaults_are_the_papers():
+  cfg = Config()
+  assert (cfg.population, cfg.generations, cfg.recovery_runs) == (paper.POPULATION, paper.GENERATIONS, paper.RUNS)
+  assert (cfg.crossover_rate, cfg.mutation_rate) == (paper.CROSSOVER_RATE, paper.MUTATION_RATE)
+  assert (cfg.ga.population, cfg.ga_params.crossover_rate) == (paper.POPULATION, paper.CROSSOVER_RATE)
+
+
+def test_the_tree_round_trips_through_dicts_and_dotted_paths():
+  cfg = Config().with_path("faults.noise.encoder_rad", 0.01).with_path("repertoire.bins", 3).with_path("seed", 7)
+  assert (cfg.faults.noise.encoder_rad, cfg.repertoire.bins, cfg.seed) == (0.01, 3, 7)
+  assert cfg.at_path("faults.noise.encoder_rad") == 0.01
+  assert Config.from_dict(cfg.to_dict()) == cfg
+  assert Config().faults.noise.encoder_rad != 0.01  # the copy changed, not the default
+  with pytest.raises(ValueError, match=r"unknown config.faults keys: \['bogus'\]"):
+    Config.from_dict({**cfg.to_dict(), "faults": {"bogus": 1}})
+
+
+def test_a_checkpoint_sees_only_the_evolution_settings():
+  """Detection and repertoire settings do not make an evolution's checkpoint foreign."""
+  a, b = Config(), Config().with_path("faults.intact_episodes", 5)
+  assert a.evolution_dict() == b.evolution_dict() and a.to_dict() != b.to_dict()
+  assert not {"detection", "faults", "repertoire"} & set(a.evolution_dict())
+
+
+def test_presets_with_flags_on_top():
+  quick = Config.preset(quick=True, population=8)
+  assert (quick.population, quick.generations) == (8, Config.quick().generations)
+  closed = Config.closed_loop()
+  assert (closed.starts, closed.resample_starts, closed.lock_noise_deg) == (
+      CLOSED_LOOP_STARTS, True, CLOSED_LOOP_LOCK_NOISE_DEG)
+  one = Config.closed_loop(starts=1)  # the paper's one start: neither resampling nor lock noise
+  assert (one.starts, one.resample_starts, one.lock_noise_deg) == (1, False, 0.0)
+
+
+def test_run_json_of_this_format_round_trips():
+  spec = RunSpec(experiment="detect", config=Config().with_path("faults.fault_time", 0.5), scenarios="lost:5")
+  raw = spec.to_json()
+  assert raw["format"] == FORMAT and RunSpec.from_json(raw) == spec
+
+
+def test_run_json_of_format_1_is_read():
+  """A run saved before the config tree: run-level flags beside a flat config."""
+  flat = {k: v for k, v in Config(population=8).to_dict().items() if k not in ("detection", "faults", "repertoire")}
+  old = {"experiment": "detect", "intact": "/some/run", "damage": None, "checkpoint_every": None, "video": None,
+         "scenarios": "lost:5", "fault_time": 0.5, "intact_episodes": None, "diagnosis_window": None,
+         "lock_refinements": None, "noise_encoder": 0.004, "noise_position": None, "noise_orientation": None,
+         "noise_gyro": None, "noise_touch": None, "repertoire": None, "repertoire_bins": None,
+         "repertoire_batch": None, "repertoire_iterations": None, "config": flat}
+  spec = RunSpec.from_json(old)
+  assert (spec.experiment, spec.intact, spec.scenarios) == ("detect", "/some/run", "lost:5")
+  assert (spec.config.population, spec.config.faults.fault_time) == (8, 0.5)
+  assert spec.config.faults.noise.encoder_rad == 0.004
+  assert spec.config.faults.intact_episodes == Config().faults.intact_episodes  # None: the default
+  assert spec.config.faults.diagnosis.lock_refinements == Config().faults.diagnosis.lock_refinements
+  # Saved before --lock-refinements existed: it ran without the refinement.
+  before = RunSpec.from_json({k: v for k, v in old.items() if k != "lock_refinements"})
+  assert before.config.faults.diagnosis.lock_refinements == 0
+  with pytest.raises(ValueError, match="newer than this"):
+    RunSpec.from_json({**spec.to_json(), "format": FORMAT + 1})
+  assert dataclasses.is_dataclass(spec)
