@@ -33,6 +33,9 @@ def _robots() -> pathlib.Path:
 
 DEFAULT_XML = _robots() / "quadruped.xml"
 SEGMENTS = ("upper", "lower")
+# What a robot description holds, for its error messages.
+HOLDS = ('names the "torso" body, its "joints" (each: number, name, body, segment, actuator, foot, and '
+         'optionally paper_joint) and its "feet" (each: site, sensor)')
 
 
 class RobotError(ValueError):
@@ -85,9 +88,11 @@ class RobotSpec:
       feet = tuple(FootSpec(**f) for f in raw["feet"])
       spec = cls(torso=raw["torso"], joints=joints, feet=feet)
     except FileNotFoundError:
-      raise RobotError(f"robot description not found: {path}") from None
+      raise RobotError(f"robot description not found: {path} (beside an MJCF, a .json of the same name {HOLDS}; "
+                       f"the example is {_robots() / 'quadruped.json'})") from None
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-      raise RobotError(f"robot description {path} is malformed: {e!r}") from None
+      raise RobotError(f"robot description {path} is malformed ({e!r}): it {HOLDS}; the example is "
+                       f"{_robots() / 'quadruped.json'}") from None
     numbers = [j.number for j in joints]
     if sorted(numbers) != list(range(1, len(joints) + 1)):
       raise RobotError(f"{path}: joint numbers must be 1..{len(joints)}, got {numbers}")

@@ -31,7 +31,16 @@ def no_touch_sensor(text):
   return text[:start] + text[text.index("/>", start) + 2:]
 
 
+def without_description(tmp_path):
+  """An MJCF copied alone, without the description beside it."""
+  xml = tmp_path / "box.xml"
+  xml.write_text(DEFAULT_XML.read_text())
+  return str(xml)
+
+
 CASES = {
+    "MJCF without a description": (lambda t: ["--xml", without_description(t)],
+                                   f"the example is {DEFAULT_XML.with_suffix('.json')}"),
     "malformed XML": (lambda t: ["--xml", robot_copy(t, lambda s: s[: len(s) // 2])], "cannot load MJCF"),
     "MJCF that is a folder": (lambda t: ["--xml", str(t)], "is not a file"),
     "MJCF without a touch sensor": (lambda t: ["--xml", robot_copy(t, no_touch_sensor)], "which the MJCF lacks"),
