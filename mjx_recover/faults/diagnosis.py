@@ -31,12 +31,21 @@ from mjx_recover.faults.residuals import residuals, statistic
 
 
 def hypotheses(robot: Robot, weak_factor: float = 0.5) -> list[dmg.Damage]:
-  """Intact, then each joint lost, limp, locked (angle set later) and weak: 1 + 4 J."""
+  """Intact, then each joint lost, limp, locked and weak: 1 + 4 J. A locked hypothesis'
+  angle is set from the readings later; until then it is the joint's rest angle, moved into
+  its range (a robot whose range excludes its rest angle has no legal 0 either)."""
   out = [dmg.INTACT]
   for kind in ("lost", "limp", "locked", "weak"):
-    value = {"locked": 0.0, "weak": weak_factor}.get(kind)
-    out += [dmg.Damage((dmg.Fault(kind, j.number, value),)) for j in robot.spec.joints]
+    for j in robot.spec.joints:
+      value = {"locked": _rest_deg(robot, j.number), "weak": weak_factor}.get(kind)
+      out.append(dmg.Damage((dmg.Fault(kind, j.number, value),)))
   return out
+
+
+def _rest_deg(robot: Robot, joint: int) -> float:
+  """Joint ``joint``'s rest angle (its ``qpos0``) inside its range, in degrees."""
+  rest = robot.mj_model.qpos0[robot.joint_qpos[joint - 1]]
+  return float(math.degrees(float(dmg.seizable(robot, joint, rest))))
 
 
 def hypothesis_name(damage: dmg.Damage) -> str:

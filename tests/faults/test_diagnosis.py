@@ -256,3 +256,18 @@ def test_the_transfer_target_counts_only_recoveries_evolved_on_the_right_hypothe
   assert t["lowest_new_starts"] == {"damage": "locked:2", "run": 0, "transfer_ratio": 0.85}
   assert "for 2 of 3 recoveries" in report._target_line(t) and "from new starts 1 of 2" in report._target_line(t)
   assert "not measured" in report._target_line(report.transfer_at_target(rows[2:4]))
+
+
+def test_the_bank_holds_a_robot_whose_joint_ranges_exclude_zero(tmp_path):
+  """A locked hypothesis starts at its joint's rest angle moved into its range, not at 0 deg
+  (which such a robot cannot seize at)."""
+  from mjx_recover.sim.robot import DEFAULT_XML, load_robot
+  xml = tmp_path / "offset.xml"
+  xml.write_text(DEFAULT_XML.read_text().replace('range="-70 70"', 'range="30 70"'))
+  xml.with_suffix(".json").write_bytes(DEFAULT_XML.with_suffix(".json").read_bytes())
+  robot = load_robot(xml)
+  knees = [j.number for j in robot.spec.joints if j.segment == "lower"]
+  bank = dg.Bank.of(robot, dg.hypotheses(robot))  # raised "0 deg is outside the joint's range" before
+  locked = {d.faults[0].joint: d.faults[0].value for d in dg.hypotheses(robot) if d.faults and d.faults[0].kind == "locked"}
+  assert all(30 <= locked[k] <= 70 for k in knees) and all(locked[j] == 0.0 for j in locked if j not in knees)
+  assert len(bank.names) == 1 + 4 * robot.num_joints
