@@ -32,6 +32,7 @@ def label(planned: list) -> str:
 def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: list) -> dict:
   """The plant breaks, detection fires, diagnosis picks a hypothesis, recovery evolves a
   controller in the self-model built from it, and that controller runs on the plant."""
+  ctx.check_stop("fault diagnosis")
   res = diagnose(robot, cfg, intact.genome, planned, levels=("noise",))
   seen = [r for r in res.rows if r["sensors"] == "all"]  # the robot uses every sensor it has
   for r in seen:

@@ -14,6 +14,7 @@ import pathlib
 from typing import Callable, NamedTuple, Optional
 
 from mjx_recover.config import Config
+from mjx_recover.evolution.evolve import Interrupted
 from mjx_recover.storage import checkpoint as ck
 from mjx_recover.storage import results as rs
 
@@ -77,6 +78,12 @@ class RunContext:
         del config[key]
     return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, **meta},
                           every=self.checkpoint_every or ck.DEFAULT_EVERY)
+
+  def check_stop(self, phase: str) -> None:
+    """Between phases: raises :class:`Interrupted` if a stop was asked for (every phase
+    before ``phase`` has finished and checkpointed)."""
+    if self.stop is not None and self.stop():
+      raise Interrupted(0, 0, before=phase)
 
   def write_text(self, name: str, text: str) -> None:
     if self.primary:

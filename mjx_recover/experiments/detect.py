@@ -43,6 +43,7 @@ def faults(robot: Robot, scenarios: Optional[str], flag: str = "--scenarios") ->
 
 def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: list) -> dict:
   """Residual detection and diagnosis of every planned fault; writes diagnosis.md."""
+  ctx.check_stop("fault diagnosis")
   t = time.perf_counter()
   episodes = cfg.faults.intact_episodes
   ctx.say(f"fault diagnosis: {len(planned)} faults x (noise, noise-free) on the plant, "

@@ -208,6 +208,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
         video: bool = False, repertoire: Optional[str] = None) -> dict:
   """Detects (the paper's detector), recovers and reports ``damages``; writes the table,
   arrays, figures (and videos); returns the summary's part."""
+  ctx.check_stop("the paper's detector")
   with make_evaluator(robot, cfg, "recovery") as ev:
     seeds = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else None
     before = detect(robot, cfg, intact, damages, evaluator=ev)

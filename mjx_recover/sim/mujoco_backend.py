@@ -149,9 +149,20 @@ class Pool:
   def __init__(self, xml: str, controller: ctl.ControllerConfig, episode: EpisodeConfig,
                processes: Optional[int] = None):
     import multiprocessing as mp
+    import signal
+    import threading
     self.processes = processes or os.cpu_count() or 1
-    self._pool = mp.get_context("spawn").Pool(
-        self.processes, initializer=_init_worker, initargs=(str(xml), controller, episode))
+    # The workers start with SIGINT ignored (an ignored signal stays ignored through exec,
+    # and Python keeps it so), so a Ctrl-C while they import reaches only this process.
+    # Here it is ignored only while the processes are launched (well under a second).
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+      self._pool = mp.get_context("spawn").Pool(
+          self.processes, initializer=_init_worker, initargs=(str(xml), controller, episode))
+    finally:
+      if main:
+        signal.signal(signal.SIGINT, previous)
 
   def rollouts(self, scenarios, genomes: np.ndarray, record_touch: bool = False) -> Trajectory:
     genomes = np.asarray(genomes, np.float64)

@@ -1,6 +1,8 @@
 """Checkpoints: a killed run resumes bit for bit; bad resume folders are refused cleanly."""
 
 import json
+import os
+import pathlib
 import shutil
 import signal
 import subprocess
@@ -87,6 +89,30 @@ def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(pipeline_run, tmp_pa
   done = resume(out)
   assert done.returncode == 0, done.stderr[-2000:]
   assert_same_results(pipeline_run, out)
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_the_pool_starts_is_one_stop_without_worker_tracebacks(tmp_path):
+  """Ctrl-C reaches the whole process group, as from a terminal, just as the C MuJoCo
+  pool's workers are starting: only the parent takes it, checkpoints and says how to
+  resume, within seconds."""
+  out = tmp_path / "stopped"
+  proc = subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *TINY_ARGS],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+  children = pathlib.Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+  t = time.monotonic()
+  while len(children.read_text().split()) < 2:  # the pool's workers (and its resource tracker) are starting
+    assert proc.poll() is None and time.monotonic() - t < 300, proc.communicate()[0][-2000:]
+    time.sleep(0.01)
+  time.sleep(0.5)  # the workers are importing the package (without the fix: ~100 lines of their tracebacks)
+  os.killpg(proc.pid, signal.SIGINT)
+  t = time.monotonic()
+  log = proc.communicate(timeout=300)[0]
+  assert proc.returncode == 128 + signal.SIGINT, log[-2000:]
+  assert time.monotonic() - t < 60, log[-2000:]
+  assert f"--resume {out}" in log
+  for word in ("Traceback", "KeyboardInterrupt", "Exception ignored"):
+    assert word not in log, log[-3000:]
 
 
 def test_resume_refuses_conflicting_flags_and_empty_folders(pipeline_run, tmp_path, capfd):
