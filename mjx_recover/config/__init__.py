@@ -23,6 +23,9 @@ from mjx_recover.config.parts import (DetectionConfig, DiagnosisConfig, FaultTri
 
 RECOVERY_INITS = ("random", "intact", "repertoire")
 
+# --quick's repertoire: 128 genomes x (1 + 10) iterations instead of 1,024 x 101.
+QUICK_REPERTOIRE = RepertoireConfig(batch=128, iterations=10)
+
 # The closed loops' evolution: 2 starts, resampled every generation, a seized joint jittered
 # by up to 0.25 deg (the diagnosis estimates its angle to about 0.1 deg); Config.closed_loop.
 CLOSED_LOOP_STARTS = 2
@@ -184,7 +187,7 @@ class Config:
   def preset(cls, quick: bool = False, closed_loop: bool = False, **changes) -> Config:
     """The config of a preset with ``changes`` (dotted paths allowed) on top.
 
-    ``quick``: :meth:`quick`'s small budget. ``closed_loop``: the closed loops' evolution,
+    ``quick``: :meth:`quick`'s small budget (a small repertoire too). ``closed_loop``: the closed loops' evolution,
     robust to a chaotic plant (from one start, a recovery evolved in the self-model owes
     much of its distance to that exact start): ``CLOSED_LOOP_STARTS`` starts, resampled
     every generation, a seized joint jittered by ``CLOSED_LOOP_LOCK_NOISE_DEG``, unless
@@ -210,7 +213,7 @@ class Config:
     (README, known issues).
     """
     return cls(**{"population": 16, "generations": 10, "recovery_runs": 2, "episode_seconds": 4.0,
-                  "chunk": 5, **changes})
+                  "chunk": 5, "repertoire": QUICK_REPERTOIRE, **changes})
 
 
 _PARTS = {"detection": DetectionConfig, "faults": FaultTrials, "repertoire": RepertoireConfig}

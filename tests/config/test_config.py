@@ -34,8 +34,11 @@ def test_a_checkpoint_sees_only_the_evolution_settings():
 
 
 def test_presets_with_flags_on_top():
-  quick = Config.preset(quick=True, population=8)
+  quick = Config.preset(quick=True, population=8, **{"repertoire.iterations": 3})
   assert (quick.population, quick.generations) == (8, Config.quick().generations)
+  assert (quick.repertoire.batch, quick.repertoire.iterations) == (Config.quick().repertoire.batch, 3)
+  assert Config.quick().repertoire.batch * Config.quick().repertoire.iterations < (
+      Config().repertoire.batch * Config().repertoire.iterations / 50)
   closed = Config.closed_loop()
   assert (closed.starts, closed.resample_starts, closed.lock_noise_deg) == (
       CLOSED_LOOP_STARTS, True, CLOSED_LOOP_LOCK_NOISE_DEG)
