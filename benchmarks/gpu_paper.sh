@@ -2,6 +2,7 @@
 # The paper-scale runs on one GPU, one after another, for `gpu_warp.sh launch` to start in
 # the background (each step appends "NAME rc RC wall S s" to $ROOT/done):
 #   pipeline    the paper's whole experiment (intact gait, Table 2, detection), cold compile cache
+#   physics     benchmarks/physics.py: the engines' convergence and what the MJCF's solver costs each
 #   warm        the intact programs again on the filled cache (warm compilation)
 #   upper       the upper bound of every amputation at a larger budget (issue 17)
 #   repertoire  the IT&E-style repertoire and its recovery beside Table 2 (issue 15)
@@ -18,6 +19,8 @@ step() {  # step NAME ARGS...: one run of the package, its log in $root/NAME.log
   echo "$name rc $? wall $(( $(date +%s) - s )) s" >> "$root/done"
 }
 step pipeline
+s=$(date +%s); python3 benchmarks/physics.py --impls jax warp --cost-impls jax warp --batch ${PHYSICS_BATCH:-1000} \
+  > "$root/physics.log" 2>&1; echo "physics rc $? wall $(( $(date +%s) - s )) s" >> "$root/done"
 step warm --experiment intact --generations 10
 step upper --experiment upper-bound --intact "$root/pipeline" --population 400 --generations 120 --recovery-runs 2
 step repertoire --experiment repertoire --intact "$root/pipeline" $REPERTOIRE_EXTRA

@@ -24,7 +24,6 @@ from benchmarks.bench import time_rollouts  # noqa: E402
 from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.config import Config  # noqa: E402
 from mjx_recover.evolution import evaluators  # noqa: E402
-from mjx_recover.sim import rollout as ro  # noqa: E402
 from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 
@@ -58,7 +57,6 @@ def main():
       os.environ["MJX_RECOVER_WARP_GRAPH"] = graph
     else:
       os.environ.pop("MJX_RECOVER_WARP_GRAPH", None)
-    ro.WARP_MIN_ITERATIONS = min(8, change.get("iterations", 8))
     ev = evaluators.Evaluator(variant(robot, **change), Config(episode_seconds=args.seconds), "distance_x",
                       impl="warp")
     sc = dmg.stack([dmg.scenario(ev.robot, dmg.INTACT)])

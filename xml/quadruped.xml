@@ -10,9 +10,11 @@
 -->
 <mujoco model="quadruped">
   <compiler angle="degree" autolimits="true"/>
-  <!-- 10 ms steps, 4 Newton iterations: chosen for MJX speed; checked against
-       C MuJoCo in tests/test_robot.py and benchmarks/validate_robot.py. -->
-  <option timestep="0.01" iterations="4" ls_iterations="8" integrator="Euler" cone="elliptic">
+  <!-- 10 ms steps and a Newton solve that converges on every step (C MuJoCo needs at most
+       7 iterations here), so C MuJoCo, MJX-JAX and MJX-Warp simulate one physics: at 4
+       iterations each engine stopped short somewhere else (docs/model.md, "One physics";
+       benchmarks/physics.py; tests/sim/test_robot.py and test_warp.py check it). -->
+  <option timestep="0.01" iterations="8" ls_iterations="8" integrator="Euler" cone="elliptic">
     <flag eulerdamp="enable"/>
   </option>
   <size memory="1M"/>

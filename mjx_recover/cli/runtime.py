@@ -13,7 +13,6 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.sim.backends import resolve_backend
-from mjx_recover.sim.rollout import WARP_MIN_ITERATIONS
 
 
 class Processes(NamedTuple):
@@ -146,6 +145,5 @@ def backend_line(cfg: Config) -> str:
     return f"backend: mujoco (C MuJoCo over {cfg.processes or os.cpu_count()} processes; {why})"
   if backend == "mjx-warp":
     why = "; one NVIDIA GPU with warp" if cfg.backend == "auto" else ""
-    return (f"backend: mjx-warp (batched MuJoCo MJX, Warp implementation, solver at "
-            f"{WARP_MIN_ITERATIONS} or more iterations{why})")
+    return f"backend: mjx-warp (batched MuJoCo MJX, Warp implementation{why})"
   return "backend: mjx (batched MuJoCo MJX, JAX implementation)"

@@ -220,7 +220,7 @@ class Evaluator(_Programs):
     state = {k: getattr(scenarios.data0, k) for k in ro.START_FIELDS}
     worlds = jax.tree.map(lambda a: jnp.repeat(a, n, axis=0),
                           (scenarios.fields, state, scenarios.touch_mask))
-    template = ro.warp_template(ro.solver_model(self.robot.mj_model, "warp"), self.layout, s * n)
+    template = ro.warp_template(self.robot.mj_model, self.layout, s * n)
 
     def one(fields, start, mask, genome):
       m = dmg.apply(self.model, fields)

@@ -298,18 +298,14 @@ def amputated_model(robot: Robot, damage: Damage) -> mujoco.MjModel:
     raise RobotError(f"cannot build the amputated model for {damage.name}: {e}") from None
 
 
-def amputated_open_loop(robot: Robot, damage: Damage, ctrl: np.ndarray, impl: str = "jax"
-                        ) -> np.ndarray:
+def amputated_open_loop(robot: Robot, damage: Damage, ctrl: np.ndarray) -> np.ndarray:
   """Torso free-joint qpos (T, 7) of the amputated model in C MuJoCo, for validation.
 
   Args:
     ctrl: (T, nu) controls of the intact model's actuators; those of deleted
       actuators are dropped.
-    impl: the MJX implementation compared against, whose solver settings the C model
-      takes (``rollout.solver_model``).
   """
-  from mjx_recover.sim.rollout import solver_model
-  am = solver_model(amputated_model(robot, damage), impl)
+  am = amputated_model(robot, damage)
   keep = [robot.mj_model.actuator(am.actuator(i).name).id for i in range(am.nu)]
   d = mujoco.MjData(am)
   mujoco.mj_forward(am, d)

@@ -18,7 +18,6 @@ hide the difference from the episode below.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import os
@@ -35,11 +34,6 @@ from mjx_recover.sim.robot import Robot
 
 
 IMPLS = ("jax", "warp")
-# MuJoCo Warp's Newton solver, stopped at the MJCF's 4 iterations, stops somewhere else
-# than C MuJoCo's (0.43 m apart after 2 s of the open-loop test); from 8 iterations on
-# every engine converges on every step of it (C MuJoCo needs at most 7) and they agree
-# (Warp vs C 3e-6 m, JAX vs C 9e-5 m). So the Warp implementation runs at least this many.
-WARP_MIN_ITERATIONS = 8
 # Contact overflows print; the solver's iteration cap, which the episode hits by design
 # on a few steps, does not (mujoco_warp OverflowType.ITERATIONS | LS_ITERATIONS).
 _WARP_QUIET = (1 << 9) | (1 << 10)
@@ -114,18 +108,6 @@ class Layout:
     )
 
 
-def solver_model(mj_model: mujoco.MjModel, impl: str) -> mujoco.MjModel:
-  """The C model whose solver settings ``impl`` runs: the MJCF's for "jax", at least
-  :data:`WARP_MIN_ITERATIONS` Newton iterations for "warp" (a copy; the input is kept)."""
-  if impl not in IMPLS:
-    raise ValueError(f"MJX implementation must be one of {IMPLS}, got {impl!r}")
-  if impl == "jax" or mj_model.opt.iterations >= WARP_MIN_ITERATIONS:
-    return mj_model
-  m = copy.deepcopy(mj_model)
-  m.opt.iterations = WARP_MIN_ITERATIONS
-  return m
-
-
 def keep_jax_streams_registered() -> None:
   """Stop Warp from forgetting JAX's CUDA streams (idempotent).
 
@@ -152,7 +134,8 @@ def keep_jax_streams_registered() -> None:
 
 
 def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.Model:
-  """The MJX model of ``impl`` (see :func:`solver_model`) on ``device``."""
+  """The MJX model of ``impl`` on ``device``, with the MJCF's own solver settings (every
+  backend runs the same physics)."""
   graph = {}
   if impl == "warp":
     import warp
@@ -163,8 +146,7 @@ def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.M
     mode = os.environ.get("MJX_RECOVER_WARP_GRAPH")
     if mode:
       graph["graph_mode"] = getattr(warp.JaxCallableGraphMode, mode.upper())
-  solved = solver_model(mj_model, impl)
-  mx = mjx.put_model(solved, impl=impl, device=device, **graph)
+  mx = mjx.put_model(mj_model, impl=impl, device=device, **graph)
   if impl == "warp":
     warp_opt = mx.opt._impl
     mx = mx.replace(opt=mx.opt.replace(_impl=warp_opt.replace(
@@ -173,7 +155,7 @@ def put_model(mj_model: mujoco.MjModel, impl: str = "jax", device=None) -> mjx.M
     # guess at the "unknown stream" failure from before its cause was found (see
     # keep_jax_streams_registered); the H200 runs since went through with both, so it is
     # kept until a GPU run without it says it is not needed (about a second a model).
-    d = mjx.make_data(solved, impl="warp", naconmax=8, njmax=8, device=device)
+    d = mjx.make_data(mj_model, impl="warp", naconmax=8, njmax=8, device=device)
     jax.block_until_ready(jax.jit(mjx.step)(mx, d))
   return mx
 

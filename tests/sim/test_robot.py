@@ -13,8 +13,10 @@ from mujoco import mjx
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import DEFAULT_XML, RobotError, description_for, load_robot
 
-# Float32 MJX against float64 C MuJoCo, same model and open-loop controls, 2 s.
-TORSO_TOL_M = 1e-4
+# Float32 MJX against float64 C MuJoCo, same model and open-loop controls, 2 s. Both solve
+# to convergence; MJX-JAX's float32 Newton steps end 1.2e-4 m from C's after 2 s (MJX-Warp
+# 4e-6 m), while the torso travels centimetres and the old 4-iteration solve left 0.15 m.
+TORSO_TOL_M = 2e-4
 JOINT_TOL_RAD = 1e-3
 
 

@@ -37,7 +37,7 @@ def _open_loop(robot, damages, ctrl):
 
   def episode(fields, start):
     m = dmg.apply(mx, fields)
-    template = ro.warp_template(ro.solver_model(robot.mj_model, "warp"), layout, len(damages))
+    template = ro.warp_template(robot.mj_model, layout, len(damages))
 
     def step(d, c):
       d = mjx.step(m, d.replace(ctrl=c))
@@ -52,43 +52,48 @@ def _open_loop(robot, damages, ctrl):
 def test_warp_matches_c_mujoco_open_loop_and_amputations(robot):
   """2 s open loop on the intact body (the JAX check's controls), and 1 s on all 8
   amputated bodies against MjSpec amputations, each world in one vmapped Warp program;
-  the C reference runs the same solver settings (rollout.solver_model)."""
+  the C reference runs the MJCF as it is (one physics: no engine changes its solver)."""
   m = robot.mj_model
   rng = np.random.default_rng(3)
   ctrl = np.repeat(rng.uniform(-0.8, 0.8, (20, m.nu)), 10, axis=0)  # 2 s at 10 ms
-  ref = c_open_loop(ro.solver_model(m, "warp"), ctrl)
+  ref = c_open_loop(m, ctrl)
   damages = [dmg.INTACT] + [dmg.parse(str(j.number), robot) for j in robot.spec.joints]
   q = _open_loop(robot, damages, ctrl)
   assert np.abs(q[0, :, :3] - ref[:, :3]).max() < TORSO_TOL_M
   assert np.abs(q[0][:, robot.joint_qpos] - ref[:, robot.joint_qpos]).max() < JOINT_TOL_RAD
   assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * TORSO_TOL_M  # it moved
   for i, damage in enumerate(damages[1:], start=1):
-    amputated = dmg.amputated_open_loop(robot, damage, ctrl[:100], impl="warp")
+    amputated = dmg.amputated_open_loop(robot, damage, ctrl[:100])
     err = np.abs(q[i, :100, :3] - amputated[:, :3]).max()
     assert err < AMPUTATION_TOL_M, (damage.name, err)
     # Not vacuous: the amputated body ends away from the intact one.
     assert np.abs(amputated[-1, :3] - q[0, 99, :3]).max() > 10 * AMPUTATION_TOL_M, damage.name
 
 
-def test_warp_evaluator_gives_each_scenario_its_own_body(robot, tiny_cfg):
-  """Closed loop through the Evaluator: 2 scenarios x 3 genomes, each rollout against C
-  MuJoCo on its own damaged body (a world given another scenario's model is 0.1 m off)."""
-  cfg = tiny_cfg.replace(backend="mjx-warp")
-  e = ev.make_evaluator(robot, cfg, "distance_x")
-  assert e.backend == "mjx-warp"
+def test_three_backends_hold_together_in_closed_loop(robot, tiny_cfg):
+  """One physics: the same 2 scenarios x 3 genomes through MJX-Warp, MJX-JAX and C MuJoCo
+  over 1 s of closed loop, each rollout on its own damaged body (a Warp world given another
+  scenario's model is 0.1 m off; the MJCF's old 4-iteration solve put Warp 0.4 m off C)."""
   damages = [dmg.INTACT, dmg.parse("lost:6", robot)]
   sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
   g = np.asarray(jax.random.uniform(jax.random.key(1), (2, 3, 32), minval=-1, maxval=1))
-  traj = e.simulate(sc, g)
+  warp = ev.make_evaluator(robot, tiny_cfg.replace(backend="mjx-warp"), "distance_x")
+  assert warp.backend == "mjx-warp"
+  xy = {"warp": warp.simulate(sc, g), "jax": ev.make_evaluator(robot, tiny_cfg.replace(backend="mjx"),
+                                                              "distance_x").simulate(sc, g)}
   layout = ro.Layout.of(robot)
-  for i, damage in enumerate(damages):
-    model = ro.solver_model(dmg.damaged_mj_model(robot, damage), "warp")
-    for j in range(3):
-      c = mb.rollout(model, g[i, j], layout=layout, controller=cfg.controller, episode=cfg.episode,
-                     touch_mask=dmg.touch_mask(robot, damage))
-      # 1 s: before the touch reflex's chaos has grown (the JAX implementation's bound).
-      np.testing.assert_allclose(traj.xy[i, j, :50], c.xy[:50], atol=1e-3, err_msg=f"{damage.name} {j}")
-  assert traj.finite.all()
+  c = np.array([[mb.rollout(dmg.damaged_mj_model(robot, d), g[i, j], layout=layout, controller=tiny_cfg.controller,
+                            episode=tiny_cfg.episode, touch_mask=dmg.touch_mask(robot, d)).xy
+                 for j in range(3)] for i, d in enumerate(damages)])
+  assert all(t.finite.all() for t in xy.values())
+  # 1 s (sample 50 of 100 over 2 s): before the touch reflex's chaos has grown.
+  runs = {"c": c[:, :, :50], **{k: np.asarray(t.xy)[:, :, :50] for k, t in xy.items()}}
+  for a, b in (("warp", "c"), ("jax", "c"), ("warp", "jax")):
+    err = np.linalg.norm(runs[a] - runs[b], axis=-1).max(axis=-1)  # (2, 3) worst over the second
+    assert np.median(err) < 1e-3 and err.max() < 1e-2, (a, b, err)
+  # Not vacuous: the rollouts move, and the two bodies move differently.
+  assert np.abs(c[:, :, 49] - c[:, :, 0]).max() > 0.05
+  assert np.abs(c[0, :, 49] - c[1, :, 49]).max() > 0.01
 
 
 @pytest.mark.skipif(not _gpu(), reason="1,000 rollouts of 10 s need a CUDA GPU "
