@@ -50,7 +50,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
           + ("" if cfg.starts == 1 else " (--starts 1: the paper's one start)"))
     with ctx.progress(label(planned), cfg.generations) as bar, make_evaluator(robot, cfg, "recovery") as ev:
       rec = recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, should_stop=ctx.stop,
-                    checkpoints=ctx.checkpoints("recovery", cfg, damages=[d.name for d in damages]))
+                    checkpoints=ctx.checkpoints("recovery", cfg, robot, damages=[d.name for d in damages]))
       model_fresh = model_distances(robot, ev, rec.genomes, damages, fresh)  # (S, R)
   # Self-model and plant from the same start poses, the GA's (the model's own start, and
   # with --starts the perturbed ones: with --resample-starts those of generation 0), each

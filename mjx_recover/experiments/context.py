@@ -15,6 +15,7 @@ from typing import Callable, NamedTuple, Optional
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evolve import Interrupted
+from mjx_recover.sim.robot import Robot
 from mjx_recover.storage import checkpoint as ck
 from mjx_recover.storage import results as rs
 
@@ -66,17 +67,18 @@ class RunContext:
       if close is not None:
         close()
 
-  def checkpoints(self, phase: str, cfg: Config, **meta) -> ck.Checkpoints:
+  def checkpoints(self, phase: str, cfg: Config, robot: Robot, **meta) -> ck.Checkpoints:
     """The checkpoints of ``phase`` in this folder, checked against ``cfg``'s evolution
-    settings and ``meta`` (a run saved before a setting existed still resumes: a
-    setting at its off value is left out)."""
+    settings, ``robot``'s fingerprint (its files and physics: a population evolved under
+    other physics is refused) and ``meta`` (a run saved before a setting existed still
+    resumes: a setting at its off value is left out)."""
     config = cfg.evolution_dict()
     if cfg.starts == 1:  # the start noise is unused
       del config["starts"], config["start_noise_deg"]
     for key, off in (("resample_starts", False), ("lock_noise_deg", 0.0)):
       if config[key] == off:
         del config[key]
-    return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, **meta},
+    return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, "robot": robot.fingerprint(), **meta},
                           every=self.checkpoint_every or ck.DEFAULT_EVERY)
 
   def check_stop(self, phase: str) -> None:

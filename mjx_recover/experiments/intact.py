@@ -86,7 +86,7 @@ class Intact(NamedTuple):
 def run(ctx: RunContext, robot: Robot, cfg: Config) -> tuple[Intact, dict]:
   """Evolves the intact gait and writes its files; returns it and its summary part."""
   with ctx.progress(LABEL, cfg.generations) as bar:
-    res = evolve_intact(robot, cfg, progress=bar, checkpoints=ctx.checkpoints("intact", cfg), should_stop=ctx.stop)
+    res = evolve_intact(robot, cfg, progress=bar, checkpoints=ctx.checkpoints("intact", cfg, robot), should_stop=ctx.stop)
   if res.evolve.resumed_from:
     ctx.say(f"{LABEL}: resumed from the checkpoint of generation {res.evolve.resumed_from}")
   ev = res.evolve

@@ -221,7 +221,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
     with ctx.progress(name, cfg.generations) as bar:
       rec = recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, unadapted=before.trajectories,
                     should_stop=ctx.stop, seeds=seeds,
-                    checkpoints=ctx.checkpoints("recovery", cfg, damages=[d.name for d in damages]))
+                    checkpoints=ctx.checkpoints("recovery", cfg, robot, damages=[d.name for d in damages]))
     if rec.evolve.resumed_from:
       ctx.say(f"{name}: resumed from the checkpoint of generation {rec.evolve.resumed_from}")
     after = detect(robot, cfg, intact, damages, evaluator=ev, genomes=rec.genomes[:, 0])

@@ -79,7 +79,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   """Evolves each damaged body for distance; writes upper_bound.md and its arrays."""
   with ctx.progress(LABEL, cfg.generations) as bar:
     ub = upper_bound(robot, cfg, damages, progress=bar, should_stop=ctx.stop,
-                     checkpoints=ctx.checkpoints("upper_bound", cfg, damages=[d.name for d in damages]))
+                     checkpoints=ctx.checkpoints("upper_bound", cfg, robot, damages=[d.name for d in damages]))
   rows = upper_bound_rows(robot, ub, intact.distance_x)
   ctx.table("upper_bound.md", report.upper_bound_markdown(rows, intact.distance_x, cfg.recovery_runs,
                                                           cfg.generations, cfg.population))

@@ -181,8 +181,9 @@ class Checkpoints:
     counters = {k: meta.pop(k, None) for k in COUNTERS}
     if meta != self.meta:
       diff = sorted(k for k in set(meta) | set(self.meta) if meta.get(k) != self.meta.get(k))
+      why = " (the robot's files or its physics changed since)" if "robot" in diff else ""
       raise CheckpointError(f"checkpoint {self.path / str(step)} belongs to another experiment "
-                            f"(differs in {', '.join(diff)})")
+                            f"(differs in {', '.join(diff)}){why}")
     abstract = {}
     for k, v in like._asdict().items():
       if k not in COUNTERS and v is not None:

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
-from conftest import TINY, TINY_ARGS
+from conftest import PIPELINE_ARGS, TINY
 
 from mjx_recover import cli
 from mjx_recover.storage import checkpoint as ck
@@ -27,7 +27,7 @@ RESULTS = ("intact", "table2", "detection", "diverged_rollouts", "diverged_rollo
 
 
 def start(out, *extra):
-  return subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *TINY_ARGS, *extra],
+  return subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *PIPELINE_ARGS, *extra],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -97,7 +97,7 @@ def test_ctrl_c_while_the_pool_starts_is_one_stop_without_worker_tracebacks(tmp_
   pool's workers are starting: only the parent takes it, checkpoints and says how to
   resume, within seconds."""
   out = tmp_path / "stopped"
-  proc = subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *TINY_ARGS],
+  proc = subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *PIPELINE_ARGS],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
   children = pathlib.Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
   t = time.monotonic()
@@ -221,6 +221,26 @@ def test_foreign_or_wholly_unreadable_checkpoints_are_refused(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_population_evolved_under_other_physics_is_not_resumed(tmp_path, robot):
+  """The checkpoints carry the robot's fingerprint: the same MJCF with another solver
+  setting (the one-physics change: 4 Newton iterations to 8) refuses them."""
+  from mjx_recover.config import Config
+  from mjx_recover.experiments.context import RunContext
+  from mjx_recover.sim.robot import DEFAULT_XML, load_robot
+  ctx, cfg = RunContext(tmp_path), Config(**TINY)
+  ctx.checkpoints("intact", cfg, robot).save(_snapshot(2, 2.0))
+  assert ctx.checkpoints("intact", cfg, robot).latest(_snapshot(0, 0.0)).generation == 2
+  elsewhere = tmp_path / "old"
+  elsewhere.mkdir()
+  text = DEFAULT_XML.read_text()
+  assert 'iterations="8"' in text
+  (elsewhere / DEFAULT_XML.name).write_text(text.replace('iterations="8"', 'iterations="4"', 1))
+  (elsewhere / "quadruped.json").write_bytes(DEFAULT_XML.with_suffix(".json").read_bytes())
+  old = load_robot(elsewhere / DEFAULT_XML.name)
+  with pytest.raises(ck.CheckpointError, match="differs in robot.*physics changed"):
+    ctx.checkpoints("intact", cfg, old).latest(_snapshot(0, 0.0))
+
+
 def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path):
   """The newest steps damaged every way (arrays; metadata and commit marker, the newest two);
   the resumed run saves them again. Each way on its own: the test above."""
