@@ -33,6 +33,9 @@ from mjx_recover.sim.robot import load_robot  # noqa: E402
 TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2)
 TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2",
              "--recovery-runs", "2", "--checkpoint-every", "2"]
+# The main job (intact gait, detection, Table 2): its detection on the plant calibrates on
+# 10 intact episodes instead of 100 (the programs compile once per test run).
+PIPELINE_ARGS = [*TINY_ARGS, "--intact-episodes", "10"]
 
 
 @pytest.fixture(scope="session")
@@ -68,7 +71,7 @@ def pipeline_run(tmp_path_factory):
   out = root / "shared_pipeline_run"
   with _locked(root / "shared_pipeline_run.lock"):
     if not (out / "summary.json").exists() or "wall_s" not in (out / "summary.json").read_text():
-      assert cli.main(["--out", str(out), "--overwrite", *TINY_ARGS]) == 0
+      assert cli.main(["--out", str(out), "--overwrite", *PIPELINE_ARGS]) == 0
   return out
 
 

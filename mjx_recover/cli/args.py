@@ -191,9 +191,12 @@ def check(spec: RunSpec, flags: dict) -> None:
   if spec.scenarios and name in CLOSED_LOOPS:
     raise ValueError("--scenarios goes with --experiment detect; closed-loop takes --damage, "
                      "closed-loop-table the 8 amputations")
-  if name not in ("detect", *CLOSED_LOOPS) and any(f in flags for f in DETECT_FLAGS):
+  if name not in ("detect", "pipeline", "table2", *CLOSED_LOOPS) and any(f in flags for f in DETECT_FLAGS):
     raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window, --lock-refinements and "
-                     "--noise-* go with --experiment detect or closed-loop")
+                     "--noise-* go with the experiments that detect faults on the plant (pipeline, table2, "
+                     "detect, closed-loop)")
+  if name in ("pipeline", "table2") and spec.scenarios:
+    raise ValueError("--scenarios goes with --experiment detect; Table 2 detects its own damages")
   if name != "repertoire" and any(f in flags for f in REPERTOIRE_FLAGS):
     raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
                      "--experiment repertoire")

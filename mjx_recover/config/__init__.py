@@ -25,6 +25,8 @@ RECOVERY_INITS = ("random", "intact", "repertoire")
 
 # --quick's repertoire: 128 genomes x (1 + 10) iterations instead of 1,024 x 101.
 QUICK_REPERTOIRE = RepertoireConfig(batch=128, iterations=10)
+# --quick's detection on the plant: 20 + 20 intact episodes instead of 100 + 100.
+QUICK_FAULTS = FaultTrials(intact_episodes=20)
 
 # The closed loops' evolution: 2 starts, resampled every generation, a seized joint jittered
 # by up to 0.25 deg (the diagnosis estimates its angle to about 0.1 deg); Config.closed_loop.
@@ -213,7 +215,8 @@ class Config:
     (README, known issues).
     """
     return cls(**{"population": 16, "generations": 10, "recovery_runs": 2, "episode_seconds": 4.0,
-                  "chunk": 5, "repertoire": QUICK_REPERTOIRE, **changes})
+                  "chunk": 5, "repertoire": QUICK_REPERTOIRE, "faults": QUICK_FAULTS,
+                  **changes})
 
 
 _PARTS = {"detection": DetectionConfig, "faults": FaultTrials, "repertoire": RepertoireConfig}

@@ -21,6 +21,7 @@ from mjx_recover.evolution.evolve import EvolveResult, evolve
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
 from mjx_recover.experiments import videos
+from mjx_recover.experiments.detect import on_the_plant
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.intact import Intact
 from mjx_recover.faults import detection
@@ -206,8 +207,10 @@ def repertoire_seeds(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact,
 
 def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list, name: str,
         video: bool = False, repertoire: Optional[str] = None) -> dict:
-  """Detects (the paper's detector), recovers and reports ``damages``; writes the table,
-  arrays, figures (and videos); returns the summary's part."""
+  """Detects (Table 2's runs: the residual detector on the plant, then the paper's
+  detector), recovers and reports ``damages``; writes the table, arrays, figures (and
+  videos); returns the summary's part."""
+  plant = on_the_plant(ctx, robot, cfg, intact, damages) if name == LABEL else None
   ctx.check_stop("the paper's detector")
   with make_evaluator(robot, cfg, "recovery") as ev:
     seeds = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else None
@@ -227,6 +230,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
     after = detect(robot, cfg, intact, damages, evaluator=ev, genomes=rec.genomes[:, 0])
     compile_s = ev.compile_s
   detection["after_recovery"] = after.scenarios
+  if plant is not None:
+    detection["plant"] = plant
   rows = table2_rows(robot, rec, intact)
   ctx.table("table2.md", report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs, cfg.upright))
   ctx.write_text("table2.csv", report.table2_csv(rows))

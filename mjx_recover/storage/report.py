@@ -90,11 +90,26 @@ def table2_csv(rows: list[dict]) -> str:
 
 
 def detection_text(detection: dict) -> str:
-  lines = [f"fault detection: threshold {detection['threshold']:.2f} m (summed 100-point distance); "
+  """The paper's whole-episode detector's lines."""
+  lines = [f"the paper's fault detection (whole episode): threshold {detection['threshold']:.2f} m (summed 100-point distance); "
            f"false alarms on the intact body {100 * detection['false_alarm_rate']:.0f} %"]
   for v in detection["scenarios"]:
     lines.append(f"  {v['damage']:>12}: score {v['score']:8.2f}  {'FAULT' if v['detected'] else 'ok'}")
   return "\n".join(lines)
+
+
+def plant_detection_text(part: dict) -> str:
+  """The main job's detection line: the residual detector on the plant, per sensor set."""
+  lines = []
+  for s in part["summary"]:
+    fa = part["false_alarms"][s["sensors"]]
+    worst = "" if s["max_delay_s"] is None else f" (worst {s['max_delay_s']:.2f} s)"
+    lines.append(f"  {s['sensors']:>5} sensors: {s['detected']} of {s['faults']} detected, {s['within_1s']} within "
+                 f"1 s{worst}; top-1 diagnosis {100 * s['top1']:.0f} %; false alarms {fa['alarms']} of "
+                 f"{fa['episodes']} intact episodes")
+  head = (f"fault detection on the plant (residual detector, noisy sensors, fault at "
+          f"{part['settings']['fault_time_s']:g} s; diagnosis.md):")
+  return "\n".join([head, *lines])
 
 
 def diagnosis_summary(rows: list[dict]) -> list[dict]:

@@ -64,6 +64,15 @@ def test_table2_is_computed_from_the_saved_controllers(intact_run, robot):
   det = summary["detection"]
   assert len(det["scenarios"]) == 8 and 0 <= det["false_alarm_rate"] <= 1
   assert det["threshold"] > 0
+  # Beside the paper's detector, the residual detector on the plant: with every sensor it
+  # finds each lost segment (a limb gone is a large, immediate residual), torso and touch
+  # alone find fewer; its rows are diagnosis.md's.
+  plant = {s["sensors"]: s for s in det["plant"]["summary"]}
+  assert plant["all"]["faults"] == 8 and plant["all"]["detected"] == 8
+  assert plant["torso"]["detected"] <= plant["all"]["detected"]
+  assert sorted({r["fault"] for r in det["plant"]["rows"]}) == sorted(f"lost:{j}" for j in range(1, 9))
+  assert det["plant"]["false_alarms"]["all"]["episodes"] == 10
+  assert "lost:5" in (intact_run / "diagnosis.md").read_text()
   for name in ("table2.md", "table2.csv", "fig4b_unadapted.png", "fig6_recovered.png",
                "recovery_curves.png", "fig7_gait_lost_7.png"):
     assert (intact_run / name).stat().st_size > 0

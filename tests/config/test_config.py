@@ -37,6 +37,7 @@ def test_presets_with_flags_on_top():
   quick = Config.preset(quick=True, population=8, **{"repertoire.iterations": 3})
   assert (quick.population, quick.generations) == (8, Config.quick().generations)
   assert (quick.repertoire.batch, quick.repertoire.iterations) == (Config.quick().repertoire.batch, 3)
+  assert quick.faults.intact_episodes < Config().faults.intact_episodes
   assert Config.quick().repertoire.batch * Config.quick().repertoire.iterations < (
       Config().repertoire.batch * Config().repertoire.iterations / 50)
   closed = Config.closed_loop()
