@@ -51,8 +51,10 @@ def test_the_results_folder_notebook_opens_a_folder_made_by_the_command_line(pip
 def test_notebook_runs(name, tmp_path):
   nb, text = execute(name, PARAMETERS[name], tmp_path)
   assert "Traceback" not in text
-  if name in WRITES:
-    assert (tmp_path / WRITES[name]).stat().st_size > 1000, text[-2000:]
+  if name in WRITES:  # into the temp folder it names, not the folder it runs in (the repository's notebooks/)
+    written = pathlib.Path(next(line.split(" ", 1)[1] for line in text.splitlines() if line.startswith("wrote ")))
+    assert written.name == WRITES[name] and written.stat().st_size > 1000, text[-2000:]
+    assert not any(tmp_path.iterdir())
   if name == "03_paper_table2":
     assert "budget: small" in text
     html = "".join(str(o.get("data", {})) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
