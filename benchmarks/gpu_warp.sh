@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait intact table2 closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait intact table2 table2c closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -59,6 +59,14 @@ for stage in $stages; do
     table2) timeout 580 python3 -m mjx_recover.run --backend mjx-warp --intact .whl/intact --out "$out/table2" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/table2.txt" | tail -22
             rm -rf "$out/table2/checkpoints" ;;
+    table2c) # Table 2 on the intact gait carried in .whl/intact, stopped (SIGTERM: it checkpoints)
+             # after TABLE2_S s; the folder comes back whole as table2.tgz, checkpoints too, so a
+             # later call with RESUME=1 and that file as .whl/table2.tgz continues it.
+            if [ -n "${RESUME:-}" ]; then tar xzf .whl/table2.tgz -C /tmp; what="--resume /tmp/table2"
+            else what="--backend mjx-warp --intact .whl/intact --out /tmp/table2"; fi
+            timeout ${TABLE2_S:-480} python3 -m mjx_recover.run $what 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" \
+              | tee "$out/table2.txt" | tail -40
+            tar czf "$out/table2.tgz" -C /tmp table2 ;;
     closed) mkdir -p /tmp/q8 && cp .whl/q8/* /tmp/q8/  # the gait's summary names /tmp/q8/quadruped.xml
             what=${CLOSED:+--experiment closed-loop --damage $CLOSED}
             timeout ${CLOSED_S:-580} python3 -m mjx_recover.run ${what:---experiment closed-loop-table} \

@@ -110,23 +110,45 @@ def _main(args, stop: StopRequest, procs: Processes, where: dict) -> int:
   print(work.text())
   ctx = RunContext(out=out, primary=primary(), bar=lambda label, total: ProgressBar(label, total, work),
                    stop=stop, checkpoint_every=spec.checkpoint_every)
-  if loaded:
-    gait, part = loaded
-    print(f"intact gait from {spec.intact}: {gait.distance_x:.3f} m along +X")
-  else:
-    gait, part = intact_gait.run(ctx, robot, cfg)
-  summary.update(part)
-  ctx.write_json(rs.SUMMARY, summary)
-  if spec.experiment == "intact" and spec.video and ctx.primary:
-    videos.write(ctx, robot, cfg, gait)
-  summary.update(experiments.run(ctx, robot, spec, gait, plan))
-  summary.setdefault("timing", {})["wall_s"] = time.perf_counter() - t0
+  earlier = _earlier_parts(out) if args.resume else []
+  try:
+    if loaded:
+      gait, part = loaded
+      print(f"intact gait from {spec.intact}: {gait.distance_x:.3f} m along +X")
+    else:
+      gait, part = intact_gait.run(ctx, robot, cfg)
+    summary.update(part)
+    ctx.write_json(rs.SUMMARY, summary)
+    if spec.experiment == "intact" and spec.video and ctx.primary:
+      videos.write(ctx, robot, cfg, gait)
+    summary.update(experiments.run(ctx, robot, spec, gait, plan))
+  except Interrupted:
+    if ctx.primary:
+      (out / ck.FOLDER).mkdir(exist_ok=True)
+      rs.write_json(out / ck.FOLDER / PARTS, {"wall_s": [*earlier, time.perf_counter() - t0]})
+    raise
+  parts = [*earlier, time.perf_counter() - t0]
+  timing = summary.setdefault("timing", {})
+  timing["wall_s"] = sum(parts)  # the whole run's, over every part of an interrupted one
+  if earlier:
+    timing["parts_wall_s"] = parts
   ctx.write_json(rs.SUMMARY, summary)
   if procs.count > 1:
     from jax.experimental import multihost_utils
     multihost_utils.sync_global_devices("mjx_recover: results written")  # none exits while others work
   print(f"wrote {out / rs.SUMMARY}")
   return 0
+
+
+PARTS = "parts.json"  # in checkpoints/: the wall time of each interrupted part of the run
+
+
+def _earlier_parts(out: pathlib.Path) -> list[float]:
+  """Wall seconds of the run's interrupted parts before this one (none if unrecorded)."""
+  try:
+    return [float(x) for x in rs.read_json(out / ck.FOLDER / PARTS)["wall_s"]]
+  except (OSError, ValueError, KeyError, TypeError):
+    return []
 
 
 def _results_folder(args, spec: RunSpec) -> pathlib.Path:

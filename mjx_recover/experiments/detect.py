@@ -59,23 +59,24 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
                               "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
 
 
-def on_the_plant(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list) -> Optional[dict]:
+def on_the_plant(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list
+                 ) -> tuple[Optional[dict], float]:
   """The main job's detection: the residual detector and the hypothesis bank on the plant
   for every single-fault damage of ``damages``, with the sensors' noise (the paper's
   whole-episode detector runs beside it, in :mod:`mjx_recover.experiments.recovery`).
-  Writes diagnosis.md; returns the summary's part (None when no damage is a single fault)."""
+  Writes diagnosis.md; returns the summary's part and its wall seconds (None, 0.0 when no
+  damage is a single fault)."""
   single = [d.faults[0] for d in damages if len(d.faults) == 1]
   if not single:
-    return None
+    return None, 0.0
   ctx.check_stop("fault detection on the plant")
   t = time.perf_counter()
   res = diagnose(robot, cfg, intact.genome, single, levels=("noise",))
   summary = report.diagnosis_summary(res.rows)
   ctx.write_text("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
-  part = {"settings": res.settings, "false_alarms": res.false_alarms, "summary": summary, "rows": res.rows,
-          "wall_s": time.perf_counter() - t}
+  part = {"settings": res.settings, "false_alarms": res.false_alarms, "summary": summary, "rows": res.rows}
   ctx.say(report.plant_detection_text(part))
-  return part
+  return part, time.perf_counter() - t
 
 
 class DiagnosisResult(NamedTuple):

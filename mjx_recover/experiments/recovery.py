@@ -210,7 +210,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   """Detects (Table 2's runs: the residual detector on the plant, then the paper's
   detector), recovers and reports ``damages``; writes the table, arrays, figures (and
   videos); returns the summary's part."""
-  plant = on_the_plant(ctx, robot, cfg, intact, damages) if name == LABEL else None
+  plant, plant_s = on_the_plant(ctx, robot, cfg, intact, damages) if name == LABEL else (None, 0.0)
   ctx.check_stop("the paper's detector")
   with make_evaluator(robot, cfg, "recovery") as ev:
     seeds = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else None
@@ -250,7 +250,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
       "recovery": {"runs": cfg.recovery_runs, "init": cfg.recovery_init, "upright": cfg.upright,
                    "file": "recovery.npz", "resumed_from": ev_res.resumed_from,
                    "compile_s": compile_s, "run_s": ev_res.run_s, "env_steps": ev_res.env_steps,
-                   "env_steps_per_s": ev_res.env_steps / ev_res.run_s},
+                   "env_steps_per_s": ev_res.env_steps / ev_res.run_s, "plant_detection_s": plant_s},
       "diverged_rollouts_recovery": int(ev_res.history.diverged.sum()),
   }
 

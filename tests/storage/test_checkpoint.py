@@ -89,6 +89,10 @@ def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(pipeline_run, tmp_pa
   done = resume(out)
   assert done.returncode == 0, done.stderr[-2000:]
   assert_same_results(pipeline_run, out)
+  # The run's wall time is the sum of its two parts, the stopped one and the resumed one.
+  timing = json.loads((out / "summary.json").read_text())["timing"]
+  first, second = timing["parts_wall_s"]
+  assert first > 0 and second > 0 and timing["wall_s"] == pytest.approx(first + second)
 
 
 @pytest.mark.slow
