@@ -33,7 +33,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
   """The plant breaks, detection fires, diagnosis picks a hypothesis, recovery evolves a
   controller in the self-model built from it, and that controller runs on the plant."""
   ctx.check_stop("fault diagnosis")
-  res = diagnose(robot, cfg, intact.genome, planned, levels=("noise",))
+  res = diagnose(robot, cfg, intact.genome, planned, levels=("noise",),
+                 check_stop=lambda: ctx.check_stop("fault diagnosis", True))
   seen = [r for r in res.rows if r["sensors"] == "all"]  # the robot uses every sensor it has
   for r in seen:
     delay = "-" if r["detection_delay_s"] is None else f"{r['detection_delay_s']:.2f} s"

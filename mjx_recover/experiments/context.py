@@ -81,11 +81,12 @@ class RunContext:
     return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, "robot": robot.fingerprint(), **meta},
                           every=self.checkpoint_every or ck.DEFAULT_EVERY)
 
-  def check_stop(self, phase: str) -> None:
-    """Between phases: raises :class:`Interrupted` if a stop was asked for (every phase
-    before ``phase`` has finished and checkpointed)."""
+  def check_stop(self, phase: str, during: bool = False) -> None:
+    """Between phases (or, ``during``, between the steps of a phase that keeps no
+    checkpoint): raises :class:`Interrupted` if a stop was asked for (every phase before
+    ``phase`` has finished and checkpointed)."""
     if self.stop is not None and self.stop():
-      raise Interrupted(0, 0, before=phase)
+      raise Interrupted(0, 0, during=phase) if during else Interrupted(0, 0, before=phase)
 
   def write_text(self, name: str, text: str) -> None:
     if self.primary:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
@@ -48,7 +48,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
   episodes = cfg.faults.intact_episodes
   ctx.say(f"fault diagnosis: {len(planned)} faults x (noise, noise-free) on the plant, "
           f"{episodes} + {episodes} intact episodes at each noise level")
-  res = diagnose(robot, cfg, intact.genome, planned)
+  res = diagnose(robot, cfg, intact.genome, planned, check_stop=lambda: ctx.check_stop("fault diagnosis", True))
   summary = report.diagnosis_summary(res.rows)
   ctx.table("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
   return {"fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms,
@@ -69,9 +69,10 @@ def on_the_plant(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, dam
   single = [d.faults[0] for d in damages if len(d.faults) == 1]
   if not single:
     return None, 0.0
-  ctx.check_stop("fault detection on the plant")
+  phase = "fault detection on the plant"
+  ctx.check_stop(phase)
   t = time.perf_counter()
-  res = diagnose(robot, cfg, intact.genome, single, levels=("noise",))
+  res = diagnose(robot, cfg, intact.genome, single, levels=("noise",), check_stop=lambda: ctx.check_stop(phase, True))
   summary = report.diagnosis_summary(res.rows)
   ctx.write_text("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
   part = {"settings": res.settings, "false_alarms": res.false_alarms, "summary": summary, "rows": res.rows}
@@ -90,7 +91,7 @@ class DiagnosisResult(NamedTuple):
 
 
 def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, detect_s: float = 1.0,
-             levels=("noise", "noise-free")) -> DiagnosisResult:
+             levels=("noise", "noise-free"), check_stop: Callable[[], None] = lambda: None) -> DiagnosisResult:
   """Residual detection and hypothesis-bank diagnosis of ``faults`` on the plant.
 
   Each fault strikes a plant episode at ``cfg.faults.fault_time``, once with the sensors'
@@ -103,8 +104,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   ``cfg.detection``). Each episode is tracked by the intact self-model with every sensor
   and with the torso and touch sensors only; each fault detected within ``detect_s`` is
   then diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
-  ``cfg.faults.diagnosis.window_s`` from the alarm. Impure: C MuJoCo plant runs, two MJX
-  programs.
+  ``cfg.faults.diagnosis.window_s`` from the alarm. ``check_stop()`` is called before each
+  plant episode (it raises to stop). Impure: C MuJoCo plant runs, two MJX programs.
   """
   trials = cfg.faults
   dcfg, noise, fault_time, seed = trials.diagnosis, trials.noise, trials.fault_time, cfg.seed
@@ -120,6 +121,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   jitter = cfg.detection
 
   def plant_run(fault, sensors):
+    check_stop()
     q0 = perturbed_pose(robot, rng, jitter.joint_noise_deg, jitter.yaw_noise_deg)
     return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0)
 

@@ -271,3 +271,23 @@ def test_the_bank_holds_a_robot_whose_joint_ranges_exclude_zero(tmp_path):
   locked = {d.faults[0].joint: d.faults[0].value for d in dg.hypotheses(robot) if d.faults and d.faults[0].kind == "locked"}
   assert all(30 <= locked[k] <= 70 for k in knees) and all(locked[j] == 0.0 for j in locked if j not in knees)
   assert len(bank.names) == 1 + 4 * robot.num_joints
+
+
+def test_a_stop_during_detection_on_the_plant_ends_it_at_the_next_episode(robot, tiny_cfg, tmp_path):
+  """The main job's detection keeps no checkpoint: a stop request ends it before the next
+  plant episode (seconds, not the whole phase), and it starts again on --resume."""
+  from mjx_recover.evolution.evolve import Interrupted
+  from mjx_recover.experiments.context import RunContext
+  from mjx_recover.experiments.detect import on_the_plant
+  from mjx_recover.experiments.intact import Intact
+  polls = []
+
+  def stop():
+    polls.append(1)
+    return len(polls) > 3  # the check before the phase, then two plant episodes, then stop
+
+  ctx = RunContext(tmp_path, stop=stop, say=lambda line: None)
+  gait = Intact(np.zeros(32, np.float32), np.zeros((100, 2)), 1.0)
+  with pytest.raises(Interrupted, match="during fault detection on the plant, which starts again on --resume"):
+    on_the_plant(ctx, robot, tiny_cfg, gait, [dmg.parse("lost:5", robot)])
+  assert len(polls) == 4 and not (tmp_path / "diagnosis.md").exists()
