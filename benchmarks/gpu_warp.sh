@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait intact table2 table2c closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait intact table2 table2c physics closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -59,6 +59,9 @@ for stage in $stages; do
     table2) timeout 580 python3 -m mjx_recover.run --backend mjx-warp --intact .whl/intact --out "$out/table2" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/table2.txt" | tail -22
             rm -rf "$out/table2/checkpoints" ;;
+    physics) timeout ${PHYSICS_S:-300} python3 benchmarks/physics.py --settings 4/8 8/8 --cost-impls jax warp --episodes 16 \
+               --batch ${PHYSICS_BATCH:-2000} 2>&1 | grep -v "^Module\|warn_overflow\|limit reached" \
+               | tee "$out/physics.txt" | tail -14 ;;
     table2c) # Table 2 on the intact gait carried in .whl/intact, stopped (SIGTERM: it checkpoints)
              # after TABLE2_S s; the folder comes back whole as table2.tgz, checkpoints too, so a
              # later call with RESUME=1 and that file as .whl/table2.tgz continues it.

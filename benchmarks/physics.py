@@ -66,7 +66,7 @@ def with_solver(robot, iterations, ls):
   return dataclasses.replace(robot, mj_model=m)
 
 
-def convergence(robot, impls):
+def convergence(robot, impls, settings=SETTINGS):
   rng = np.random.default_rng(3)
   ctrl = np.repeat(rng.uniform(-0.8, 0.8, (20, robot.mj_model.nu)), 10, axis=0)
   converged_tol = with_solver(robot, 50, 50).mj_model
@@ -75,7 +75,7 @@ def convergence(robot, impls):
   heads = " | ".join(f"MJX-{i.upper()} vs C, torso (m) / joints (rad)" for i in impls)
   print(f"| iterations / ls | C iterations per step (mean / max) | C vs converged C, torso (m) | {heads} |")
   print("| --- | --- | --- |" + " --- |" * len(impls))
-  for it, ls in SETTINGS:
+  for it, ls in settings:
     m = with_solver(robot, it, ls).mj_model
     ref, nit = c_episode(m, ctrl)
     cells = []
@@ -132,10 +132,12 @@ def main():
   p.add_argument("--batch", type=int, default=64, help="MJX batch of the cost rows")
   p.add_argument("--episodes", type=int, default=8, help="C MuJoCo episodes per cost measurement")
   p.add_argument("--skip-convergence", action="store_true")
+  p.add_argument("--settings", nargs="*", default=[f"{i}/{ls}" for i, ls in SETTINGS],
+                 help="ITERATIONS/LS pairs of the convergence table")
   args = p.parse_args()
   robot = load_robot()
   if not args.skip_convergence:
-    convergence(robot, args.impls)
+    convergence(robot, args.impls, [tuple(int(x) for x in pair.split("/")) for pair in args.settings])
   cost(robot, args.cost_impls, args.batch, args.episodes)
 
 
