@@ -106,10 +106,12 @@ class RepertoireResult(NamedTuple):
   wall_s: float
 
 
-def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None) -> RepertoireResult:
+def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_stop=None) -> RepertoireResult:
   """MAP-Elites on the intact body with ``evaluator`` (any kind: only ``simulate`` is used).
 
   Host-side loop over iterations; each iteration is one batched simulation.
+  ``check_stop()``, if given, is called before each iteration (it raises to stop; the
+  build keeps no checkpoint).
   """
   dims = robot.num_feet
   gcfg, params = cfg.ga, cfg.ga_params
@@ -119,6 +121,8 @@ def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None) -> Reper
   coverage, best = [], []
   t = time.perf_counter()
   for it in range(rcfg.iterations + 1):
+    if check_stop is not None:
+      check_stop()
     key, k = jax.random.split(key)
     if it == 0:
       genomes = jax.random.uniform(k, (rcfg.batch, gcfg.genome_size), minval=gcfg.init_low,

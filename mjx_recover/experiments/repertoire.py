@@ -32,7 +32,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, intact_folde
       def progress(done, total, coverage, best):
         bar(Step(done, total, f"cells filled {100 * coverage:.0f} % best {best:.3f} m"))
 
-      built = rp.build(robot, cfg, rcfg, ev, progress=progress)
+      built = rp.build(robot, cfg, rcfg, ev, progress=progress, check_stop=lambda: ctx.check_stop("the repertoire build", True))
     rec = rp.recover(robot, intact, built.archive, damages, ev)
   ga_rows, ga_wall = {}, None
   if intact_folder is not None:

@@ -71,3 +71,18 @@ def test_repertoire_flags_are_checked(tmp_path, capsys):
                    "--repertoire", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
   assert "no readable repertoire" in capsys.readouterr().err
   assert not (tmp_path / "c").exists()
+
+
+def test_a_stop_request_ends_the_build_before_its_next_iteration(robot, tiny_cfg, tmp_path):
+  """The repertoire build keeps no checkpoint: a stop ends it before the next batched
+  simulation, with the line that says it starts again on --resume."""
+  from mjx_recover.evolution.evolve import Interrupted
+  from mjx_recover.experiments.context import RunContext
+
+  class NoSimulation:
+    def simulate(self, *args):
+      raise AssertionError("simulated after the stop")
+
+  ctx = RunContext(tmp_path, stop=lambda: True)
+  with pytest.raises(Interrupted, match="during the repertoire build, which starts again on --resume"):
+    rp.build(robot, tiny_cfg, tiny_cfg.repertoire, NoSimulation(), check_stop=lambda: ctx.check_stop("the repertoire build", True))
