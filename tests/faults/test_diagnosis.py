@@ -32,8 +32,14 @@ def test_plant_and_self_model_agree_on_an_intact_rollout(robot):
   ch = pl.Channels.of(robot)
   moved = np.linalg.norm(log.obs[-1, ch.position][:2] - log.obs[0, ch.position][:2])
   assert moved > 0.01  # the robot did move: the agreement below means something
-  np.testing.assert_allclose(pred[:, ch.position], log.obs[1:, ch.position], atol=1e-3)
-  np.testing.assert_allclose(pred[:, ch.encoders], log.obs[1:, ch.encoders], atol=1e-2)
+  # Float32 MJX against float64 C MuJoCo agree until a foot's touch first reads differently
+  # in the two (a contact a step apart); from there the closed loops part, as any two
+  # engines' do (tests/sim/test_rollout.py). That must not come before half a second.
+  differs = np.flatnonzero((pred[:, ch.touch] != log.obs[1:, ch.touch]).any(axis=1))
+  first = int(differs[0]) if differs.size else len(pred)
+  assert first >= len(pred) // 2, first
+  np.testing.assert_allclose(pred[:first, ch.position], log.obs[1:first + 1, ch.position], atol=1e-3)
+  np.testing.assert_allclose(pred[:first, ch.encoders], log.obs[1:first + 1, ch.encoders], atol=1e-2)
   assert np.mean(pred[:, ch.touch] == log.obs[1:, ch.touch]) > 0.95
 
 
