@@ -14,8 +14,6 @@ setting over the time at the old 4 / 8 setting, measured in this process, altern
 """
 
 import argparse
-import copy
-import dataclasses
 import pathlib
 import sys
 import time
@@ -27,6 +25,8 @@ import numpy as np
 from mujoco import mjx
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from benchmarks.bench import time_rollouts  # noqa: E402
+from benchmarks.warp_levers import variant  # noqa: E402
 from mjx_recover.config import Config  # noqa: E402
 from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.sim import mujoco_backend as mb  # noqa: E402
@@ -60,23 +60,17 @@ def mjx_episode(m, impl, ctrl):
   return np.asarray(jax.jit(lambda d, c: jax.lax.scan(step, d, c)[1])(dx, jnp.asarray(ctrl, jnp.float32)))
 
 
-def with_solver(robot, iterations, ls):
-  m = copy.deepcopy(robot.mj_model)
-  m.opt.iterations, m.opt.ls_iterations = iterations, ls
-  return dataclasses.replace(robot, mj_model=m)
-
-
 def convergence(robot, impls, settings=SETTINGS):
   rng = np.random.default_rng(3)
   ctrl = np.repeat(rng.uniform(-0.8, 0.8, (20, robot.mj_model.nu)), 10, axis=0)
-  converged_tol = with_solver(robot, 50, 50).mj_model
+  converged_tol = variant(robot, 50, 50).mj_model
   converged_tol.opt.tolerance = 1e-10
   converged, _ = c_episode(converged_tol, ctrl)
   heads = " | ".join(f"MJX-{i.upper()} vs C, torso (m) / joints (rad)" for i in impls)
   print(f"| iterations / ls | C iterations per step (mean / max) | C vs converged C, torso (m) | {heads} |")
   print("| --- | --- | --- |" + " --- |" * len(impls))
   for it, ls in settings:
-    m = with_solver(robot, it, ls).mj_model
+    m = variant(robot, it, ls).mj_model
     ref, nit = c_episode(m, ctrl)
     cells = []
     for impl in impls:
@@ -98,8 +92,6 @@ def c_cost(robot, cfg, genomes):
 
 def mjx_cost(robot, cfg, impl, batch):
   """(seconds per physics step of one batched episode, best of 2; compile s)."""
-  sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-  from bench import time_rollouts
   from mjx_recover.evolution import evaluators
   ev = evaluators.Evaluator(robot, cfg, "distance_x", impl=impl)
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
@@ -110,7 +102,7 @@ def mjx_cost(robot, cfg, impl, batch):
 def cost(robot, impls, batch, episodes):
   cfg = Config()
   new = (robot.mj_model.opt.iterations, robot.mj_model.opt.ls_iterations)
-  variants = {OLD: with_solver(robot, *OLD), new: robot}
+  variants = {OLD: variant(robot, *OLD), new: robot}
   genomes = np.asarray(jax.random.uniform(jax.random.key(0), (episodes, 32), minval=-1, maxval=1))
   print(f"\nCost of {new[0]} / {new[1]} over {OLD[0]} / {OLD[1]} (10 s closed loop; {jax.devices()[0]})")
   print("| engine | batch | ms per physics step, old | ms, new | new / old |\n| --- | --- | --- | --- | --- |")
