@@ -81,6 +81,22 @@ class RunContext:
     return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, "robot": robot.fingerprint(), **meta},
                           every=self.checkpoint_every or ck.DEFAULT_EVERY)
 
+  def kept(self, name: str, key: dict) -> Optional[dict]:
+    """What :meth:`keep` stored under ``name`` with this ``key`` (None: nothing, or another
+    key): a phase that keeps no checkpoint of its own need not run again on ``--resume``."""
+    path = self.out / ck.FOLDER / f"{name}.json"
+    try:
+      stored = rs.read_json(path)
+    except (OSError, ValueError):
+      return None
+    return stored.get("value") if stored.get("key") == rs.plain(key) else None
+
+  def keep(self, name: str, key: dict, value: dict) -> None:
+    """Stores a finished phase's ``value`` (JSON) in ``checkpoints/<name>.json`` for :meth:`kept`."""
+    if self.primary:
+      (self.out / ck.FOLDER).mkdir(parents=True, exist_ok=True)
+      rs.write_json(self.out / ck.FOLDER / f"{name}.json", {"key": key, "value": value})
+
   def check_stop(self, phase: str, during: bool = False) -> None:
     """Between phases (or, ``during``, between the steps of a phase that keeps no
     checkpoint): raises :class:`Interrupted` if a stop was asked for (every phase before

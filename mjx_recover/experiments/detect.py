@@ -5,6 +5,7 @@ alarm and a bank of damage hypotheses names the fault (:mod:`mjx_recover.faults`
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -64,20 +65,29 @@ def on_the_plant(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, dam
   """The main job's detection: the residual detector and the hypothesis bank on the plant
   for every single-fault damage of ``damages``, with the sensors' noise (the paper's
   whole-episode detector runs beside it, in :mod:`mjx_recover.experiments.recovery`).
-  Writes diagnosis.md; returns the summary's part and its wall seconds (None, 0.0 when no
-  damage is a single fault)."""
+  Writes diagnosis.md and keeps the part in the checkpoints, which a resumed run reads
+  instead of detecting again; returns the summary's part and its wall seconds (None, 0.0
+  when no damage is a single fault)."""
   single = [d.faults[0] for d in damages if len(d.faults) == 1]
   if not single:
     return None, 0.0
   phase = "fault detection on the plant"
   ctx.check_stop(phase)
+  key = {"config": cfg.to_dict(), "robot": robot.fingerprint(), "damages": [d.name for d in damages],
+         "intact_genome": hashlib.sha256(np.asarray(intact.genome, np.float32).tobytes()).hexdigest()}
+  kept = ctx.kept("plant_detection", key)
+  if kept is not None:  # a resumed run: it finished before the stop
+    ctx.say(report.plant_detection_text(kept["part"]) + "\n  (as measured before the run was stopped)")
+    return kept["part"], kept["seconds"]
   t = time.perf_counter()
   res = diagnose(robot, cfg, intact.genome, single, levels=("noise",), check_stop=lambda: ctx.check_stop(phase, True))
   summary = report.diagnosis_summary(res.rows)
   ctx.write_text("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
   part = {"settings": res.settings, "false_alarms": res.false_alarms, "summary": summary, "rows": res.rows}
   ctx.say(report.plant_detection_text(part))
-  return part, time.perf_counter() - t
+  seconds = time.perf_counter() - t
+  ctx.keep("plant_detection", key, {"part": part, "seconds": seconds})
+  return part, seconds
 
 
 class DiagnosisResult(NamedTuple):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +29,7 @@ from mujoco import mjx
 from mjx_recover.sim import damage as dmg
 from mjx_recover.faults.plant import Channels
 from mjx_recover.sim.robot import Robot
+from mjx_recover.storage import programs
 
 
 SENSOR_SETS = ("all", "torso")  # every sensor; torso pose, IMU and touch only (no encoders)
@@ -102,12 +104,20 @@ def _track(model: mjx.Model, data0: mjx.Data, fields: dict, encoder_mask, touch_
   return out
 
 
+# Compiled tracking programs of this process, by (tracker identity, argument shapes): a
+# later Tracker of the same robot and settings (the next experiment, test or resume)
+# reuses them instead of tracing again.
+_PROGRAMS: dict = {}
+
+
 class Tracker:
   """The batched self-model: many (hypothesis, observation sequence) pairs in one program.
 
   Pairs run in chunks of ``batch`` (the last one padded), so that every call of one
   window length runs one compiled program: XLA:CPU in jaxlib 0.10.2 hangs on some
-  larger batch shapes of MJX programs (README, known issues); 64 runs.
+  larger batch shapes of MJX programs (README, known issues); 64 runs. Programs are
+  kept for the process and, on one device of one process, in the program store
+  (:mod:`mjx_recover.storage.programs`), so that a later process loads them untraced.
   """
 
   def __init__(self, robot: Robot, substeps: int, resync_every: int, touch_threshold: float,
@@ -117,7 +127,18 @@ class Tracker:
     self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
     self.data0 = dmg.scenario(robot, dmg.INTACT).data0
     batched = jax.vmap(functools.partial(_track, idx=self.idx), in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0, None))
-    self._run = jax.jit(batched)
+    self._batched = lambda *args: batched(self.model, self.data0, *args)
+    self._identity = hashlib.sha256(programs.model_digest(robot.mj_model) + repr((self.idx, batch)).encode()
+                                    + programs.environment_digest()).digest()
+
+  def _program(self, args):
+    """The compiled program for these arguments' shapes: this process's, the store's, or new."""
+    key = (self._identity, tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(args)))
+    if key not in _PROGRAMS:
+      exe = programs.compile_cached("track", self._batched, args, {}, (), self._identity) \
+          if jax.process_count() == 1 else None
+      _PROGRAMS[key] = exe or jax.jit(self._batched).lower(*args).compile()
+    return _PROGRAMS[key]
 
   def __call__(self, fields: dict, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints,
                gain: float = 0.0):
@@ -137,6 +158,7 @@ class Tracker:
       idx = np.minimum(np.arange(start, start + self.batch), n - 1)
       *floats, sync = jax.tree.map(lambda a: np.asarray(a)[idx], args)
       floats = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), floats)
-      out = self._run(self.model, self.data0, *floats, jnp.asarray(sync, bool), jnp.float32(gain))
+      call = (*floats, jnp.asarray(sync, bool), jnp.float32(gain))
+      out = self._program(call)(*call)
       outs.append(jax.tree.map(lambda a: np.asarray(a)[:n - start], out))
     return tuple(np.concatenate(x) for x in zip(*outs))

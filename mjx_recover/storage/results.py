@@ -90,6 +90,11 @@ def write_npz(path: pathlib.Path, **arrays) -> None:
   write_bytes(path, buf.getvalue())
 
 
+def plain(obj):
+  """``obj`` as it reads back from JSON (tuples as lists, numpy as Python numbers)."""
+  return json.loads(json.dumps(obj, default=_json_default))
+
+
 def read_json(path: pathlib.Path):
   return json.loads(pathlib.Path(path).read_text())
 

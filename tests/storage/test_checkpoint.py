@@ -72,6 +72,9 @@ def test_sigkill_mid_recovery_then_resume_is_bit_identical(pipeline_run, tmp_pat
   done = resume(out)
   assert done.returncode == 0, done.stderr[-2000:]
   assert "resumed from the checkpoint of generation 2" in done.stdout
+  # The detection on the plant had finished: the resumed run reads it, and its results
+  # (compared below with the uninterrupted run's) are the same.
+  assert "as measured before the run was stopped" in done.stdout
   assert_same_results(pipeline_run, out)
 
 
@@ -93,6 +96,20 @@ def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(pipeline_run, tmp_pa
   timing = json.loads((out / "summary.json").read_text())["timing"]
   first, second = timing["parts_wall_s"]
   assert first > 0 and second > 0 and timing["wall_s"] == pytest.approx(first + second)
+
+
+def test_a_kept_phase_is_read_back_only_under_its_own_key(tmp_path):
+  from mjx_recover.experiments.context import RunContext
+  ctx = RunContext(out=tmp_path)
+  key = {"config": {"seed": 0, "noise": (0.002, 0.005)}, "damages": ["lost:1"]}
+  assert ctx.kept("phase", key) is None
+  ctx.keep("phase", key, {"part": {"rate": np.float32(0.25)}, "seconds": 3.0})
+  assert ctx.kept("phase", key) == {"part": {"rate": 0.25}, "seconds": 3.0}
+  assert ctx.kept("phase", {**key, "damages": ["lost:2"]}) is None  # another run's phase
+  (tmp_path / ck.FOLDER / "phase.json").write_text("{not json")
+  assert ctx.kept("phase", key) is None  # unreadable: the phase runs again
+  assert RunContext(out=tmp_path / "other", primary=False).keep("phase", key, {}) is None
+  assert not (tmp_path / "other").exists()  # only the primary process writes
 
 
 @pytest.mark.slow
