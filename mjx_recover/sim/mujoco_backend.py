@@ -9,6 +9,7 @@ compares with (the paper's fork-join cluster, done today). Host-side and sequent
 
 from __future__ import annotations
 
+import atexit
 import copy
 import os
 from typing import Callable, Optional
@@ -111,29 +112,68 @@ def scenario_model(base: mujoco.MjModel, fields: dict) -> mujoco.MjModel:
   return m
 
 
-# Per-process state of a pool worker: the robot's model and the episode settings.
+# Per-process state of a pool worker: the robot it simulates (one at a time), its layout,
+# and the model of the scenario it ran last.
 _WORKER: dict = {}
 
 
-def _init_worker(xml: str, controller: ctl.ControllerConfig, episode: EpisodeConfig):
+def _init_worker():
   import signal
   signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (it checkpoints)
-  from mjx_recover.sim.robot import load_robot
-  robot = load_robot(xml)
-  _WORKER.update(model=robot.mj_model, layout=Layout.of(robot), controller=controller,
-                 episode=episode, models={})
+  _WORKER.update(robot=None, models={})
 
 
 def _run_block(task) -> list[Trajectory]:
   """Episodes of a block of genomes on one scenario, inside a pool worker."""
-  key, fields, qpos, mask, genomes, record_touch = task
+  robot_key, xml, controller, episode, key, fields, qpos, mask, genomes, record_touch = task
   w = _WORKER
+  if w["robot"] is None or w["robot"][0] != robot_key:
+    from mjx_recover.sim.robot import load_robot
+    robot = load_robot(xml)
+    w.update(robot=(robot_key, robot.mj_model, Layout.of(robot)), models={})
+  _, model, layout = w["robot"]
   if key not in w["models"]:
-    m = scenario_model(w["model"], fields)
+    m = scenario_model(model, fields)
     w["models"] = {key: (m, mujoco.MjData(m))}  # one scenario at a time is enough
   m, d = w["models"][key]
-  return [rollout(m, g, layout=w["layout"], controller=w["controller"], episode=w["episode"],
+  return [rollout(m, g, layout=layout, controller=controller, episode=episode,
                   touch_mask=mask, record_touch=record_touch, data=d, qpos=qpos) for g in genomes]
+
+
+# This process's worker pools, by size. Starting a worker imports MuJoCo and JAX (seconds
+# on a small CPU), so a pool is started once and serves every :class:`Pool` of that size
+# (the next experiment's, the next test's); it ends when the process does.
+_POOLS: dict = {}
+
+
+def _shared_pool(processes: int):
+  import multiprocessing as mp
+  import signal
+  import threading
+  pool = _POOLS.get(processes)
+  if pool is None:
+    # The workers start with SIGINT ignored (an ignored signal stays ignored through exec,
+    # and Python keeps it so), so a Ctrl-C while they import reaches only this process.
+    # Here it is ignored only while the processes are launched (well under a second).
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+      pool = _POOLS[processes] = mp.get_context("spawn").Pool(processes, initializer=_init_worker)
+    finally:
+      if main:
+        signal.signal(signal.SIGINT, previous)
+  return pool
+
+
+def end_pools() -> None:
+  """Ends this process's worker pools (at exit, or to give their memory back sooner)."""
+  while _POOLS:
+    _, pool = _POOLS.popitem()
+    pool.terminate()
+    pool.join()
+
+
+atexit.register(end_pools)
 
 
 class Pool:
@@ -143,26 +183,22 @@ class Pool:
   same ``(S, ..., G)`` genomes as the MJX evaluator and returns the same
   :class:`Trajectory` with the same axes: the GA does not know which engine ran.
   Workers are started with ``spawn`` (JAX's threads do not survive ``fork``), so a
-  script that uses it needs the usual ``if __name__ == "__main__":`` guard.
+  script that uses it needs the usual ``if __name__ == "__main__":`` guard. The worker
+  processes are this process's pool of that size, shared with every other ``Pool``
+  (each task names its robot and settings); :meth:`close` leaves them running.
   """
 
   def __init__(self, xml: str, controller: ctl.ControllerConfig, episode: EpisodeConfig,
                processes: Optional[int] = None):
-    import multiprocessing as mp
-    import signal
-    import threading
+    import hashlib
+    import json
+    from mjx_recover.sim.robot import load_robot
     self.processes = processes or os.cpu_count() or 1
-    # The workers start with SIGINT ignored (an ignored signal stays ignored through exec,
-    # and Python keeps it so), so a Ctrl-C while they import reaches only this process.
-    # Here it is ignored only while the processes are launched (well under a second).
-    main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-    try:
-      self._pool = mp.get_context("spawn").Pool(
-          self.processes, initializer=_init_worker, initargs=(str(xml), controller, episode))
-    finally:
-      if main:
-        signal.signal(signal.SIGINT, previous)
+    self._settings = (str(xml), controller, episode)
+    # The robot as its files are now: a worker that holds another loads it again.
+    fingerprint = json.dumps(load_robot(xml).fingerprint(), sort_keys=True, default=str)
+    self._robot_key = hashlib.sha256(f"{xml}\n{fingerprint}".encode()).hexdigest()
+    self._pool = _shared_pool(self.processes)
 
   def rollouts(self, scenarios, genomes: np.ndarray, record_touch: bool = False) -> Trajectory:
     genomes = np.asarray(genomes, np.float64)
@@ -179,15 +215,15 @@ class Pool:
       f_i = {k: v[i] for k, v in fields.items()}
       key = hash(b"".join(v.tobytes() for v in f_i.values()) + qpos[i].tobytes() + masks[i].tobytes())
       for j in range(0, n, block):
-        tasks.append((key, f_i, qpos[i], masks[i], flat[i, j:j + block], record_touch))
+        tasks.append((self._robot_key, *self._settings, key, f_i, qpos[i], masks[i], flat[i, j:j + block],
+                      record_touch))
     trajs = [t for block_out in self._pool.map(_run_block, tasks) for t in block_out]
     stacked = Trajectory(*(None if trajs[0][k] is None else np.stack([t[k] for t in trajs])
                            for k in range(len(Trajectory._fields))))
     return Trajectory(*(None if a is None else a.reshape((s,) + batch + a.shape[1:]) for a in stacked))
 
   def close(self):
-    self._pool.terminate()
-    self._pool.join()
+    """Nothing to free: the worker processes stay for the next ``Pool`` (:func:`end_pools`)."""
 
   def __enter__(self):
     return self
