@@ -14,7 +14,9 @@ from mjx_recover.sim.robot import load_robot
 def simulate(robot, cfg):
   ev = evaluators.Evaluator(robot, cfg, "distance_x")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
-  x = np.random.default_rng(3).uniform(-1, 1, (1, 4, 32)).astype(np.float32)
+  # (1, 3): the shape the session's evaluator simulates (tests/evolution), so that the
+  # stored program's compilation may come from the persistent cache
+  x = np.random.default_rng(3).uniform(-1, 1, (1, 3, 32)).astype(np.float32)
   return ev.simulate(sc, x)
 
 
