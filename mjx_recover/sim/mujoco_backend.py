@@ -159,18 +159,40 @@ def _shared_pool(processes: int):
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
       pool = _POOLS[processes] = mp.get_context("spawn").Pool(processes, initializer=_init_worker)
+      _ANSWERED.discard(processes)
     finally:
       if main:
         signal.signal(signal.SIGINT, previous)
   return pool
 
 
+def _end(processes: int, stuck: bool = False) -> None:
+  pool = _POOLS.pop(processes, None)
+  if pool is None:
+    return
+  if stuck:
+    # terminate() first takes the task queue's lock, which a stuck pool's dead worker
+    # took with it: give it back (a multiprocessing Lock may be released by anyone).
+    try:
+      pool._inqueue._rlock.release()
+    except (AttributeError, ValueError):
+      pass
+  pool.terminate()
+  pool.join()
+
+
 def end_pools() -> None:
   """Ends this process's worker pools (at exit, or to give their memory back sooner)."""
-  while _POOLS:
-    _, pool = _POOLS.popitem()
-    pool.terminate()
-    pool.join()
+  for processes in list(_POOLS):
+    _end(processes)
+
+
+# C MuJoCo runs this model at tens of thousands of physics steps a second a core; a map
+# that has not answered at this rate (plus a minute) has lost a task.
+SLOWEST_STEPS_PER_S = 2_000
+MAP_TIMEOUT_FLOOR_S = 60.0
+POOL_START_S = 120.0  # more for a pool's first answer: its workers import MuJoCo and JAX
+_ANSWERED: set = set()  # the sizes whose current pool has answered a map
 
 
 atexit.register(end_pools)
@@ -196,7 +218,9 @@ class Pool:
     self.processes = processes or os.cpu_count() or 1
     self._settings = (str(xml), controller, episode)
     # The robot as its files are now: a worker that holds another loads it again.
-    fingerprint = json.dumps(load_robot(xml).fingerprint(), sort_keys=True, default=str)
+    robot = load_robot(xml)
+    fingerprint = json.dumps(robot.fingerprint(), sort_keys=True, default=str)
+    self._steps = episode.physics_steps(robot.timestep)
     self._robot_key = hashlib.sha256(f"{xml}\n{fingerprint}".encode()).hexdigest()
     self._pool = _shared_pool(self.processes)
 
@@ -217,10 +241,28 @@ class Pool:
       for j in range(0, n, block):
         tasks.append((self._robot_key, *self._settings, key, f_i, qpos[i], masks[i], flat[i, j:j + block],
                       record_touch))
-    trajs = [t for block_out in self._pool.map(_run_block, tasks) for t in block_out]
+    trajs = [t for block_out in self._map(tasks, s * n) for t in block_out]
     stacked = Trajectory(*(None if trajs[0][k] is None else np.stack([t[k] for t in trajs])
                            for k in range(len(Trajectory._fields))))
     return Trajectory(*(None if a is None else a.reshape((s,) + batch + a.shape[1:]) for a in stacked))
+
+  def _map(self, tasks: list, episodes: int) -> list:
+    """``_run_block`` of every task on the workers. A pool that answers nothing for far
+    longer than the work needs (a lost task: a worker gone while it held the task queue)
+    is replaced and the tasks run again, once; rollouts are deterministic, so the answer
+    is the one the first pool owed."""
+    import multiprocessing as mp
+    work = MAP_TIMEOUT_FLOOR_S + episodes * self._steps / (SLOWEST_STEPS_PER_S * self.processes)
+    for attempt in range(2):
+      timeout = work + (0 if self.processes in _ANSWERED else POOL_START_S)
+      try:
+        out = self._pool.map_async(_run_block, tasks).get(timeout)
+        _ANSWERED.add(self.processes)
+        return out
+      except mp.TimeoutError:
+        _end(self.processes, stuck=True)
+        self._pool = _shared_pool(self.processes)
+    raise RuntimeError(f"the C MuJoCo worker pool returned nothing for {timeout:.0f} s, twice")
 
   def close(self):
     """Nothing to free: the worker processes stay for the next ``Pool`` (:func:`end_pools`)."""
