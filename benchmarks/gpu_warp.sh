@@ -60,7 +60,7 @@ for stage in $stages; do
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/table2.txt" | tail -22
             rm -rf "$out/table2/checkpoints" ;;
     physics) timeout ${PHYSICS_S:-300} python3 benchmarks/physics.py --settings 4/8 8/8 --cost-impls jax warp --episodes 16 \
-               --batch ${PHYSICS_BATCH:-2000} 2>&1 | grep -v "^Module\|warn_overflow\|limit reached" \
+               --batch ${PHYSICS_BATCH:-2000} ${PHYSICS_FLAGS:-} 2>&1 | grep -v "^Module\|warn_overflow\|limit reached" \
                | tee "$out/physics.txt" | tail -14 ;;
     table2c) # Table 2 on the intact gait carried in .whl/intact, stopped (SIGTERM: it checkpoints)
              # after TABLE2_S s; the folder comes back whole as table2.tgz, checkpoints too, so a
