@@ -170,15 +170,25 @@ def _end(processes: int, stuck: bool = False) -> None:
   pool = _POOLS.pop(processes, None)
   if pool is None:
     return
-  if stuck:
-    # terminate() first takes the task queue's lock, which a stuck pool's dead worker
-    # took with it: give it back (a multiprocessing Lock may be released by anyone).
-    try:
-      pool._inqueue._rlock.release()
-    except (AttributeError, ValueError):
-      pass
-  pool.terminate()
-  pool.join()
+  if not stuck:
+    pool.terminate()
+    pool.join()
+    return
+  # terminate() first takes the task queue's lock, which a stuck pool's dead worker took
+  # with it: give it back (a multiprocessing Lock may be released by anyone). It then
+  # drains the queue, which a worker killed mid-read can leave torn: the workers are then
+  # killed here instead.
+  workers = list(getattr(pool, "_pool", []))
+  try:
+    pool._inqueue._rlock.release()
+  except (AttributeError, ValueError):
+    pass
+  try:
+    pool.terminate()
+    pool.join()
+  except Exception:  # noqa: BLE001 - a torn queue: the pool is dropped, its workers killed
+    for worker in workers:
+      worker.kill()
 
 
 def end_pools() -> None:
