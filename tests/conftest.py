@@ -27,7 +27,10 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from mjx_recover.config import Config  # noqa: E402
 from mjx_recover.evolution import evaluators  # noqa: E402
+from mjx_recover.sim import mujoco_backend  # noqa: E402
 from mjx_recover.sim.robot import load_robot  # noqa: E402
+
+mujoco_backend.keep_pools()  # one C MuJoCo pool per test worker, as one per CLI run
 
 # 2 s episodes (100 control steps, one per sample), 8 genomes, 4 generations in chunks of 2.
 TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2)

@@ -25,6 +25,7 @@ from mjx_recover.experiments import intact as intact_gait
 from mjx_recover.experiments import videos
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.sim import damage as dmg
+from mjx_recover.sim import mujoco_backend
 from mjx_recover.sim.backends import resolve_backend
 from mjx_recover.sim.robot import RobotError, load_robot
 from mjx_recover.sim.rollout import EpisodeError
@@ -103,6 +104,7 @@ def _main(args, stop: StopRequest, procs: Processes, where: dict) -> int:
   out = _results_folder(args, spec)
   where["out"] = str(out)
   cache = setup_compilation_cache(not args.no_compile_cache)
+  mujoco_backend.keep_pools()  # one pool for every phase of the run
   print(device_line())
   print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))

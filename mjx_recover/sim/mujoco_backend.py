@@ -141,9 +141,19 @@ def _run_block(task) -> list[Trajectory]:
 
 
 # This process's worker pools, by size. Starting a worker imports MuJoCo and JAX (seconds
-# on a small CPU), so a pool is started once and serves every :class:`Pool` of that size
-# (the next experiment's, the next test's); it ends when the process does.
+# on a small CPU), so a pool serves every :class:`Pool` of that size open at once and,
+# after :func:`keep_pools`, every later one too (the next experiment's, the next test's)
+# until the process ends. Without it a pool ends with its last user, as an idle worker
+# holds a few hundred MB (a notebook on a many-core machine would keep gigabytes).
 _POOLS: dict = {}
+_USERS: dict = {}  # size -> open Pool objects using it
+_KEEP = [False]
+
+
+def keep_pools(keep: bool = True) -> None:
+  """Keep worker pools running between experiments until the process ends (the command
+  line and the test suite do; :func:`end_pools` ends them sooner)."""
+  _KEEP[0] = keep
 
 
 def _shared_pool(processes: int):
@@ -217,7 +227,7 @@ class Pool:
   Workers are started with ``spawn`` (JAX's threads do not survive ``fork``), so a
   script that uses it needs the usual ``if __name__ == "__main__":`` guard. The worker
   processes are this process's pool of that size, shared with every other ``Pool``
-  (each task names its robot and settings); :meth:`close` leaves them running.
+  (each task names its robot and settings; see :func:`keep_pools`).
   """
 
   def __init__(self, xml: str, controller: ctl.ControllerConfig, episode: EpisodeConfig,
@@ -233,6 +243,8 @@ class Pool:
     self._steps = episode.physics_steps(robot.timestep)
     self._robot_key = hashlib.sha256(f"{xml}\n{fingerprint}".encode()).hexdigest()
     self._pool = _shared_pool(self.processes)
+    _USERS[self.processes] = _USERS.get(self.processes, 0) + 1
+    self._open = True
 
   def rollouts(self, scenarios, genomes: np.ndarray, record_touch: bool = False) -> Trajectory:
     genomes = np.asarray(genomes, np.float64)
@@ -275,7 +287,14 @@ class Pool:
     raise RuntimeError(f"the C MuJoCo worker pool returned nothing for {timeout:.0f} s, twice")
 
   def close(self):
-    """Nothing to free: the worker processes stay for the next ``Pool`` (:func:`end_pools`)."""
+    """Ends the worker processes if no other ``Pool`` uses them and they are not kept
+    (:func:`keep_pools`)."""
+    if not self._open:
+      return
+    self._open = False
+    _USERS[self.processes] -= 1
+    if _USERS[self.processes] == 0 and not _KEEP[0]:
+      _end(self.processes)
 
   def __enter__(self):
     return self

@@ -21,7 +21,9 @@ def test_a_pool_whose_worker_died_holding_the_task_queue_is_replaced(robot, monk
   genomes = np.random.default_rng(0).uniform(-1, 1, (1, 2, 32))
   pool = mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes=1)
   first = pool.rollouts(sc, genomes)
-  assert mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes=1)._pool is pool._pool  # shared
+  other = mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes=1)
+  assert other._pool is pool._pool  # shared
+  other.close()
   stuck = pool._pool
   time.sleep(0.5)  # the worker is back waiting on the queue
   os.kill(stuck._pool[0].pid, signal.SIGKILL)
@@ -42,3 +44,17 @@ def test_a_pool_whose_worker_died_holding_the_task_queue_is_replaced(robot, monk
     if a is not None:
       np.testing.assert_array_equal(a, b)
   assert np.abs(first.xy[0, 0] - first.xy[0, 1]).max() > 1e-3  # two genomes, two gaits
+  pool.close()
+
+
+def test_unless_kept_a_pool_ends_with_its_last_user(robot, monkeypatch):
+  monkeypatch.setattr(mb, "_KEEP", [False])  # a notebook's default; the CLI and tests keep them
+  cfg = Config(episode_seconds=2.0)
+  a, b = (mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes=1) for _ in range(2))
+  assert a._pool is b._pool
+  workers = list(a._pool._pool)
+  a.close()
+  a.close()  # a second close changes nothing
+  assert mb._POOLS[1] is b._pool and all(w.is_alive() for w in workers)
+  b.close()
+  assert 1 not in mb._POOLS and not any(w.is_alive() for w in workers)
