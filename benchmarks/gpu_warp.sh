@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait intact table2 table2c physics closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait intact table2 table2c physics methods closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -70,6 +70,11 @@ for stage in $stages; do
             timeout ${TABLE2_S:-480} python3 -m mjx_recover.run $what 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" \
               | tee "$out/table2.txt" | tail -40
             tar czf "$out/table2.tgz" -C /tmp table2 ;;
+    methods) # Table 2 by CMA-ES (--recovery cmaes, the GA's evaluations per run) on the gait carried in .whl/intact
+             timeout ${METHODS_S:-580} python3 -m mjx_recover.run --experiment table2 --recovery cmaes --backend mjx-warp \
+               --intact .whl/intact --out "$out/table2_cmaes" 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" \
+               | tee "$out/table2_cmaes.txt" | tail -22
+             rm -rf "$out/table2_cmaes/checkpoints" ;;
     closed) mkdir -p /tmp/q8 && cp .whl/q8/* /tmp/q8/  # the gait's summary names /tmp/q8/quadruped.xml
             what=${CLOSED:+--experiment closed-loop --damage $CLOSED}
             timeout ${CLOSED_S:-580} python3 -m mjx_recover.run ${what:---experiment closed-loop-table} \

@@ -7,7 +7,7 @@ import argparse
 import dataclasses
 import pathlib
 
-from mjx_recover.config import CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_STARTS, RECOVERY_INITS, Config
+from mjx_recover.config import CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_STARTS, RECOVERY_INITS, RECOVERY_METHODS, Config
 from mjx_recover.config.spec import RunSpec
 from mjx_recover.experiments import CLOSED_LOOPS, EXPERIMENTS
 from mjx_recover.sim.backends import BACKENDS
@@ -22,7 +22,7 @@ FLAGS = {
     "xml": "config.xml", "seed": "config.seed", "population": "config.population",
     "generations": "config.generations", "runs": "config.runs", "recovery_runs": "config.recovery_runs",
     "episode_seconds": "config.episode_seconds", "chunk": "config.chunk",
-    "recovery_init": "config.recovery_init", "upright": "config.upright", "backend": "config.backend",
+    "recovery_init": "config.recovery_init", "recovery": "config.recovery_method", "upright": "config.upright", "backend": "config.backend",
     "processes": "config.processes", "starts": "config.starts", "start_noise": "config.start_noise_deg",
     "resample_starts": "config.resample_starts", "lock_noise": "config.lock_noise_deg",
     "fault_time": "config.faults.fault_time", "intact_episodes": "config.faults.intact_episodes",
@@ -78,8 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
        metavar="DIR")
   flag(exp, "--damage", "for recover, upper-bound and closed-loop: e.g. 5, knee_front_left, limp:3,weak:2:0.5, "
                         "locked:4:20")
+  flag(exp, "--recovery", "the search of each damaged body (recovery and upper bound): the paper's GA, or "
+                          "CMA-ES with the GA's evaluations per run", choices=RECOVERY_METHODS)
   flag(exp, "--recovery-init", "recovery starts from a random population (the paper), one seeded with the "
-                               "intact genome, or the repertoire's best elites for each damage (needs --repertoire)",
+                               "intact genome, or the repertoire's best elites for each damage (needs --repertoire); with "
+                               "--recovery cmaes, each run's initial mean",
        choices=RECOVERY_INITS)
   flag(exp, "--repertoire", "an earlier repertoire folder (its repertoire.npz), for --recovery-init repertoire",
        metavar="DIR")

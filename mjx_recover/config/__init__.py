@@ -22,6 +22,9 @@ from mjx_recover.config.parts import (DetectionConfig, DiagnosisConfig, FaultTri
                                       RepertoireConfig, SensorNoise)
 
 RECOVERY_INITS = ("random", "intact", "repertoire")
+# The search of a damaged body (recovery, upper bound): the paper's GA, or CMA-ES with the
+# GA's evaluations per run (mjx_recover.evolution.evolve.evolve_cmaes).
+RECOVERY_METHODS = ("ga", "cmaes")
 
 # --quick's repertoire: 128 genomes x (1 + 10) iterations instead of 1,024 x 101.
 QUICK_REPERTOIRE = RepertoireConfig(batch=128, iterations=10)
@@ -66,6 +69,7 @@ class Config:
   # "random" (the paper), "intact" (seeded with the intact genome) or "repertoire" (seeded with
   # the repertoire's best elites for each damage: mjx_recover.repertoire)
   recovery_init: str = "random"
+  recovery_method: str = "ga"  # one of RECOVERY_METHODS
   # recovery fitness: an upside-down sample costs at least what standing still would
   # (fitness.trajectory_error); off, as in the paper
   upright: bool = False
@@ -126,6 +130,10 @@ class Config:
       raise ValueError("crossover_rate and mutation_rate must lie in [0, 1]")
     if self.recovery_init not in RECOVERY_INITS:
       raise ValueError(f"recovery_init must be one of {RECOVERY_INITS}, got {self.recovery_init!r}")
+    if self.recovery_method not in RECOVERY_METHODS:
+      raise ValueError(f"recovery_method must be one of {RECOVERY_METHODS}, got {self.recovery_method!r}")
+    if self.recovery_method == "cmaes" and self.resample_starts:
+      raise ValueError("recovery_method cmaes scores each sample once: resample_starts is the GA's")
     if self.processes < 0:
       raise ValueError(f"processes must be 0 (one per core) or more, got {self.processes}")
     if self.backend not in BACKENDS:

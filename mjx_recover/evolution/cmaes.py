@@ -65,10 +65,12 @@ class CMAState(NamedTuple):
   key: jax.Array
 
 
-def init(key: jax.Array, p: CMAParams) -> CMAState:
-  """A run whose mean is uniform in the genome range (as the GA's initial genomes are)."""
+def init(key: jax.Array, p: CMAParams, mean: Optional[jax.Array] = None) -> CMAState:
+  """A run whose mean is ``mean`` (n,), or uniform in the genome range (as the GA's
+  initial genomes are)."""
   k_mean, k_next = jax.random.split(key)
-  mean = jax.random.uniform(k_mean, (p.n,), minval=p.low, maxval=p.high)
+  uniform = jax.random.uniform(k_mean, (p.n,), minval=p.low, maxval=p.high)
+  mean = uniform if mean is None else jnp.asarray(mean, jnp.float32)
   return CMAState(mean=mean, sigma=jnp.float32(p.sigma0), cov=jnp.eye(p.n), path_c=jnp.zeros(p.n),
                   path_s=jnp.zeros(p.n), generation=jnp.int32(0), best=mean,
                   best_fitness=jnp.float32(-jnp.inf), key=k_next)

@@ -1,4 +1,4 @@
-"""The host-side evolution loop over stacked GA runs, with checkpoints.
+"""The host-side evolution loops over stacked GA (or CMA-ES) runs, with checkpoints.
 
 Every experiment evolves a stack of independent GA runs. Its arrays have leading axes
 ``(S, R)``: S damage scenarios (1 for the intact gait) and R independent runs, each with
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_recover.sim import damage as dmg
-from mjx_recover.evolution import ga
+from mjx_recover.evolution import cmaes, ga
 from mjx_recover.evolution.ga import Stats
 from mjx_recover.config import Config
 
@@ -210,3 +210,194 @@ def evolve(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_gen
                       run_s=run_s, env_steps=env_steps, resumed_from=0 if restored is None else restored.generation)
 
 
+
+
+# CMA-ES's initial step size, in genome units (the genome range is [-1, 1]).
+CMAES_SIGMA0 = 0.5
+
+
+def cmaes_params(cfg: Config) -> cmaes.CMAParams:
+  """CMA-ES that scores what the GA scores each generation: lambda = its offspring."""
+  return cmaes.CMAParams(n=cfg.ga.genome_size, lam=cfg.ga.offspring, low=cfg.ga.init_low,
+                         high=cfg.ga.init_high, sigma0=CMAES_SIGMA0)
+
+
+def cmaes_generations(cfg: Config) -> int:
+  """CMA-ES generations with the GA's evaluations per run: its initial population, then
+  its offspring in each of ``cfg.generations`` (the paper's 50 + 300 x 25 = 302 x 25)."""
+  return cfg.generations + -(-cfg.population // cfg.ga.offspring)
+
+
+def _cmaes_snapshot(generation, states, history, env_steps, baseline, generations):
+  from mjx_recover.storage.checkpoint import CMASnapshot
+  hist = {}
+  for k, name in zip(Stats._fields, ("best", "mean_fitness", "diverged")):
+    h = np.concatenate([getattr(x, k) for x in history])
+    hist[name] = np.concatenate([h, np.zeros((generations - len(h),) + h.shape[1:], h.dtype)])
+  return CMASnapshot(generation=generation, mean=states.mean, sigma=states.sigma, cov=states.cov,
+                     path_c=states.path_c, path_s=states.path_s, best_genome=states.best,
+                     best_fitness=states.best_fitness, key_data=jax.random.key_data(states.key),
+                     env_steps=env_steps, baseline=baseline, **hist)
+
+
+def _cmaes_like(p: cmaes.CMAParams, keys: jax.Array, baseline, generations: int):
+  """The shapes and dtypes of a checkpoint of this CMA-ES."""
+  from mjx_recover.storage.checkpoint import CMASnapshot
+  s, r = keys.shape
+  f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+  return CMASnapshot(generation=0, mean=f32(s, r, p.n), sigma=f32(s, r), cov=f32(s, r, p.n, p.n),
+                     path_c=f32(s, r, p.n), path_s=f32(s, r, p.n), best_genome=f32(s, r, p.n),
+                     best_fitness=f32(s, r), key_data=jax.eval_shape(jax.random.key_data, keys),
+                     best=f32(generations, s, r), mean_fitness=f32(generations, s, r),
+                     diverged=jax.ShapeDtypeStruct((generations, s, r), jnp.int32), env_steps=0,
+                     baseline=None if baseline is None else f32(*baseline.shape))
+
+
+def _cmaes_state(snap) -> cmaes.CMAState:
+  """The runs' states from a checkpoint; each run's own generation count is the snapshot's."""
+  s = jnp.asarray
+  return cmaes.CMAState(mean=s(snap.mean), sigma=s(snap.sigma), cov=s(snap.cov), path_c=s(snap.path_c),
+                        path_s=s(snap.path_s), generation=jnp.full(np.shape(snap.sigma), snap.generation, jnp.int32),
+                        best=s(snap.best_genome), best_fitness=s(snap.best_fitness),
+                        key=jax.random.wrap_key_data(s(snap.key_data)))
+
+
+def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, means=None,
+                 progress: Optional[Callable[[Progress], None]] = None, checkpoints=None,
+                 should_stop: Optional[Callable[[], bool]] = None) -> EvolveResult:
+  """CMA-ES (:mod:`mjx_recover.evolution.cmaes`) for every (scenario, run), with the
+  GA's evaluations per run (:func:`cmaes_params`, :func:`cmaes_generations`); host-side
+  driver with :func:`evolve`'s progress, checkpoints and stop.
+
+  On MJX a chunk of generations is one program (``lax.scan`` of ask, rollouts, tell); on
+  the C MuJoCo pool the rollouts of each generation run between two small programs.
+
+  Args:
+    means: (S, R, G) each run's initial mean (None: uniform in the genome range).
+    The others as :func:`evolve`'s.
+
+  Returns:
+    An :class:`EvolveResult` whose ``states`` hold the best genome of every run as a
+    population of one (so :func:`ga.best_of` reads both), ``history.best`` the best
+    fitness so far after each generation and ``initial_fitness`` (S, R, 1) the first
+    generation's best.
+  """
+  cfg = ev.cfg
+  p, generations = cmaes_params(cfg), cmaes_generations(cfg)
+  sc = ev.place(jax.tree.map(jnp.asarray, scenarios))
+  base = None if baseline is None else ev.place(jnp.asarray(baseline, jnp.float32))
+  keys = ev.place(keys)
+  s, r = keys.shape
+  length = chunk_length(generations, cfg.chunk)
+  per_gen_steps = s * r * cfg.starts * p.lam * ev.physics_steps
+  vmap2 = lambda fn: jax.vmap(jax.vmap(fn))  # noqa: E731
+  ask_all = vmap2(lambda st: cmaes.ask(st, p))
+  tell_all = vmap2(lambda st, x, f: cmaes.tell(st, x, f, p))
+
+  def told(states, x, f):
+    f = ga.sanitize(f)
+    finite = jnp.isfinite(f)
+    mean = jnp.sum(jnp.where(finite, f, 0.0), -1) / jnp.maximum(jnp.sum(finite, -1), 1)
+    states = tell_all(states, x, f)
+    return states, Stats(best=states.best_fitness, mean=mean, diverged=jnp.sum(~finite, -1).astype(jnp.int32))
+
+  if ev.backend == "mujoco":  # host rollouts between two programs
+    ask_j, told_j = jax.jit(ask_all), jax.jit(told)
+
+    def advance(states, n):
+      stats = []
+      for _ in range(n):
+        x, states = ask_j(states)
+        states, st = told_j(states, x, jnp.asarray(ev._fitness(sc, base, x), jnp.float32))
+        stats.append(jax.tree.map(np.asarray, st))
+      return states, Stats(*(np.stack([getattr(t, k) for t in stats]) for k in Stats._fields))
+  else:
+    def chunk(states, sc, base, length):
+      def generation(st, _):
+        x, st = ask_all(st)
+        return told(st, x, ev._fitness(sc, base, x))
+      return jax.lax.scan(generation, states, None, length=length)
+
+    out = {} if ev.replicated is None else {"out_shardings": ev.replicated}
+    chunk_j = jax.jit(chunk, static_argnames=("length",), donate_argnums=(0,), **out)
+
+    def advance(states, n):
+      states, st = ev.compiled(chunk_j, states, sc, base, length=n)(states, sc, base)
+      return states, jax.tree.map(np.asarray, st)
+
+  restored = None
+  if checkpoints is not None:
+    like = _cmaes_like(p, keys, base, generations)
+    restored = checkpoints.latest(like, sharding=ev.replicated)
+    if restored is not None and restored.generation % length:
+      raise ValueError(f"checkpoint at generation {restored.generation} does not fall on a chunk "
+                       f"boundary of {length}; resume with the chunk it was written with")
+  t_run = time.perf_counter()
+  if restored is None:
+    init = (lambda k, m: cmaes.init(k, p, m)) if means is not None else (lambda k, m: cmaes.init(k, p))
+    states = jax.jit(vmap2(init))(keys, None if means is None else ev.place(jnp.asarray(means, jnp.float32)))
+    history, env_steps, done = [], 0, 0
+  else:
+    if base is not None and not np.array_equal(np.asarray(restored.baseline), np.asarray(base)):
+      from mjx_recover.storage.checkpoint import CheckpointError
+      raise CheckpointError(f"the checkpoint in {checkpoints.path} was evolved against another intact "
+                            "baseline trajectory than this run's")
+    states, done, env_steps = ev.place(_cmaes_state(restored)), restored.generation, restored.env_steps
+    history = [Stats(*(np.asarray(getattr(restored, k))[:done] for k in ("best", "mean_fitness", "diverged")))]
+  compile_before = ev.compile_s
+  saved_at = done
+  while done < generations:
+    if should_stop is not None and should_stop():
+      if checkpoints is not None and saved_at != done:
+        checkpoints.save(_cmaes_snapshot(done, states, history, env_steps, base, generations))
+      raise Interrupted(done if checkpoints is not None else 0, generations)
+    t = time.perf_counter()
+    states, stats = advance(states, length)
+    history.append(stats)
+    done += length
+    env_steps += per_gen_steps * length
+    if checkpoints is not None and (done - saved_at >= checkpoints.every or done == generations):
+      checkpoints.save(_cmaes_snapshot(done, states, history, env_steps, base, generations))
+      saved_at = done
+    if progress is not None:
+      dt = time.perf_counter() - t
+      progress(Progress(generation=done, generations=generations, best=float(np.max(stats.best[-1])),
+                        mean=float(np.mean(stats.mean[-1])), steps_per_s=per_gen_steps * length / dt,
+                        diverged=int(stats.diverged.sum()), fitness=ev.kind))
+  compile_s = ev.compile_s - compile_before
+  run_s = time.perf_counter() - t_run - compile_s
+  hist = Stats(*(np.concatenate([getattr(h, name) for h in history]) for name in Stats._fields))
+  best = ga.GAState(population=states.best[..., None, :], fitness=states.best_fitness[..., None], key=states.key)
+  return EvolveResult(states=best, initial_fitness=hist.best[0][..., None], history=hist, compile_s=compile_s,
+                      run_s=run_s, env_steps=env_steps, resumed_from=0 if restored is None else restored.generation)
+
+
+def damaged_generations(cfg: Config) -> int:
+  """Generations of a damaged body's search (:func:`evolve_damaged`)."""
+  return cmaes_generations(cfg) if cfg.recovery_method == "cmaes" else cfg.generations
+
+
+def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
+                   progress=None, checkpoints=None, should_stop=None, restarts=None) -> EvolveResult:
+  """A damaged body's search (recovery, upper bound) by ``cfg.recovery_method``: the
+  paper's GA (:func:`evolve`) or CMA-ES (:func:`evolve_cmaes`, each run's mean at the seed:
+  the intact genome, or the ``r % K``-th of a damage's K repertoire elites for run r)."""
+  if ev.cfg.recovery_method == "ga":
+    return evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
+                  checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
+  s, r = keys.shape
+  means = None
+  if seed_genome is not None:
+    seed = np.asarray(seed_genome, np.float32)
+    means = np.broadcast_to(seed, (s, r, seed.size)) if seed.ndim == 1 else seed[:, np.arange(r) % seed.shape[1]]
+  return evolve_cmaes(ev, scenarios, keys, baseline=baseline, means=means, progress=progress,
+                      checkpoints=checkpoints, should_stop=should_stop)
+
+
+def search_text(cfg: Config) -> str:
+  """A damaged body's search and budget in words, for tables."""
+  if cfg.recovery_method == "cmaes":
+    p = cmaes_params(cfg)
+    return (f"CMA-ES, {p.lam} samples x {cmaes_generations(cfg)} generations (the GA's "
+            f"{cfg.population + cfg.generations * cfg.ga.offspring:,} evaluations per run)")
+  return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"

@@ -75,7 +75,7 @@ class RunContext:
     config = cfg.evolution_dict()
     if cfg.starts == 1:  # the start noise is unused
       del config["starts"], config["start_noise_deg"]
-    for key, off in (("resample_starts", False), ("lock_noise_deg", 0.0)):
+    for key, off in (("resample_starts", False), ("lock_noise_deg", 0.0), ("recovery_method", "ga")):
       if config[key] == off:
         del config[key]
     return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, "robot": robot.fingerprint(), **meta},

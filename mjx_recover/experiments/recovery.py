@@ -17,7 +17,7 @@ from mjx_recover.config import Config
 from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult, evolve
+from mjx_recover.evolution.evolve import EvolveResult, damaged_generations, evolve_damaged, search_text
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
 from mjx_recover.experiments import videos
@@ -38,11 +38,11 @@ class RecoveryResult(NamedTuple):
     damages: the S scenarios.
     genomes: (S, R, G) best recovered controller of every run.
     error: (S, R) its re-simulated trajectory's error to the baseline (m; the paper's
-      fitness); the GA's own value is ``-evolve.history.best[-1]``.
+      fitness); the search's own value is ``-evolve.history.best[-1]``.
     recovered: trajectories of those controllers on their damaged bodies from the damage's
       own start, (S, R, ...).
     unadapted: the intact controller on each damaged body, (S, ...).
-    evolve: the GA's result (history best is -error).
+    evolve: the search's result (history best is -error).
     compile_s: all compilation of this experiment.
     start_distance_x: (S, R, starts) distance along +X of each recovered controller from
       every start pose the GA scored it from (:func:`mjx_recover.evolution.starts.start_poses`; the first is ``distance_x``).
@@ -71,7 +71,8 @@ class RecoveryResult(NamedTuple):
 def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=None,
             evaluator=None, unadapted: Optional[ro.Trajectory] = None, checkpoints=None,
             should_stop=None, seeds: Optional[np.ndarray] = None) -> RecoveryResult:
-  """Evolves ``cfg.recovery_runs`` recoveries for each damage, all in one program.
+  """Evolves ``cfg.recovery_runs`` recoveries for each damage, all in one program, by
+  ``cfg.recovery_method`` (the paper's GA, or CMA-ES at its evaluations).
 
   Fitness: minus the paper's summed 100-point distance to the intact baseline.
 
@@ -93,9 +94,9 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     s = len(damages)
     baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
     seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
-    res = evolve(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
-                 seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
-                 restarts=generation_starts(robot, cfg, damages))
+    res = evolve_damaged(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
+                         seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
+                         restarts=generation_starts(robot, cfg, damages))
     genomes, fitness = best_of(res.states)
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
     # ones as one more run: one program (one compilation) instead of two shapes. Every
@@ -221,7 +222,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
                  "calibration_scores": before.calibration.calibration_scores.tolist(),
                  "holdout_scores": before.calibration.holdout_scores.tolist()}
     ctx.say(report.detection_text(detection))
-    with ctx.progress(name, cfg.generations) as bar:
+    with ctx.progress(name, damaged_generations(cfg)) as bar:
       rec = recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, unadapted=before.trajectories,
                     should_stop=ctx.stop, seeds=seeds,
                     checkpoints=ctx.checkpoints("recovery", cfg, robot, damages=[d.name for d in damages]))
@@ -233,7 +234,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   if plant is not None:
     detection["plant"] = plant
   rows = table2_rows(robot, rec, intact)
-  ctx.table("table2.md", report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs, cfg.upright))
+  ctx.table("table2.md", report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs, cfg.upright,
+                                                   search_text(cfg)))
   ctx.write_text("table2.csv", report.table2_csv(rows))
   ctx.write_npz("recovery.npz", genomes=rec.genomes, error=rec.error, distance_x=rec.distance_x,
                 xy=rec.recovered.xy, start_xy=rec.recovered.start_xy, touch=rec.recovered.touch,
@@ -247,7 +249,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   return {
       "table2": rows,
       "detection": detection,
-      "recovery": {"runs": cfg.recovery_runs, "init": cfg.recovery_init, "upright": cfg.upright,
+      "recovery": {"runs": cfg.recovery_runs, "method": cfg.recovery_method, "init": cfg.recovery_init,
+                   "upright": cfg.upright,
                    "file": "recovery.npz", "resumed_from": ev_res.resumed_from,
                    "compile_s": compile_s, "run_s": ev_res.run_s, "env_steps": ev_res.env_steps,
                    "env_steps_per_s": ev_res.env_steps / ev_res.run_s, "plant_detection_s": plant_s},

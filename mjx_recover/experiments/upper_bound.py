@@ -10,7 +10,7 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult, evolve
+from mjx_recover.evolution.evolve import EvolveResult, damaged_generations, evolve_damaged, search_text
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
 from mjx_recover.experiments.context import RunContext
@@ -42,15 +42,15 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
                 checkpoints=None, should_stop=None) -> UpperBoundResult:
   """Evolves ``cfg.recovery_runs`` runs per damage for distance along +X (the intact
   gait's fitness) on the damaged body: the upper bound of any recovery's distance, which
-  the paper's trajectory-matching fitness only approaches. All scenarios in one program;
+  the paper's trajectory-matching fitness only approaches; by ``cfg.recovery_method``. All scenarios in one program;
   its own key stream (2), so it shares no random numbers with recovery (1)."""
   ev = evaluator or make_evaluator(robot, cfg, "distance_x")
   compile_before = ev.compile_s
   try:
     sc = start_scenarios(robot, cfg, damages)
-    res = evolve(ev, sc, run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2),
-                 progress=progress, checkpoints=checkpoints, should_stop=should_stop,
-                 restarts=generation_starts(robot, cfg, damages))
+    res = evolve_damaged(ev, sc, run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2),
+                         progress=progress, checkpoints=checkpoints, should_stop=should_stop,
+                         restarts=generation_starts(robot, cfg, damages))
     genomes, _ = best_of(res.states)
     own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
     distance = ev.simulate(own, genomes).displacement[..., 0]
@@ -77,12 +77,12 @@ LABEL = "upper bound"
 
 def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list) -> dict:
   """Evolves each damaged body for distance; writes upper_bound.md and its arrays."""
-  with ctx.progress(LABEL, cfg.generations) as bar:
+  with ctx.progress(LABEL, damaged_generations(cfg)) as bar:
     ub = upper_bound(robot, cfg, damages, progress=bar, should_stop=ctx.stop,
                      checkpoints=ctx.checkpoints("upper_bound", cfg, robot, damages=[d.name for d in damages]))
   rows = upper_bound_rows(robot, ub, intact.distance_x)
   ctx.table("upper_bound.md", report.upper_bound_markdown(rows, intact.distance_x, cfg.recovery_runs,
-                                                          cfg.generations, cfg.population))
+                                                          search_text(cfg)))
   ctx.write_npz("upper_bound.npz", genomes=ub.genomes, distance_x=ub.distance_x,
                 best_fitness=ub.evolve.history.best, damages=np.array([d.name for d in damages]))
   return {"upper_bound": rows,

@@ -94,6 +94,26 @@ class Snapshot(NamedTuple):
   baseline: Optional[np.ndarray]  # (S, samples, 2) for recovery, None for the intact gait
 
 
+class CMASnapshot(NamedTuple):
+  """The state of a CMA-ES recovery (:mod:`mjx_recover.evolution.cmaes`) after
+  ``generation`` generations: every run's distribution, paths and best, (S, R, ...)."""
+
+  generation: int
+  mean: np.ndarray  # (S, R, G)
+  sigma: np.ndarray  # (S, R)
+  cov: np.ndarray  # (S, R, G, G)
+  path_c: np.ndarray  # (S, R, G)
+  path_s: np.ndarray  # (S, R, G)
+  best_genome: np.ndarray  # (S, R, G)
+  best_fitness: np.ndarray  # (S, R)
+  key_data: np.ndarray  # (S, R, ...) uint32
+  best: np.ndarray  # (generations, S, R) history, zero after ``generation``
+  mean_fitness: np.ndarray
+  diverged: np.ndarray
+  env_steps: int
+  baseline: Optional[np.ndarray]  # (S, samples, 2)
+
+
 def _quiet_orbax():
   logging.getLogger("absl").setLevel(logging.ERROR)
   for name in ("orbax", "orbax.checkpoint"):
@@ -128,7 +148,7 @@ class Checkpoints:
   def steps(self) -> list[int]:
     return sorted(self.manager.all_steps())
 
-  def save(self, snap: Snapshot) -> None:
+  def save(self, snap: Snapshot | CMASnapshot) -> None:
     ocp = self.ocp
     tree = {k: np.asarray(v) for k, v in snap._asdict().items() if k not in COUNTERS and v is not None}
     counters = {"generation": snap.generation, "env_steps": int(snap.env_steps)}
@@ -137,8 +157,8 @@ class Checkpoints:
         force=True)
     self.manager.wait_until_finished()
 
-  def latest(self, like: Snapshot, sharding=None) -> Optional[Snapshot]:
-    """The newest readable checkpoint, with the shapes and dtypes of ``like``.
+  def latest(self, like: Snapshot | CMASnapshot, sharding=None) -> Optional[Snapshot | CMASnapshot]:
+    """The newest readable checkpoint, of ``like``'s type, shapes and dtypes.
 
     Newer steps that cannot be read are moved aside (:meth:`set_aside`) with one
     warning line, so that the run saves those generations again.
@@ -168,7 +188,7 @@ class Checkpoints:
       raise CheckpointError(f"no readable checkpoint in {self.path} (step {step}: {why})")
     return None
 
-  def _read(self, step: int, like: Snapshot, sharding) -> Snapshot:
+  def _read(self, step: int, like, sharding):
     """Step ``step``; raises _Unreadable with a one-line reason, CheckpointError if foreign."""
     ocp = self.ocp
     if not (self.path / str(step) / COMMIT_MARKER).exists():
@@ -195,8 +215,8 @@ class Checkpoints:
             state=ocp.args.StandardRestore(abstract)))["state"]
     except Exception as e:  # noqa: BLE001
       raise _Unreadable(_reason(e)) from None
-    return Snapshot(generation=step, env_steps=int(counters["env_steps"]),
-                    baseline=state.pop("baseline", None), **state)
+    return type(like)(**{**dict.fromkeys(like._fields), **state, "generation": step,
+                         "env_steps": int(counters["env_steps"])})
 
   def set_aside(self, steps: list[int]) -> pathlib.Path:
     """Moves these step folders into ``checkpoints/unreadable/<phase>/``; returns that folder.

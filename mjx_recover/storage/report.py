@@ -19,11 +19,13 @@ def _num(x, fmt="{:.3f}"):
   return "-" if x is None else fmt.format(x)
 
 
-def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright: bool = False) -> str:
+def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright: bool = False,
+                    search: str = "the paper's GA") -> str:
+  """Table 2 with the paper's columns beside ours; ``search`` names the recovery's search."""
   term = " (fitness with the upright term: an upside-down sample costs at least standing still)" if upright else ""
   lines = [
       f"Intact gait: {intact_distance:.3f} m along +X (paper: {paper.INTACT_DISTANCE} units). "
-      f"Recovery: {runs} runs per joint{term}; distance = the recovered controller on the damaged body; "
+      f"Recovery by {search}: {runs} runs per joint{term}; distance = the recovered controller on the damaged body; "
       f"upright = share of the 100 samples with the torso's up axis above the horizontal (mean of runs).",
       "",
       "| joint | name | segment | unadapted (m) | recovered (m) | recovery ratio | upright "
@@ -42,11 +44,11 @@ def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright
   return "\n".join(lines) + "\n"
 
 
-def upper_bound_markdown(rows: list[dict], intact_distance: float, runs: int, generations: int,
-                         population: int) -> str:
+def upper_bound_markdown(rows: list[dict], intact_distance: float, runs: int, search: str) -> str:
+  """The upper bound's table; ``search`` names the search and its budget."""
   lines = [
-      f"Each damaged body evolved for distance along +X (population {population}, {generations} "
-      f"generations, {runs} runs): the most any recovery of it could travel. Intact gait: "
+      f"Each damaged body evolved for distance along +X ({search}, {runs} runs): the most any "
+      f"recovery of it could travel. Intact gait: "
       f"{intact_distance:.3f} m.",
       "",
       "| joint | name | segment | best of runs (m) | mean of runs (m) | upper bound / intact |",

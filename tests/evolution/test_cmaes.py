@@ -1,8 +1,10 @@
-"""CMA-ES: it learns the shape of a problem, not only its direction."""
+"""CMA-ES: it learns the shape of a problem, not only its direction; its recovery driver
+stops, resumes and seeds as the GA's does."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mjx_recover.evolution import cmaes
 
@@ -38,3 +40,80 @@ def test_cmaes_samples_stay_in_the_genome_range():
   state = cmaes.init(jax.random.key(0), p)
   x, _ = cmaes.ask(state, p)
   assert x.shape == (64, 4) and float(jnp.min(x)) == -1.0 and float(jnp.max(x)) == 1.0
+
+
+class _Bowl:
+  """An evaluator whose rollout is a quadratic bowl with its top at 0.3 in every gene:
+  :func:`evolve.evolve_cmaes`'s driver without physics, on the host (the C MuJoCo
+  pool's path) or in one compiled chunk (MJX's)."""
+
+  replicated, kind, physics_steps = None, "distance_x", 1
+
+  def __init__(self, cfg, backend):
+    self.cfg, self.backend, self.compile_s = cfg, backend, 0.0
+
+  def place(self, tree):
+    return tree
+
+  def _fitness(self, scenarios, baseline, x):
+    xp = np if self.backend == "mujoco" else jnp
+    return -xp.sum((xp.asarray(x) - 0.3) ** 2, axis=-1)
+
+  def compiled(self, fn, *args, **static):
+    return fn.lower(*args, **static).compile()
+
+
+def _bowl_cmaes(backend, tmp_path=None, stop_after=None, means=None):
+  from mjx_recover.config import Config
+  from mjx_recover.evolution import evolve
+  from mjx_recover.evolution.ga import run_keys
+  from mjx_recover.storage import checkpoint as ck
+  cfg = Config(population=8, generations=6, chunk=2, recovery_method="cmaes")
+  checks = None if tmp_path is None else ck.Checkpoints(tmp_path, "recovery", {"what": "bowl"}, every=2)
+  calls = []
+
+  def should_stop():
+    calls.append(1)
+    return stop_after is not None and len(calls) > stop_after
+
+  try:
+    return evolve.evolve_cmaes(_Bowl(cfg, backend), jnp.zeros((2,)), run_keys(0, 2, 3, stream=1), means=means,
+                               checkpoints=checks, should_stop=should_stop)
+  finally:
+    if checks is not None:
+      checks.close()
+
+
+def test_cmaes_recovery_stopped_and_resumed_equals_one_uninterrupted(tmp_path):
+  """The paper's evaluations at population 8 x 6 generations: 8 CMA-ES generations of 4
+  (S=2 damages x R=3 runs). Stopped after 2 chunks (a checkpoint at generation 4) and
+  resumed, it ends bit for bit where one uninterrupted search ends."""
+  from mjx_recover.evolution.evolve import Interrupted
+  whole = _bowl_cmaes("mujoco")
+  assert whole.history.best.shape == (8, 2, 3) and whole.env_steps == 8 * 2 * 3 * 4
+  assert np.all(np.diff(whole.history.best, axis=0) >= 0)
+  with pytest.raises(Interrupted) as stopped:
+    _bowl_cmaes("mujoco", tmp_path, stop_after=2)
+  assert stopped.value.generation == 4
+  resumed = _bowl_cmaes("mujoco", tmp_path)
+  assert resumed.resumed_from == 4
+  np.testing.assert_array_equal(resumed.history.best, whole.history.best)
+  np.testing.assert_array_equal(np.asarray(resumed.states.population), np.asarray(whole.states.population))
+  assert resumed.env_steps == whole.env_steps
+
+
+def test_cmaes_recovery_in_one_compiled_chunk_follows_the_host_loop():
+  """MJX's path (ask, rollouts and tell of a chunk in one program) and the C pool's (host
+  rollouts between programs) sample and update alike: the same best fitness to float
+  rounding, from the same keys."""
+  host, chunked = _bowl_cmaes("mujoco"), _bowl_cmaes("mjx")
+  np.testing.assert_allclose(chunked.history.best, host.history.best, rtol=1e-4)
+
+
+def test_cmaes_recovery_starts_at_the_seeded_means():
+  """Seeded at the bowl's top, every run's first samples lie within a few sigma0 of it;
+  unseeded (uniform means), their best is farther away."""
+  seeded = _bowl_cmaes("mujoco", means=np.full((2, 3, 32), 0.3, np.float32))
+  unseeded = _bowl_cmaes("mujoco")
+  first, first_unseeded = seeded.initial_fitness[..., 0], unseeded.initial_fitness[..., 0]
+  assert np.all(first > first_unseeded), (first, first_unseeded)
