@@ -1,0 +1,144 @@
+"""Recovery methods side by side, at one budget, from runs already made.
+
+    python benchmarks/methods_table.py --budget "the paper's evaluations" --where "2-core CPU, C backend" \
+        --method "paper's GA=A/summary.json,B/summary.json" --method "CMA-ES=C.json" \
+        [--bound "upper bound=D/summary.json"] [--json OUT] [--markdown OUT]
+
+Each ``--method NAME=FILE,...`` names a method and the runs that measured it: results
+folders' ``summary.json`` (``table2`` rows; a ``recover`` run has one) or
+``benchmarks/recovery_methods.py`` JSON files (``rows``), on the same intact gait. The
+first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
+the joints every method covers. ``--bound`` files (``upper-bound`` summaries, or
+``recovery_methods.py --fitness distance_x`` JSON) give each body's bound: the farthest
+run of that search. The table's last column is the farthest any search (bound or method)
+took that body, and each joint where a method's best run beats the bound is listed under
+``bound_beaten``: that bound is not one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def _runs(path: str) -> tuple[float, dict]:
+  """(intact distance, {damage: row}) of one file, each row with run distances and counts."""
+  with open(path) as f:
+    raw = json.load(f)
+  if "table2" in raw or "upper_bound" in raw:  # a results folder's summary.json
+    intact = raw["intact"]["distance_x"]
+    rows = raw.get("table2") or raw["upper_bound"]
+    # The GA's initial population and offspring; CMA-ES (--recovery cmaes) scores as many.
+    p = raw["config"]["population"]
+    evaluations = p + raw["config"]["generations"] * (p - p // 2)
+    wall = raw.get("timing", {}).get("wall_s")
+  else:  # benchmarks/recovery_methods.py
+    intact, rows = raw["intact_distance_x"], raw["rows"]
+    evaluations, wall = raw["evaluations_per_run"], raw["wall_s"]
+  out = {}
+  for r in rows:
+    name = r.get("damage") or r["name"]
+    out[name] = {"runs": np.asarray(r["run_distances_x"], float), "upright": r.get("upright_fraction"),
+                 "upside_down": r.get("upside_down_runs"), "evaluations": evaluations, "wall_s": wall,
+                 "file": path}
+  return intact, out
+
+
+def _collect(specs: list[str]) -> tuple[list[str], dict, float]:
+  """Methods in order, {method: {damage: row}}, and the intact distance they share."""
+  names, table, intacts = [], {}, set()
+  for spec in specs:
+    name, _, files = spec.partition("=")
+    if not files:
+      raise SystemExit(f"error: --method/--bound wants NAME=FILE[,FILE...], got {spec!r}")
+    names.append(name)
+    table[name] = {}
+    for path in files.split(","):
+      intact, rows = _runs(path)
+      intacts.add(round(intact, 6))
+      table[name].update(rows)
+  if len(intacts) > 1:
+    raise SystemExit(f"error: the runs were made on different intact gaits ({sorted(intacts)} m)")
+  return names, table, intacts.pop()
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  ap.add_argument("--method", action="append", required=True, help="NAME=FILE[,FILE...]; the first is the reproduction")
+  ap.add_argument("--bound", action="append", default=[], help="NAME=FILE[,FILE...] of a search for distance")
+  ap.add_argument("--budget", required=True, help="the budget in words, e.g. \"the paper's evaluations\"")
+  ap.add_argument("--where", required=True, help="the machine and backend")
+  ap.add_argument("--json", default=None)
+  ap.add_argument("--markdown", default=None)
+  args = ap.parse_args(argv)
+
+  methods, table, intact = _collect(args.method)
+  bounds, btable, b_intact = _collect(args.bound) if args.bound else ([], {}, intact)
+  if round(b_intact, 6) != round(intact, 6):
+    raise SystemExit("error: the bound was searched on another intact gait than the methods")
+  damages = sorted(set.intersection(*(set(table[m]) for m in methods)), key=lambda d: (len(d), d))
+  rows, beaten = [], []
+  for d in damages:
+    row = {"damage": d, "methods": {}}
+    for m in methods:
+      e = table[m][d]
+      ratios = e["runs"] / intact
+      row["methods"][m] = {"ratio_mean": float(ratios.mean()), "ratio_std": float(ratios.std()),
+                           "run_ratios": ratios.round(4).tolist(), "upright_fraction": e["upright"],
+                           "upside_down_runs": e["upside_down"], "runs": int(ratios.size),
+                           "evaluations_per_run": e["evaluations"], "wall_s": e["wall_s"], "file": e["file"]}
+    bound = max((float(btable[b][d]["runs"].max()) for b in bounds if d in btable[b]), default=None)
+    best_method = max(float(table[m][d]["runs"].max()) for m in methods)
+    row["bound_ratio"] = None if bound is None else bound / intact
+    row["best_found_ratio"] = max(best_method, bound or -np.inf) / intact
+    if bound is not None and best_method > bound:
+      beaten.append(d)
+    rows.append(row)
+  means = {m: float(np.mean([r["methods"][m]["ratio_mean"] for r in rows])) for m in methods}
+  others = methods[1:] or methods
+  best = max(others, key=means.get)
+  result = {"budget": args.budget, "where": args.where, "intact_distance_x": intact, "damages": damages,
+            "rows": rows, "reproduction": {"method": methods[0], "mean_ratio": means[methods[0]]},
+            "beyond": {"method": best, "mean_ratio": means[best],
+                       "min_ratio": float(min(r["methods"][best]["ratio_mean"] for r in rows)),
+                       "upside_down_runs": int(sum(r["methods"][best]["upside_down_runs"] or 0 for r in rows))},
+            "mean_ratio": means, "bound_beaten": beaten}
+  lines = [f"Recovery methods at {args.budget} ({args.where}); intact gait {intact:.3f} m; ratio = mean "
+           "recovered distance along +X over the intact gait's, +- std over runs; upright share / runs "
+           "ended upside down.", "",
+           "| method | " + " | ".join(damages) + " | mean | evaluations per run | wall (s) |",
+           "| --- |" + " --- |" * (len(damages) + 3)]
+  for m in methods:
+    cells = []
+    for r in rows:
+      e = r["methods"][m]
+      up = "" if e["upright_fraction"] is None else f" ({100 * e['upright_fraction']:.0f} % / {e['upside_down_runs']} of {e['runs']})"
+      cells.append(f"{100 * e['ratio_mean']:.1f} +- {100 * e['ratio_std']:.1f} %{up}")
+    walls = {e["file"]: e["wall_s"] for e in (r["methods"][m] for r in rows)}  # one wall time a file
+    wall = "-" if None in walls.values() else f"{sum(walls.values()):,.0f}"
+    evaluations = sorted({r["methods"][m]["evaluations_per_run"] for r in rows})
+    lines.append(f"| {m} | " + " | ".join(cells) + f" | {100 * means[m]:.1f} % | "
+                 + ", ".join(f"{e:,}" for e in evaluations) + f" | {wall} |")
+  lines.append("| best run of any search | " + " | ".join(f"{100 * r['best_found_ratio']:.1f} %" for r in rows)
+               + " | | | |")
+  if bounds:
+    lines.append("| bound (" + ", ".join(bounds) + ") | " + " | ".join(
+        "-" if r["bound_ratio"] is None else f"{100 * r['bound_ratio']:.1f} %" for r in rows) + " | | | |")
+  if beaten:
+    lines += ["", f"Not a bound on {', '.join(beaten)}: a recovery method's run went farther."]
+  text = "\n".join(lines) + "\n"
+  print(text)
+  if args.markdown:
+    with open(args.markdown, "w") as f:
+      f.write(text)
+  if args.json:
+    with open(args.json, "w") as f:
+      json.dump(result, f, indent=1)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
