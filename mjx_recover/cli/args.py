@@ -30,11 +30,13 @@ FLAGS = {
     "lock_refinements": "config.faults.diagnosis.lock_refinements",
     "noise_encoder": "config.faults.noise.encoder_rad", "noise_position": "config.faults.noise.position_m",
     "noise_orientation": "config.faults.noise.orientation_rad", "noise_gyro": "config.faults.noise.gyro_rad_s",
-    "noise_touch": "config.faults.noise.touch_flip", "repertoire_bins": "config.repertoire.bins",
+    "noise_touch": "config.faults.noise.touch_flip", "plant_mismatch": "config.faults.mismatch",
+    "repertoire_bins": "config.repertoire.bins",
     "repertoire_batch": "config.repertoire.batch", "repertoire_iterations": "config.repertoire.iterations",
 }
 DETECT_FLAGS = ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "lock_refinements",
-                "noise_encoder", "noise_position", "noise_orientation", "noise_gyro", "noise_touch")
+                "noise_encoder", "noise_position", "noise_orientation", "noise_gyro", "noise_touch",
+                "plant_mismatch")
 REPERTOIRE_FLAGS = ("repertoire_bins", "repertoire_batch", "repertoire_iterations")
 
 
@@ -143,6 +145,10 @@ def build_parser() -> argparse.ArgumentParser:
                               ("--noise-gyro", "gyro noise SD (rad/s)", "SD"),
                               ("--noise-touch", "probability that a touch reading flips", "P")):
     flag(det, name, what, type=float, metavar=metavar)
+  flag(det, "--plant-mismatch", "the plant's parameter errors against the self-model, drawn once from the seed: "
+                                "friction and damping x (1 +- S), each mass and motor gain x (1 +- S/2), each "
+                                "encoder biased by up to S x 2 deg (0.1: '10 %'; 0: the plant is the model)",
+       type=float, metavar="S")
   rep = p.add_argument_group("behaviour repertoire (--experiment repertoire)")
   flag(rep, "--repertoire-bins", "cells per duty factor", type=int, metavar="N")
   flag(rep, "--repertoire-batch", "genomes per iteration", type=int, metavar="N")

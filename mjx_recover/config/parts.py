@@ -168,12 +168,16 @@ class FaultTrials:
     intact_episodes: intact plant episodes that calibrate the detector, and as many
       again that measure its false alarms.
     noise: the plant's sensor noise.
+    mismatch: the scale of the plant's parameter errors against the self-model (friction,
+      masses, motor gains, damping, encoder biases: :mod:`mjx_recover.faults.mismatch`),
+      drawn once from the run's seed; 0: the plant is the model plus the fault.
     diagnosis: the residual detector's and the hypothesis bank's settings.
   """
 
   fault_time: float = 1.0
   intact_episodes: int = 100
   noise: SensorNoise = dataclasses.field(default_factory=SensorNoise)
+  mismatch: float = 0.0
   diagnosis: DiagnosisConfig = dataclasses.field(default_factory=DiagnosisConfig)
 
   def __post_init__(self):
@@ -181,3 +185,5 @@ class FaultTrials:
       raise ValueError(f"fault_time must be positive, got {self.fault_time}")
     if not isinstance(self.intact_episodes, int) or self.intact_episodes < 1:
       raise ValueError(f"intact_episodes must be at least 1, got {self.intact_episodes}")
+    if not (isinstance(self.mismatch, (int, float)) and 0 <= self.mismatch < 1):
+      raise ValueError(f"plant mismatch must be a fraction in [0, 1), got {self.mismatch!r}")

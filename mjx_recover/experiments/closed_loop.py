@@ -16,6 +16,7 @@ from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.detect import diagnose
 from mjx_recover.experiments.intact import Intact
 from mjx_recover.experiments.recovery import recover
+from mjx_recover.faults import mismatch as mm
 from mjx_recover.faults import plant as pl
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import Robot
@@ -106,15 +107,18 @@ def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: lis
   ``damages`` are damage texts (``"lost:5"``, ``"locked:4:12.5"``, ``"intact"``), one per
   genome; ``poses`` (N, nq) their start poses (default the model's); a locked joint
   starts at its angle. C MuJoCo, the sensors' ``noise`` on the controller's touch input,
-  the episode of ``cfg``; distances from the true state.
+  the episode of ``cfg``, the plant's mismatch of ``cfg`` and ``seed``; distances from the
+  true state.
   """
   rng = np.random.default_rng(seed)
+  mismatch = mm.draw(robot, cfg.faults.mismatch, seed)
   out = []
   for i, (genome, text) in enumerate(zip(genomes, damages)):
     damage = dmg.parse(text, robot)
     fault = damage.faults[0] if damage.faults else None
     q0 = dmg.start_pose(robot, damage, None if poses is None else poses[i])
-    log = pl.run(robot, genome, cfg.controller, cfg.episode, fault, 0.0, noise, rng, start_qpos=q0)
+    log = pl.run(robot, genome, cfg.controller, cfg.episode, fault, 0.0, noise, rng, start_qpos=q0,
+                 mismatch=mismatch)
     x = robot.root_qpos[0]
     out.append(log.true_qpos[-1, x] - log.true_qpos[0, x])
   return np.array(out)

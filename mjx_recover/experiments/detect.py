@@ -15,9 +15,10 @@ from mjx_recover.config import Config
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.intact import Intact
 from mjx_recover.faults import diagnosis as dg
+from mjx_recover.faults import mismatch as mm
 from mjx_recover.faults import observer
-from mjx_recover.faults import residuals
 from mjx_recover.faults import plant as pl
+from mjx_recover.faults import residuals
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import rollout as ro
 from mjx_recover.sim.poses import perturbed_pose
@@ -107,7 +108,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   Each fault strikes a plant episode at ``cfg.faults.fault_time``, once with the sensors'
   noise (``cfg.faults.noise``) and once without (``levels``); ``cfg.faults.intact_episodes``
   intact episodes at the same noise level calibrate and as many measure false alarms
-  (from ``cfg.seed``): a robot calibrates its detector
+  (from ``cfg.seed``), all on one plant (with ``cfg.faults.mismatch``, one robot's
+  parameter errors: :mod:`mjx_recover.faults.mismatch`): a robot calibrates its detector
   with the sensors it has, so the noise-free faults are judged against noise-free intact
   runs (a noisy calibration would hide their residuals under the noise's share). Every
   start is randomised (hinges and torso yaw, as the paper's detector's perturbed starts,
@@ -129,11 +131,13 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   window = dg.window_steps(dcfg, dt)
   rng = np.random.default_rng(seed)
   jitter = cfg.detection
+  mismatch = mm.draw(robot, trials.mismatch, seed)
 
   def plant_run(fault, sensors):
     check_stop()
     q0 = perturbed_pose(robot, rng, jitter.joint_noise_deg, jitter.yaw_noise_deg)
-    return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0)
+    return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0,
+                  mismatch=mismatch)
 
   sensor_noise = {"noise": noise, "noise-free": pl.NOISE_FREE}
   episodes = calibration + holdout
@@ -222,7 +226,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
               "lock_slack_rad": dcfg.lock_slack_rad,
               "lock_refinements": dcfg.lock_refinements, "still_factor": dcfg.still_factor,
               "calibration_episodes": calibration, "holdout_episodes": holdout,
-              "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed}
+              "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed,
+              "mismatch": None if mismatch is None else mismatch.to_dict()}
   return DiagnosisResult(rows=rows, false_alarms=false_alarms, settings=settings,
                          calibration={_calibration_name(*key): c for key, c in cal.items()})
 

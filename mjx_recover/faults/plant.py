@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from mjx_recover.config.parts import SensorNoise
+from mjx_recover.faults.mismatch import Mismatch
 from mjx_recover.sim import controller as ctl
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import Robot
@@ -134,10 +135,12 @@ def faulty_model(robot: Robot, fault: dmg.Fault, angle_now: float) -> mujoco.MjM
 
 
 def observe(robot: Robot, body: _Body, noise: SensorNoise, controller: ctl.ControllerConfig,
-            rng: np.random.Generator) -> np.ndarray:
-  """One noisy observation (D,) of the plant's current state."""
+            rng: np.random.Generator, encoder_bias: np.ndarray | float = 0.0) -> np.ndarray:
+  """One noisy observation (D,) of the plant's current state (``encoder_bias``: (joints,)
+  rad added to the encoders still attached, a mismatched robot's calibration error)."""
   d = body.d
-  enc = body.encoders() + rng.normal(0, noise.encoder_rad, robot.num_joints)
+  bias = np.where(body.joint_qpos >= 0, encoder_bias, 0.0)
+  enc = body.encoders() + bias + rng.normal(0, noise.encoder_rad, robot.num_joints)
   pos = d.qpos[body.root_qpos:body.root_qpos + 3] + rng.normal(0, noise.position_m, 3)
   quat = np.empty(4)
   mujoco.mju_mulQuat(quat, d.qpos[body.root_qpos + 3:body.root_qpos + 7],
@@ -159,7 +162,7 @@ def _small_rotation(rotvec: np.ndarray) -> np.ndarray:
 
 def run(robot: Robot, genome: np.ndarray, controller: ctl.ControllerConfig, episode: EpisodeConfig,
         fault: dmg.Fault | None, fault_time: float, noise: SensorNoise, rng: np.random.Generator,
-        start_qpos: np.ndarray | None = None) -> PlantLog:
+        start_qpos: np.ndarray | None = None, mismatch: Mismatch | None = None) -> PlantLog:
   """One closed-loop episode on the plant; the fault (if any) strikes at ``fault_time``.
 
   Args:
@@ -169,11 +172,15 @@ def run(robot: Robot, genome: np.ndarray, controller: ctl.ControllerConfig, epis
     noise: the sensors' noise.
     rng: draws the sensor noise.
     start_qpos: (nq,) initial pose of the intact model (default its qpos0).
+    mismatch: the robot's errors against the self-model (None: the plant is the model),
+      applied to the intact and the broken model alike.
   """
   steps = episode.control_steps(robot.timestep)
   dt = episode.control_dt(robot.timestep)
   fault_step = steps + 1 if fault is None else int(round(fault_time / dt))
-  body = _Body(robot, robot.mj_model)
+  own = (lambda model: model) if mismatch is None else mismatch.apply
+  body = _Body(robot, own(robot.mj_model))
+  bias = 0.0 if mismatch is None else mismatch.encoder_bias
   if start_qpos is not None:
     body.d.qpos[:] = start_qpos
   mujoco.mj_forward(body.m, body.d)
@@ -190,10 +197,10 @@ def run(robot: Robot, genome: np.ndarray, controller: ctl.ControllerConfig, epis
   for k in range(steps + 1):
     if k == fault_step:
       angle = body.d.qpos[body.joint_qpos[fault.joint - 1]]
-      broken = _Body(robot, faulty_model(robot, fault, angle))
+      broken = _Body(robot, own(faulty_model(robot, fault, angle)))
       broken.copy_state_from(body)
       body = broken
-    o = observe(robot, body, noise, controller, rng)
+    o = observe(robot, body, noise, controller, rng, bias)
     obs.append(o)
     true_qpos.append(true_pose())
     if k == steps:
