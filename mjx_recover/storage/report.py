@@ -137,8 +137,10 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
   def delay(x):
     return "-" if x is None else f"{x:.2f}"
 
-  lines = [f"Residual fault detection and diagnosis on the plant (C MuJoCo, genuinely damaged; "
-           f"fault at {settings['fault_time_s']:g} s; {len(settings['hypotheses'])} hypotheses ranked over "
+  mismatch = settings.get("mismatch")
+  lines = [f"Residual fault detection and diagnosis on the plant (C MuJoCo, genuinely damaged"
+           + (f", parameter errors against the self-model at scale {mismatch['scale']:g}" if mismatch else "")
+           + f"; fault at {settings['fault_time_s']:g} s; {len(settings['hypotheses'])} hypotheses ranked over "
            f"{settings['window_s']:g} s after the alarm; re-synchronised every {settings['resync_every']} "
            f"control steps; alarm at {settings['margin']:g} x each component's calibration maximum of its "
            f"CUSUM" + (f" or of its {100 * settings['persist_quantile']:g}th percentile over "
