@@ -1,7 +1,7 @@
 """Recovery by CMA-ES beside the paper's GA, at the paper's evaluations per run.
 
     python benchmarks/recovery_methods.py --intact DIR --damage 3,7 [--fitness recovery]
-        [--runs 5] [--lam 25] [--generations 302] [--json OUT]
+        [--runs 5] [--lam 25] [--generations 302] [--tries K --try-generations G] [--json OUT]
 
 Each damaged body (our joint numbers) gets ``--runs`` independent CMA-ES runs of
 ``--lam`` offspring for ``--generations`` (default 25 x 302 = 7,550 evaluations, what
@@ -11,7 +11,10 @@ gait (``recovery``), or distance along +X (``distance_x``: a bound's search). Ro
 run on the configured backend (C MuJoCo on a CPU), 10 s episodes. The best genome of
 each run is re-simulated on its damaged body; the table gives the distance along +X
 as a ratio of the intact gait's, the upright share and the runs that end upside down,
-as Table 2 does. ``--json`` writes the rows.
+as Table 2 does. With ``--tries K``, each run first searches K independent tries for
+``--try-generations`` and continues only the best of them for the generations left (the
+same evaluations per run: a run that starts in a poor basin gets other chances). ``--json``
+writes the rows.
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ def main(argv=None) -> int:
   ap.add_argument("--runs", type=int, default=5)
   ap.add_argument("--lam", type=int, default=25)
   ap.add_argument("--generations", type=int, default=302)
+  ap.add_argument("--tries", type=int, default=1,
+                  help="each run first searches this many independent tries for --try-generations, "
+                       "then continues the best of them; the evaluations per run stay lam x generations")
+  ap.add_argument("--try-generations", type=int, default=60)
   ap.add_argument("--sigma0", type=float, default=0.5)
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--backend", default="auto")
@@ -68,15 +75,25 @@ def main(argv=None) -> int:
         print(f"generation {g}: best {np.array2string(best, precision=3)} ({time.perf_counter() - t:.0f} s)",
               flush=True)
 
-    states, history = cmaes.search(fitness, run_keys(args.seed, s, args.runs, stream=3), p, args.generations,
-                                   progress)
+    if args.tries == 1:
+      states, history = cmaes.search(fitness, run_keys(args.seed, s, args.runs, stream=3), p, args.generations,
+                                     progress)
+    else:  # tries x try-generations, then the best try of each run for the generations left
+      rest = args.generations - args.tries * args.try_generations
+      if rest < 1:
+        ap.error("--tries x --try-generations must leave generations for the best try")
+      tried, early = cmaes.search(fitness, run_keys(args.seed, s, args.runs * args.tries, stream=3), p,
+                                  args.try_generations, progress)
+      states, late = cmaes.search(fitness, None, p, rest, progress, states=cmaes.best_tries(tried, args.tries))
+      history = np.concatenate([early.reshape(early.shape[:2] + (args.runs, args.tries)).max(-1), late])
     traj = ev.simulate(sc, np.asarray(states.best))
     backend = ev.backend
   wall = time.perf_counter() - t
   distance = np.asarray(traj.displacement[..., 0])
   up = np.asarray(traj.up)
   rows = []
-  print(f"CMA-ES ({args.fitness}), {args.runs} runs x {args.lam} x {args.generations} "
+  tries = f", each the best of {args.tries} tries of {args.try_generations} generations" if args.tries > 1 else ""
+  print(f"CMA-ES ({args.fitness}{tries}), {args.runs} runs x {args.lam} x {args.generations} "
         f"({args.lam * args.generations:,} evaluations per run), {backend}, {wall:.0f} s; "
         f"intact gait {intact.distance_x:.3f} m")
   for i, damage in enumerate(damages):
@@ -93,7 +110,8 @@ def main(argv=None) -> int:
     with open(args.json, "w") as f:
       json.dump({"method": "cmaes", "fitness": args.fitness, "runs": args.runs, "lam": args.lam,
                  "generations": args.generations, "evaluations_per_run": args.lam * args.generations,
-                 "sigma0": args.sigma0, "seed": args.seed, "backend": backend, "wall_s": wall,
+                 "sigma0": args.sigma0, "seed": args.seed, "tries": args.tries,
+                 "try_generations": args.try_generations if args.tries > 1 else None, "backend": backend, "wall_s": wall,
                  "intact_distance_x": intact.distance_x, "episode_seconds": cfg.episode_seconds,
                  "rows": rows, "best_history": history.tolist()}, f, indent=1)
   return 0

@@ -119,21 +119,24 @@ def tell(state: CMAState, x: jax.Array, fitness: jax.Array, p: CMAParams) -> CMA
 
 
 def search(fitness: Callable[[jax.Array], jax.Array], keys: jax.Array, p: CMAParams, generations: int,
-           progress: Optional[Callable[[int, np.ndarray], None]] = None) -> tuple[CMAState, np.ndarray]:
+           progress: Optional[Callable[[int, np.ndarray], None]] = None,
+           states: Optional[CMAState] = None) -> tuple[CMAState, np.ndarray]:
   """Runs a stack of CMA-ES runs for ``generations``; host-side loop.
 
   Args:
     fitness: genomes (S, R, lam, n) -> fitness (S, R, lam), maximised (an evaluator's
       scores: C MuJoCo or MJX rollouts).
-    keys: (S, R) PRNG keys, one per run.
+    keys: (S, R) PRNG keys, one per run (unused when ``states`` are given).
     progress: called after each generation with (generation, best fitness (S, R)).
+    states: (S, R) runs to continue instead of new ones.
 
   Returns:
     The final states (S, R) and the best fitness so far after each generation
     (generations, S, R). Evaluations per run: ``generations * lam``.
   """
   vmap2 = lambda fn: jax.vmap(jax.vmap(fn))  # noqa: E731
-  states = jax.jit(vmap2(lambda k: init(k, p)))(keys)
+  if states is None:
+    states = jax.jit(vmap2(lambda k: init(k, p)))(keys)
   ask_all = jax.jit(vmap2(lambda s: ask(s, p)))
   tell_all = jax.jit(vmap2(lambda s, x, f: tell(s, x, f, p)))
   history = []
@@ -144,3 +147,13 @@ def search(fitness: Callable[[jax.Array], jax.Array], keys: jax.Array, p: CMAPar
     if progress is not None:
       progress(g + 1, history[-1])
   return states, np.stack(history)
+
+
+def best_tries(states: CMAState, tries: int) -> CMAState:
+  """Of (S, R x tries) runs, each run's best of its ``tries`` (S, R): runs r x tries ..
+  r x tries + tries - 1 are run r's tries."""
+  s, rk = np.shape(states.best_fitness)
+  grouped = jax.tree.map(lambda a: a.reshape((s, rk // tries, tries) + a.shape[2:]), states)
+  pick = jnp.argmax(grouped.best_fitness, axis=-1)  # (S, R)
+  take = jax.vmap(jax.vmap(lambda a, i: a[i]))
+  return jax.tree.map(lambda a: take(a, pick), grouped)

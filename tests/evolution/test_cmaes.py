@@ -117,3 +117,14 @@ def test_cmaes_recovery_starts_at_the_seeded_means():
   unseeded = _bowl_cmaes("mujoco")
   first, first_unseeded = seeded.initial_fitness[..., 0], unseeded.initial_fitness[..., 0]
   assert np.all(first > first_unseeded), (first, first_unseeded)
+
+
+def test_each_run_keeps_the_best_of_its_tries():
+  p = cmaes.CMAParams(n=3, lam=4, low=-1.0, high=1.0, sigma0=0.3)
+  keys = jax.random.split(jax.random.key(0), 2 * 6).reshape(2, 6)
+  states = jax.vmap(jax.vmap(lambda k: cmaes.init(k, p)))(keys)
+  fitness = jnp.array([[1.0, 5.0, 2.0, 0.0, -1.0, -3.0], [7.0, 8.0, 9.0, 4.0, 6.0, 5.0]])
+  best = cmaes.best_tries(states._replace(best_fitness=fitness), tries=3)
+  np.testing.assert_array_equal(np.asarray(best.best_fitness), [[5.0, 0.0], [9.0, 6.0]])
+  np.testing.assert_array_equal(np.asarray(best.mean), np.asarray(states.mean)[[[0], [1]], [[1, 3], [2, 4]]])
+  assert jax.random.key_data(best.key).shape == (2, 2) + jax.random.key_data(keys).shape[2:]
