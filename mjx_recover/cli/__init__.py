@@ -109,7 +109,8 @@ def _main(args, stop: StopRequest, procs: Processes, where: dict) -> int:
   print(backend_line(cfg))
   print(f"results: {out}" + (f"  (compilation cache: {cache})" if cache else ""))
   work = _work(spec, robot, plan)
-  print(work.text())
+  if work.phases:  # none for detect: its plant trials have a bar of their own
+    print(work.text())
   ctx = RunContext(out=out, primary=primary(), bar=lambda label, total: ProgressBar(label, total, work),
                    stop=stop, checkpoint_every=spec.checkpoint_every)
   earlier = _earlier_parts(out) if args.resume else []

@@ -95,7 +95,7 @@ class ProgressBar:
 
   def __call__(self, p):
     if isinstance(p, Step):
-      self.bar.n = p.done
+      self.bar.total, self.bar.unit, self.bar.n = p.total, "step", p.done
       self.bar.set_postfix_str(p.text)
       self.bar.refresh()
       return

@@ -12,7 +12,7 @@ from typing import Callable, NamedTuple, Optional
 import numpy as np
 
 from mjx_recover.config import Config
-from mjx_recover.experiments.context import RunContext
+from mjx_recover.experiments.context import RunContext, Step
 from mjx_recover.experiments.intact import Intact
 from mjx_recover.faults import diagnosis as dg
 from mjx_recover.faults import mismatch as mm
@@ -50,7 +50,9 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
   episodes = cfg.faults.intact_episodes
   ctx.say(f"fault diagnosis: {len(planned)} faults x (noise, noise-free) on the plant, "
           f"{episodes} + {episodes} intact episodes at each noise level")
-  res = diagnose(robot, cfg, intact.genome, planned, check_stop=lambda: ctx.check_stop("fault diagnosis", True))
+  with ctx.progress("fault diagnosis", 1) as bar:
+    res = diagnose(robot, cfg, intact.genome, planned, check_stop=lambda: ctx.check_stop("fault diagnosis", True),
+                   progress=bar)
   summary = report.diagnosis_summary(res.rows)
   ctx.table("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
   return {"fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms,
@@ -81,7 +83,9 @@ def on_the_plant(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, dam
     ctx.say(report.plant_detection_text(kept["part"]) + "\n  (as measured before the run was stopped)")
     return kept["part"], kept["seconds"]
   t = time.perf_counter()
-  res = diagnose(robot, cfg, intact.genome, single, levels=("noise",), check_stop=lambda: ctx.check_stop(phase, True))
+  with ctx.progress(phase, 1) as bar:
+    res = diagnose(robot, cfg, intact.genome, single, levels=("noise",), check_stop=lambda: ctx.check_stop(phase, True),
+                   progress=bar)
   summary = report.diagnosis_summary(res.rows)
   ctx.write_text("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
   part = {"settings": res.settings, "false_alarms": res.false_alarms, "summary": summary, "rows": res.rows}
@@ -102,7 +106,8 @@ class DiagnosisResult(NamedTuple):
 
 
 def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, detect_s: float = 1.0,
-             levels=("noise", "noise-free"), check_stop: Callable[[], None] = lambda: None) -> DiagnosisResult:
+             levels=("noise", "noise-free"), check_stop: Callable[[], None] = lambda: None,
+             progress: Optional[Callable[[Step], None]] = None) -> DiagnosisResult:
   """Residual detection and hypothesis-bank diagnosis of ``faults`` on the plant.
 
   Each fault strikes a plant episode at ``cfg.faults.fault_time``, once with the sensors'
@@ -117,7 +122,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   and with the torso and touch sensors only; each fault detected within ``detect_s`` is
   then diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
   ``cfg.faults.diagnosis.window_s`` from the alarm. ``check_stop()`` is called before each
-  plant episode (it raises to stop). Impure: C MuJoCo plant runs, two MJX programs.
+  plant episode (it raises to stop); ``progress`` gets a :class:`Step` after each plant
+  episode and after the tracking and the bank. Impure: C MuJoCo plant runs, two MJX programs.
   """
   trials = cfg.faults
   dcfg, noise, fault_time, seed = trials.diagnosis, trials.noise, trials.fault_time, cfg.seed
@@ -133,21 +139,32 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   jitter = cfg.detection
   mismatch = mm.draw(robot, trials.mismatch, seed)
 
+  sensor_noise = {"noise": noise, "noise-free": pl.NOISE_FREE}
+  episodes = calibration + holdout
+  two_levels = "noise-free" in levels and "noise" in levels
+  total = episodes * (1 + two_levels) + len(faults) * len(levels) + 2  # plant episodes, tracking, bank
+  done = [0]
+
+  def step(text):
+    done[0] += 1
+    if progress is not None:
+      progress(Step(done[0], total, text))
+
   def plant_run(fault, sensors):
     check_stop()
     q0 = perturbed_pose(robot, rng, jitter.joint_noise_deg, jitter.yaw_noise_deg)
-    return pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0,
-                  mismatch=mismatch)
+    log = pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0,
+                 mismatch=mismatch)
+    step(f"plant episode {done[0] + 1} of {total - 2}")
+    return log
 
-  sensor_noise = {"noise": noise, "noise-free": pl.NOISE_FREE}
-  episodes = calibration + holdout
   intact_logs = [plant_run(None, noise) for _ in range(episodes)]
   trials = [(f, level) for f in faults for level in levels]
   fault_logs = [plant_run(f, sensor_noise[level]) for f, level in trials]
   # Noise-free intact episodes last, so that the noisy ones and the faults' starts are
   # those of a run without them.
-  calibrated = ["noise", "noise-free"] if "noise-free" in levels and "noise" in levels else ["noise"]
-  free_logs = [plant_run(None, pl.NOISE_FREE) for _ in range(episodes)] if len(calibrated) == 2 else []
+  calibrated = ["noise", "noise-free"] if two_levels else ["noise"]
+  free_logs = [plant_run(None, pl.NOISE_FREE) for _ in range(episodes)] if two_levels else []
   logs = intact_logs + fault_logs + free_logs
   first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs)}  # each level's intact episodes
   ch = pl.Channels.of(robot)
@@ -156,6 +173,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
   tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain)
+  step("tracked by the self-model")
   resid = {sensors: residuals.residuals(obs, tracked[sensors][0], ch) for sensors in observer.SENSOR_SETS}
   cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
   for level in calibrated:
@@ -178,6 +196,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
         jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
   scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
                                          dcfg.lock_refinements)
+  step("hypotheses scored")
   locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, *_), a in zip(jobs, angles)}
   still = {(i - len(intact_logs), s): spread[b] < dcfg.still_factor if s == "all" else None
            for b, (i, s, *_) in enumerate(jobs)}
