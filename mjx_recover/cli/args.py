@@ -28,6 +28,7 @@ FLAGS = {
     "fault_time": "config.faults.fault_time", "intact_episodes": "config.faults.intact_episodes",
     "diagnosis_window": "config.faults.diagnosis.window_s",
     "lock_refinements": "config.faults.diagnosis.lock_refinements",
+    "residual_offsets": "config.faults.diagnosis.offsets",
     "noise_encoder": "config.faults.noise.encoder_rad", "noise_position": "config.faults.noise.position_m",
     "noise_orientation": "config.faults.noise.orientation_rad", "noise_gyro": "config.faults.noise.gyro_rad_s",
     "noise_touch": "config.faults.noise.touch_flip", "plant_mismatch": "config.faults.mismatch",
@@ -36,7 +37,7 @@ FLAGS = {
 }
 DETECT_FLAGS = ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "lock_refinements",
                 "noise_encoder", "noise_position", "noise_orientation", "noise_gyro", "noise_touch",
-                "plant_mismatch")
+                "plant_mismatch", "residual_offsets")
 REPERTOIRE_FLAGS = ("repertoire_bins", "repertoire_batch", "repertoire_iterations")
 
 
@@ -145,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
                               ("--noise-gyro", "gyro noise SD (rad/s)", "SD"),
                               ("--noise-touch", "probability that a touch reading flips", "P")):
     flag(det, name, what, type=float, metavar=metavar)
+  flag(det, "--residual-offsets", "subtract each residual's mean over the intact calibration episodes (the "
+                                  "self-model's steady error on this plant) before detecting and ranking",
+       action=argparse.BooleanOptionalAction, default=None)
   flag(det, "--plant-mismatch", "the plant's parameter errors against the self-model, drawn once from the seed: "
                                 "friction and damping x (1 +- S), each mass and motor gain x (1 +- S/2), each "
                                 "encoder biased by up to S x 2 deg (0.1: '10 %'; 0: the plant is the model)",

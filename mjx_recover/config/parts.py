@@ -131,6 +131,9 @@ class DiagnosisConfig:
       limp hip) that the CUSUM's level lets through.
     window_s: seconds after the alarm over which the hypotheses are ranked.
     weak_factor: the motor strength of the "weak" hypotheses.
+    offsets: subtract each residual component's mean over the intact calibration
+      episodes before detection and ranking (the self-model's steady error on this plant,
+      an encoder's bias among it), and measure its spread about that mean.
   """
 
   resync_every: int = 1
@@ -145,6 +148,7 @@ class DiagnosisConfig:
   persist_quantile: float = 0.4
   window_s: float = 2.0
   weak_factor: float = 0.5
+  offsets: bool = False
 
   def __post_init__(self):
     if not isinstance(self.resync_every, int) or self.resync_every < 1:

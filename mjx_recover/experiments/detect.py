@@ -244,6 +244,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
               "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
               "lock_slack_rad": dcfg.lock_slack_rad,
               "lock_refinements": dcfg.lock_refinements, "still_factor": dcfg.still_factor,
+              "offsets": dcfg.offsets,
               "calibration_episodes": calibration, "holdout_episodes": holdout,
               "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed,
               "mismatch": None if mismatch is None else mismatch.to_dict()}

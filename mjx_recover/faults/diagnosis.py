@@ -174,10 +174,11 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
   # far a is off: one Gauss-Newton step on the angle (d prediction / d a = 1), then the
   # locked hypotheses run again there (on the jobs with encoders: the others have no reading).
   locked, seen = np.flatnonzero(bank.locked_joint), np.flatnonzero(encoders)
+  offset = np.stack([c.offset for *_, c in jobs])  # (jobs, components): the intact residuals' mean
   for _ in range(refinements if len(seen) and len(locked) else 0):
     for k in locked:
-      joint = bank.locked_joint[k]
-      angles[seen, joint - 1] += r[seen, k, :, ch.encoders.start + joint - 1].mean(-1)
+      e = ch.encoders.start + bank.locked_joint[k] - 1
+      angles[seen, e - ch.encoders.start] += r[seen, k, :, e].mean(-1) - offset[seen, e]
     r[np.ix_(seen, locked)] = predict(locked, seen)
   scores = []
   for k, (_, sensors, _, c) in enumerate(jobs):
@@ -186,7 +187,7 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
       for i, joint in enumerate(bank.locked_joint):
         if joint:
           scale[i, ch.encoders.start + joint - 1] = c.lock_scale
-    scores.append(statistic(r[k], scale[:, None], c.use, log_scale=c.scale).sum(-1))
+    scores.append(statistic(r[k] - c.offset, scale[:, None], c.use, log_scale=c.scale).sum(-1))
   spread = np.stack([wobs[k, :, ch.encoders].std(0) / c.lock_scale if s == "all" else np.full(robot.num_joints, np.inf)
                      for k, (_, s, _, c) in enumerate(jobs)])
   return np.stack(scores), angles, spread

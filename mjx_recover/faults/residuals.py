@@ -101,6 +101,9 @@ class Calibration(NamedTuple):
   # A locked hypothesis' own joint encoder is predicted to within the encoder's noise and
   # the lock's slack (DiagnosisConfig.lock_slack_rad), not the intact spread.
   lock_scale: float
+  # (components,) the intact residuals' mean, subtracted before anything is judged
+  # (zeros unless DiagnosisConfig.offsets).
+  offset: np.ndarray
 
 
 def detector(r: np.ndarray, cal: Calibration) -> np.ndarray:
@@ -111,6 +114,7 @@ def detector(r: np.ndarray, cal: Calibration) -> np.ndarray:
   One pair per sensor component rather than one of their mean: a single broken joint
   moves a few components a lot, which a mean over all of them would dilute.
   """
+  r = r - cal.offset
   g = component_cusums(r, cal.scale, cal.use, cal.drift) / cal.reach[cal.use][:, None]
   if cal.persist_steps:
     p = persistence(r, cal.scale, cal.use, cal.persist_steps, cal.persist_quantile)
@@ -140,8 +144,11 @@ def persistence(r: np.ndarray, scale: np.ndarray, use: np.ndarray, steps: int, q
 def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisConfig,
               encoder_noise_rad: float, control_dt: float) -> Calibration:
   """Scales and alarm levels from intact-hypothesis residuals (E, L, C) of intact
-  episodes whose encoders had noise ``encoder_noise_rad`` (the sensor's specification)."""
+  episodes whose encoders had noise ``encoder_noise_rad`` (the sensor's specification);
+  with ``cfg.offsets``, about each component's mean there."""
   flat = r_intact.reshape(-1, r_intact.shape[-1])
+  offset = flat.mean(0) if cfg.offsets else np.zeros(flat.shape[-1])
+  r_intact, flat = r_intact - offset, flat - offset
   scale = np.maximum(np.sqrt(np.mean(flat * flat, 0)), SCALE_FLOOR)
   use = components(robot, sensors)
   steps = int(round(cfg.persist_s / control_dt))
@@ -152,7 +159,7 @@ def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisCo
     persist_reach[use] = np.maximum(p.max(axis=(0, 2)), SCALE_FLOOR)
   return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach, persist_reach=persist_reach,
                      drift=cfg.drift, persist_steps=steps, persist_quantile=cfg.persist_quantile,
-                     lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad))
+                     lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad), offset=offset)
 
 
 def first_alarm(g: np.ndarray, threshold: float) -> np.ndarray:

@@ -77,7 +77,8 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
   n = len(residuals.components(robot, "all"))  # residual components
   ones = np.ones(n)
   cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=residuals.components(robot, "all"), reach=ones,
-                       persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005)
+                       persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005,
+                       offset=np.zeros(n))
   jobs = [(0, "all", log.fault_step + 1, cal)]
   off, scores = {}, {}
   for refinements in (0, 1):
@@ -298,3 +299,27 @@ def test_a_stop_during_detection_on_the_plant_ends_it_at_the_next_episode(robot,
   with pytest.raises(Interrupted, match="during fault detection on the plant, which starts again on --resume"):
     on_the_plant(ctx, robot, tiny_cfg, gait, [dmg.parse("lost:5", robot)])
   assert len(polls) == 4 and not (tmp_path / "diagnosis.md").exists()
+
+
+def test_residual_offsets_take_the_self_models_steady_error_out(robot):
+  """Intact residuals with a steady error in one encoder (the self-model is off there, as
+  a mismatched robot's is): calibrated about their mean, that encoder's spread is its
+  noise, and a step of 2 noise SDs in it alarms within 1 s (50 steps); calibrated about zero, the
+  steady error inflates its spread and the same step passes unseen."""
+  from mjx_recover.config import DiagnosisConfig
+  rng = np.random.default_rng(0)
+  n = len(residuals.components(robot, "all"))
+  intact = rng.normal(0.0, 0.01, (40, 200, n))
+  intact[..., 0] += 0.05  # the steady error
+  fault = rng.normal(0.0, 0.01, (1, 200, n))
+  fault[..., 0] += 0.05
+  fault[:, 100:, 0] += 0.02  # the fault: 2 SDs more, from step 100
+  plain = residuals.calibrate(intact, robot, "all", DiagnosisConfig(), 0.002, 0.02)
+  centred = residuals.calibrate(intact, robot, "all", DiagnosisConfig(offsets=True), 0.002, 0.02)
+  assert plain.offset[0] == 0 and abs(centred.offset[0] - 0.05) < 1e-3
+  assert abs(centred.scale[0] - 0.01) < 1e-3 and plain.scale[0] > 0.05
+  assert 100 <= residuals.first_alarm(residuals.detector(fault, centred), centred.threshold)[0] < 150
+  assert residuals.first_alarm(residuals.detector(fault, plain), plain.threshold)[0] == -1
+  held = rng.normal(0.0, 0.01, (20, 200, n))
+  held[..., 0] += 0.05
+  assert np.mean(residuals.first_alarm(residuals.detector(held, centred), centred.threshold) >= 0) <= 0.1
