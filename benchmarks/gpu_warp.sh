@@ -70,11 +70,12 @@ for stage in $stages; do
             timeout ${TABLE2_S:-480} python3 -m mjx_recover.run $what 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" \
               | tee "$out/table2.txt" | tail -40
             tar czf "$out/table2.tgz" -C /tmp table2 ;;
-    methods) # Table 2 by CMA-ES (--recovery cmaes, the GA's evaluations per run) on the gait carried in .whl/intact
+    methods) # Table 2 by CMA-ES (--recovery cmaes, the GA's evaluations per run; METHODS_FLAGS, e.g.
+             # "--cmaes-restarts 3") on the gait carried in .whl/intact, into table2_cmaes${TAG}
              timeout ${METHODS_S:-580} python3 -m mjx_recover.run --experiment table2 --recovery cmaes --backend mjx-warp \
-               --intact .whl/intact --out "$out/table2_cmaes" 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" \
-               | tee "$out/table2_cmaes.txt" | tail -22
-             rm -rf "$out/table2_cmaes/checkpoints" ;;
+               --intact .whl/intact --out "$out/table2_cmaes${TAG:-}" ${METHODS_FLAGS:-} 2>&1 | tr '\r' '\n' \
+               | grep -v "gen/s\]$" | tee "$out/table2_cmaes${TAG:-}.txt" | tail -22
+             rm -rf "$out/table2_cmaes${TAG:-}/checkpoints" ;;
     closed) mkdir -p /tmp/q8 && cp .whl/q8/* /tmp/q8/  # the gait's summary names /tmp/q8/quadruped.xml
             what=${CLOSED:+--experiment closed-loop --damage $CLOSED}
             timeout ${CLOSED_S:-580} python3 -m mjx_recover.run ${what:---experiment closed-loop-table} \

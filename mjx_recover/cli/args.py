@@ -22,7 +22,9 @@ FLAGS = {
     "xml": "config.xml", "seed": "config.seed", "population": "config.population",
     "generations": "config.generations", "runs": "config.runs", "recovery_runs": "config.recovery_runs",
     "episode_seconds": "config.episode_seconds", "chunk": "config.chunk",
-    "recovery_init": "config.recovery_init", "recovery": "config.recovery_method", "upright": "config.upright", "backend": "config.backend",
+    "recovery_init": "config.recovery_init", "recovery": "config.recovery_method",
+    "cmaes_restarts": "config.cmaes_restarts", "cmaes_restart_generations": "config.cmaes_restart_generations",
+    "upright": "config.upright", "backend": "config.backend",
     "processes": "config.processes", "starts": "config.starts", "start_noise": "config.start_noise_deg",
     "resample_starts": "config.resample_starts", "lock_noise": "config.lock_noise_deg",
     "fault_time": "config.faults.fault_time", "intact_episodes": "config.faults.intact_episodes",
@@ -83,6 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "locked:4:20")
   flag(exp, "--recovery", "the search of each damaged body (recovery and upper bound): the paper's GA, or "
                           "CMA-ES with the GA's evaluations per run", choices=RECOVERY_METHODS)
+  flag(exp, "--cmaes-restarts", "with --recovery cmaes: each run first makes N + 1 tries of "
+                               "--cmaes-restart-generations from fresh distributions, then continues the best, "
+                               "within the same evaluations", type=int, metavar="N")
+  flag(exp, "--cmaes-restart-generations", "generations of each CMA-ES try", type=int, metavar="G")
   flag(exp, "--recovery-init", "recovery starts from a random population (the paper), one seeded with the "
                                "intact genome, or the repertoire's best elites for each damage (needs --repertoire); with "
                                "--recovery cmaes, each run's initial mean",

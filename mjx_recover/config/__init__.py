@@ -23,7 +23,7 @@ from mjx_recover.config.parts import (DetectionConfig, DiagnosisConfig, FaultTri
 
 RECOVERY_INITS = ("random", "intact", "repertoire")
 # The search of a damaged body (recovery, upper bound): the paper's GA, or CMA-ES with the
-# GA's evaluations per run (mjx_recover.evolution.evolve.evolve_cmaes).
+# GA's evaluations per run (mjx_recover.evolution.search).
 RECOVERY_METHODS = ("ga", "cmaes")
 
 # --quick's repertoire: 128 genomes x (1 + 10) iterations instead of 1,024 x 101.
@@ -70,6 +70,10 @@ class Config:
   # the repertoire's best elites for each damage: mjx_recover.repertoire)
   recovery_init: str = "random"
   recovery_method: str = "ga"  # one of RECOVERY_METHODS
+  # CMA-ES: each run first makes cmaes_restarts + 1 tries of cmaes_restart_generations
+  # generations, then continues the best (mjx_recover.evolution.search); 0: one try.
+  cmaes_restarts: int = 0
+  cmaes_restart_generations: int = 50
   # recovery fitness: an upside-down sample costs at least what standing still would
   # (fitness.trajectory_error); off, as in the paper
   upright: bool = False
@@ -101,7 +105,7 @@ class Config:
 
   def __post_init__(self):
     for name in ("population", "generations", "runs", "recovery_runs", "chunk", "control_substeps",
-                 "processes", "unroll", "starts"):
+                 "processes", "unroll", "starts", "cmaes_restarts", "cmaes_restart_generations"):
       value = getattr(self, name)
       if not isinstance(value, int) or isinstance(value, bool):
         raise ValueError(f"{name} must be an integer, got {value!r}")
@@ -134,6 +138,12 @@ class Config:
       raise ValueError(f"recovery_method must be one of {RECOVERY_METHODS}, got {self.recovery_method!r}")
     if self.recovery_method == "cmaes" and self.resample_starts:
       raise ValueError("recovery_method cmaes scores each sample once: resample_starts is the GA's")
+    if self.cmaes_restarts < 0 or self.cmaes_restart_generations < 1:
+      raise ValueError("cmaes_restarts must be 0 or more and cmaes_restart_generations at least 1")
+    cmaes_generations = self.generations + -(-self.population // self.ga.offspring)
+    if self.cmaes_restarts and (self.cmaes_restarts + 1) * self.cmaes_restart_generations >= cmaes_generations:
+      raise ValueError(f"{self.cmaes_restarts + 1} CMA-ES tries of {self.cmaes_restart_generations} generations "
+                       f"leave none of the {cmaes_generations} to continue the best")
     if self.processes < 0:
       raise ValueError(f"processes must be 0 (one per core) or more, got {self.processes}")
     if self.backend not in BACKENDS:

@@ -75,7 +75,8 @@ class RunContext:
     config = cfg.evolution_dict()
     if cfg.starts == 1:  # the start noise is unused
       del config["starts"], config["start_noise_deg"]
-    for key, off in (("resample_starts", False), ("lock_noise_deg", 0.0), ("recovery_method", "ga")):
+    for key, off in (("resample_starts", False), ("lock_noise_deg", 0.0), ("recovery_method", "ga"), ("cmaes_restarts", 0),
+                     ("cmaes_restart_generations", 50)):
       if config[key] == off:
         del config[key]
     return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, "robot": robot.fingerprint(), **meta},

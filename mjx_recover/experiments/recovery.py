@@ -17,7 +17,8 @@ from mjx_recover.config import Config
 from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult, damaged_generations, evolve_damaged, search_text
+from mjx_recover.evolution.evolve import EvolveResult
+from mjx_recover.evolution.search import damaged_generations, evolve_damaged, search_text
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
 from mjx_recover.experiments import videos

@@ -10,7 +10,8 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult, damaged_generations, evolve_damaged, search_text
+from mjx_recover.evolution.evolve import EvolveResult
+from mjx_recover.evolution.search import damaged_generations, evolve_damaged, search_text
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
 from mjx_recover.experiments.context import RunContext

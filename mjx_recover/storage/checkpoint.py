@@ -95,8 +95,9 @@ class Snapshot(NamedTuple):
 
 
 class CMASnapshot(NamedTuple):
-  """The state of a CMA-ES recovery (:mod:`mjx_recover.evolution.cmaes`) after
-  ``generation`` generations: every run's distribution, paths and best, (S, R, ...)."""
+  """The state of a CMA-ES search (:mod:`mjx_recover.evolution.search`) after
+  ``generation`` generations: every run's current distribution, paths, best and own
+  generation count, and (``kept_*``) its best finished try so far, (S, R, ...)."""
 
   generation: int
   mean: np.ndarray  # (S, R, G)
@@ -106,7 +107,17 @@ class CMASnapshot(NamedTuple):
   path_s: np.ndarray  # (S, R, G)
   best_genome: np.ndarray  # (S, R, G)
   best_fitness: np.ndarray  # (S, R)
+  steps: np.ndarray  # (S, R) int32, the current try's own generations
   key_data: np.ndarray  # (S, R, ...) uint32
+  kept_mean: np.ndarray
+  kept_sigma: np.ndarray
+  kept_cov: np.ndarray
+  kept_path_c: np.ndarray
+  kept_path_s: np.ndarray
+  kept_best_genome: np.ndarray
+  kept_best_fitness: np.ndarray
+  kept_steps: np.ndarray
+  kept_key_data: np.ndarray
   best: np.ndarray  # (generations, S, R) history, zero after ``generation``
   mean_fitness: np.ndarray
   diverged: np.ndarray

@@ -79,14 +79,18 @@ def test_cmaes_recovery_scores_what_the_ga_scores_and_refuses_resampled_starts()
   """The paper's 50 + 300 x 25 = 7,550 evaluations per run are CMA-ES's 302 x 25; the
   quick preset's 16 + 10 x 8 = 96 are 12 x 8. Resampled starts (the GA's survivors scored
   again) have no CMA-ES meaning and are refused in one line."""
-  from mjx_recover.evolution import evolve
+  from mjx_recover.evolution import search
   for cfg, lam, generations in ((Config(recovery_method="cmaes"), 25, 302),
                                 (Config.quick(recovery_method="cmaes"), 8, 12)):
-    assert (evolve.cmaes_params(cfg).lam, evolve.damaged_generations(cfg)) == (lam, generations)
+    assert (search.cmaes_params(cfg).lam, search.damaged_generations(cfg)) == (lam, generations)
     assert lam * generations == cfg.population + cfg.generations * cfg.ga.offspring
-  assert evolve.damaged_generations(Config()) == paper.GENERATIONS
-  assert "302 generations (the GA's 7,550 evaluations" in evolve.search_text(Config(recovery_method="cmaes"))
+  assert search.damaged_generations(Config()) == paper.GENERATIONS
+  assert "302 generations (the GA's 7,550 evaluations" in search.search_text(Config(recovery_method="cmaes"))
   with pytest.raises(ValueError, match="recovery_method must be one of"):
     Config(recovery_method="pso")
   with pytest.raises(ValueError, match="resample_starts is the GA's"):
     Config(recovery_method="cmaes", starts=2, resample_starts=True)
+  with pytest.raises(ValueError, match="6 CMA-ES tries of 51 generations leave none of the 302"):
+    Config(recovery_method="cmaes", cmaes_restarts=5, cmaes_restart_generations=51)
+  assert "the best of 4 tries of 50 generations" in search.search_text(
+      Config(recovery_method="cmaes", cmaes_restarts=3))

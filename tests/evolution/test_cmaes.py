@@ -44,7 +44,7 @@ def test_cmaes_samples_stay_in_the_genome_range():
 
 class _Bowl:
   """An evaluator whose rollout is a quadratic bowl with its top at 0.3 in every gene:
-  :func:`evolve.evolve_cmaes`'s driver without physics, on the host (the C MuJoCo
+  :func:`search.evolve_cmaes`'s driver without physics, on the host (the C MuJoCo
   pool's path) or in one compiled chunk (MJX's)."""
 
   replicated, kind, physics_steps = None, "distance_x", 1
@@ -63,12 +63,12 @@ class _Bowl:
     return fn.lower(*args, **static).compile()
 
 
-def _bowl_cmaes(backend, tmp_path=None, stop_after=None, means=None):
+def _bowl_cmaes(backend, tmp_path=None, stop_after=None, means=None, **changes):
   from mjx_recover.config import Config
-  from mjx_recover.evolution import evolve
+  from mjx_recover.evolution import search
   from mjx_recover.evolution.ga import run_keys
   from mjx_recover.storage import checkpoint as ck
-  cfg = Config(population=8, generations=6, chunk=2, recovery_method="cmaes")
+  cfg = Config(population=8, generations=6, chunk=2, recovery_method="cmaes", **changes)
   checks = None if tmp_path is None else ck.Checkpoints(tmp_path, "recovery", {"what": "bowl"}, every=2)
   calls = []
 
@@ -77,7 +77,7 @@ def _bowl_cmaes(backend, tmp_path=None, stop_after=None, means=None):
     return stop_after is not None and len(calls) > stop_after
 
   try:
-    return evolve.evolve_cmaes(_Bowl(cfg, backend), jnp.zeros((2,)), run_keys(0, 2, 3, stream=1), means=means,
+    return search.evolve_cmaes(_Bowl(cfg, backend), jnp.zeros((2,)), run_keys(0, 2, 3, stream=1), means=means,
                                checkpoints=checks, should_stop=should_stop)
   finally:
     if checks is not None:
@@ -128,3 +128,22 @@ def test_each_run_keeps_the_best_of_its_tries():
   np.testing.assert_array_equal(np.asarray(best.best_fitness), [[5.0, 0.0], [9.0, 6.0]])
   np.testing.assert_array_equal(np.asarray(best.mean), np.asarray(states.mean)[[[0], [1]], [[1, 3], [2, 4]]])
   assert jax.random.key_data(best.key).shape == (2, 2) + jax.random.key_data(keys).shape[2:]
+
+
+@pytest.mark.parametrize("stop_after", [1, 3])
+def test_cmaes_restarts_stopped_at_a_try_boundary_or_after_the_tries_resume_bit_for_bit(tmp_path, stop_after):
+  """Two tries of 2 generations, then the better one continued for the 4 left (8 in all).
+  Stopped at generation 2 (where try 1 starts fresh) or 6 (continuing the best try), the
+  resumed search ends where one uninterrupted ends; it is another search than one try's,
+  and its best so far never drops although try 1 starts from scratch."""
+  from mjx_recover.evolution.evolve import Interrupted
+  tries = {"cmaes_restarts": 1, "cmaes_restart_generations": 2}
+  whole = _bowl_cmaes("mujoco", **tries)
+  assert np.all(np.diff(whole.history.best, axis=0) >= 0)
+  assert not np.array_equal(whole.history.best, _bowl_cmaes("mujoco").history.best)
+  with pytest.raises(Interrupted):
+    _bowl_cmaes("mujoco", tmp_path, stop_after=stop_after, **tries)
+  resumed = _bowl_cmaes("mujoco", tmp_path, **tries)
+  assert resumed.resumed_from == 2 * stop_after
+  np.testing.assert_array_equal(resumed.history.best, whole.history.best)
+  np.testing.assert_array_equal(np.asarray(resumed.states.population), np.asarray(whole.states.population))

@@ -1,0 +1,250 @@
+"""A damaged body's search (recovery, upper bound): the paper's GA or CMA-ES.
+
+:func:`evolve_damaged` picks by ``cfg.recovery_method``. CMA-ES
+(:mod:`mjx_recover.evolution.cmaes`) runs here with the GA's evaluations per run and the
+GA loop's progress, checkpoints and stop: lambda is the GA's offspring per generation,
+for as many generations as score the GA's initial population and its generations. With
+``cfg.cmaes_restarts`` each run first makes ``restarts + 1`` tries of
+``cfg.cmaes_restart_generations`` generations from fresh distributions and then
+continues the best of them: a run that starts in a poor basin gets other chances within
+the same evaluations.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_recover.config import Config
+from mjx_recover.evolution import cmaes, ga
+from mjx_recover.evolution.evolve import EvolveResult, Interrupted, Progress, chunk_length, evolve
+from mjx_recover.evolution.ga import Stats
+from mjx_recover.sim import damage as dmg
+
+# CMA-ES's initial step size, in genome units (the genome range is [-1, 1]).
+CMAES_SIGMA0 = 0.5
+
+
+def cmaes_params(cfg: Config) -> cmaes.CMAParams:
+  """CMA-ES that scores what the GA scores each generation: lambda = its offspring."""
+  return cmaes.CMAParams(n=cfg.ga.genome_size, lam=cfg.ga.offspring, low=cfg.ga.init_low,
+                         high=cfg.ga.init_high, sigma0=CMAES_SIGMA0)
+
+
+def cmaes_generations(cfg: Config) -> int:
+  """CMA-ES generations with the GA's evaluations per run: its initial population, then
+  its offspring in each of ``cfg.generations`` (the paper's 50 + 300 x 25 = 302 x 25)."""
+  return cfg.generations + -(-cfg.population // cfg.ga.offspring)
+
+
+def damaged_generations(cfg: Config) -> int:
+  """Generations of a damaged body's search (:func:`evolve_damaged`)."""
+  return cmaes_generations(cfg) if cfg.recovery_method == "cmaes" else cfg.generations
+
+
+def search_text(cfg: Config) -> str:
+  """A damaged body's search and budget in words, for tables."""
+  if cfg.recovery_method == "cmaes":
+    tries = (f", the best of {cfg.cmaes_restarts + 1} tries of {cfg.cmaes_restart_generations} generations "
+             "continued" if cfg.cmaes_restarts else "")
+    return (f"CMA-ES, {cmaes_params(cfg).lam} samples x {cmaes_generations(cfg)} generations{tries} (the GA's "
+            f"{cfg.population + cfg.generations * cfg.ga.offspring:,} evaluations per run)")
+  return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"
+
+
+def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
+                   progress=None, checkpoints=None, should_stop=None, restarts=None) -> EvolveResult:
+  """A damaged body's search by ``cfg.recovery_method``: the paper's GA (:func:`evolve`)
+  or CMA-ES (:func:`evolve_cmaes`, each run's mean at the seed: the intact genome, or the
+  ``r % K``-th of a damage's K repertoire elites for run r). ``restarts`` are the GA's
+  resampled start poses (None for CMA-ES, which the config ensures)."""
+  if ev.cfg.recovery_method == "ga":
+    return evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
+                  checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
+  s, r = keys.shape
+  means = None
+  if seed_genome is not None:
+    seed = np.asarray(seed_genome, np.float32)
+    means = np.broadcast_to(seed, (s, r, seed.size)) if seed.ndim == 1 else seed[:, np.arange(r) % seed.shape[1]]
+  return evolve_cmaes(ev, scenarios, keys, baseline=baseline, means=means, progress=progress,
+                      checkpoints=checkpoints, should_stop=should_stop)
+
+
+_STATE = ("mean", "sigma", "cov", "path_c", "path_s", "best", "best_fitness")
+
+
+def _snapshot(generation, states, kept, history, env_steps, baseline, generations):
+  from mjx_recover.storage.checkpoint import CMASnapshot
+  hist = {}
+  for k, name in zip(Stats._fields, ("best", "mean_fitness", "diverged")):
+    h = np.concatenate([getattr(x, k) for x in history])
+    hist[name] = np.concatenate([h, np.zeros((generations - len(h),) + h.shape[1:], h.dtype)])
+  fields = {}
+  for prefix, st in (("", states), ("kept_", kept)):
+    fields.update({prefix + ("best_genome" if k == "best" else k): getattr(st, k) for k in _STATE})
+    fields[prefix + "steps"] = st.generation
+    fields[prefix + "key_data"] = jax.random.key_data(st.key)
+  return CMASnapshot(generation=generation, env_steps=env_steps, baseline=baseline, **fields, **hist)
+
+
+def _like(p: cmaes.CMAParams, keys: jax.Array, baseline, generations: int):
+  """The shapes and dtypes of a checkpoint of this CMA-ES."""
+  from mjx_recover.storage.checkpoint import CMASnapshot
+  s, r = keys.shape
+  f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)  # noqa: E731
+  state = {"mean": f32(s, r, p.n), "sigma": f32(s, r), "cov": f32(s, r, p.n, p.n), "path_c": f32(s, r, p.n),
+           "path_s": f32(s, r, p.n), "best_genome": f32(s, r, p.n), "best_fitness": f32(s, r),
+           "steps": jax.ShapeDtypeStruct((s, r), jnp.int32), "key_data": jax.eval_shape(jax.random.key_data, keys)}
+  return CMASnapshot(generation=0, env_steps=0, best=f32(generations, s, r), mean_fitness=f32(generations, s, r),
+                     diverged=jax.ShapeDtypeStruct((generations, s, r), jnp.int32),
+                     baseline=None if baseline is None else f32(*baseline.shape),
+                     **state, **{"kept_" + k: v for k, v in state.items()})
+
+
+def _state(snap, prefix: str) -> cmaes.CMAState:
+  """One of a checkpoint's two stacks of states (current, or ``kept_``: the best try)."""
+  get = lambda k: jnp.asarray(getattr(snap, prefix + k))  # noqa: E731
+  return cmaes.CMAState(mean=get("mean"), sigma=get("sigma"), cov=get("cov"), path_c=get("path_c"),
+                        path_s=get("path_s"), generation=get("steps"),
+                        best=get("best_genome"), best_fitness=get("best_fitness"),
+                        key=jax.random.wrap_key_data(get("key_data")))
+
+
+def _better(a: cmaes.CMAState, b: cmaes.CMAState) -> cmaes.CMAState:
+  """Per run, whichever of two states has the better best fitness."""
+  pick = a.best_fitness > b.best_fitness
+  return jax.tree.map(lambda x, y: jnp.where(pick.reshape(pick.shape + (1,) * (x.ndim - pick.ndim)), x, y), a, b)
+
+
+def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, means=None,
+                 progress: Optional[Callable[[Progress], None]] = None, checkpoints=None,
+                 should_stop: Optional[Callable[[], bool]] = None) -> EvolveResult:
+  """CMA-ES for every (scenario, run), with the GA's evaluations per run
+  (:func:`cmaes_params`, :func:`cmaes_generations`) and ``cfg.cmaes_restarts``; host-side
+  driver with :func:`evolve`'s progress, checkpoints and stop.
+
+  On MJX a chunk of generations is one program (``lax.scan`` of ask, rollouts, tell); on
+  the C MuJoCo pool the rollouts of each generation run between two small programs.
+
+  Args:
+    means: (S, R, G) each run's (and each try's) initial mean (None: uniform in the
+      genome range).
+    The others as :func:`evolve`'s.
+
+  Returns:
+    An :class:`EvolveResult` whose ``states`` hold the best genome of every run as a
+    population of one (so :func:`ga.best_of` reads both), ``history.best`` the best
+    fitness so far (over the run's tries) after each generation and ``initial_fitness``
+    (S, R, 1) the first generation's best.
+  """
+  cfg = ev.cfg
+  p, generations = cmaes_params(cfg), cmaes_generations(cfg)
+  tries, per_try = cfg.cmaes_restarts + 1, cfg.cmaes_restart_generations
+  sc = ev.place(jax.tree.map(jnp.asarray, scenarios))
+  base = None if baseline is None else ev.place(jnp.asarray(baseline, jnp.float32))
+  keys = ev.place(keys)
+  s, r = keys.shape
+  length = chunk_length(math.gcd(generations, per_try) if tries > 1 else generations, cfg.chunk)
+  per_gen_steps = s * r * cfg.starts * p.lam * ev.physics_steps
+  vmap2 = lambda fn: jax.vmap(jax.vmap(fn))  # noqa: E731
+  ask_all = vmap2(lambda st: cmaes.ask(st, p))
+  tell_all = vmap2(lambda st, x, f: cmaes.tell(st, x, f, p))
+  m = None if means is None else ev.place(jnp.asarray(means, jnp.float32))
+  fresh = jax.jit(vmap2(lambda k, mean: cmaes.init(k, p, mean)) if means is not None
+                  else vmap2(lambda k, mean: cmaes.init(k, p)))
+
+  def start(t: int) -> cmaes.CMAState:
+    """Every run's try ``t`` (0: the run's own key; later tries fold in their number)."""
+    k = keys if t == 0 else jax.vmap(jax.vmap(lambda key: jax.random.fold_in(key, t)))(keys)
+    return fresh(k, m)
+
+  def told(states, x, f):
+    f = ga.sanitize(f)
+    finite = jnp.isfinite(f)
+    mean = jnp.sum(jnp.where(finite, f, 0.0), -1) / jnp.maximum(jnp.sum(finite, -1), 1)
+    states = tell_all(states, x, f)
+    return states, Stats(best=states.best_fitness, mean=mean, diverged=jnp.sum(~finite, -1).astype(jnp.int32))
+
+  if ev.backend == "mujoco":  # host rollouts between two programs
+    ask_j, told_j = jax.jit(ask_all), jax.jit(told)
+
+    def advance(states, n):
+      stats = []
+      for _ in range(n):
+        x, states = ask_j(states)
+        states, st = told_j(states, x, jnp.asarray(ev._fitness(sc, base, x), jnp.float32))
+        stats.append(jax.tree.map(np.asarray, st))
+      return states, Stats(*(np.stack([getattr(t, k) for t in stats]) for k in Stats._fields))
+  else:
+    def chunk(states, sc, base, length):
+      def generation(st, _):
+        x, st = ask_all(st)
+        return told(st, x, ev._fitness(sc, base, x))
+      return jax.lax.scan(generation, states, None, length=length)
+
+    out = {} if ev.replicated is None else {"out_shardings": ev.replicated}
+    chunk_j = jax.jit(chunk, static_argnames=("length",), **out)  # no donation: kept may share the arrays
+
+    def advance(states, n):
+      states, st = ev.compiled(chunk_j, states, sc, base, length=n)(states, sc, base)
+      return states, jax.tree.map(np.asarray, st)
+
+  restored = None
+  if checkpoints is not None:
+    restored = checkpoints.latest(_like(p, keys, base, generations), sharding=ev.replicated)
+    if restored is not None and restored.generation % length:
+      raise ValueError(f"checkpoint at generation {restored.generation} does not fall on a chunk "
+                       f"boundary of {length}; resume with the chunk it was written with")
+  t_run = time.perf_counter()
+  if restored is None:
+    states = start(0)
+    kept = states  # the best try so far: try 0's start scores -inf
+    history, env_steps, done = [], 0, 0
+  else:
+    if base is not None and not np.array_equal(np.asarray(restored.baseline), np.asarray(base)):
+      from mjx_recover.storage.checkpoint import CheckpointError
+      raise CheckpointError(f"the checkpoint in {checkpoints.path} was evolved against another intact "
+                            "baseline trajectory than this run's")
+    states, kept = ev.place(_state(restored, "")), ev.place(_state(restored, "kept_"))
+    done, env_steps = restored.generation, restored.env_steps
+    history = [Stats(*(np.asarray(getattr(restored, k))[:done] for k in ("best", "mean_fitness", "diverged")))]
+  compile_before = ev.compile_s
+
+  def save():
+    checkpoints.save(_snapshot(done, states, kept, history, env_steps, base, generations))
+
+  saved_at = done
+  while done < generations:
+    if should_stop is not None and should_stop():
+      if checkpoints is not None and saved_at != done:
+        save()
+      raise Interrupted(done if checkpoints is not None else 0, generations)
+    t = time.perf_counter()
+    states, stats = advance(states, length)
+    stats = stats._replace(best=np.maximum(stats.best, np.asarray(kept.best_fitness)))  # over the run's tries
+    history.append(stats)
+    done += length
+    env_steps += per_gen_steps * length
+    if tries > 1 and done % per_try == 0 and done <= tries * per_try:  # a try ends
+      kept = _better(states, kept)
+      states = start(done // per_try) if done < tries * per_try else kept
+    if checkpoints is not None and (done - saved_at >= checkpoints.every or done == generations):
+      save()
+      saved_at = done
+    if progress is not None:
+      dt = time.perf_counter() - t
+      progress(Progress(generation=done, generations=generations, best=float(np.max(stats.best[-1])),
+                        mean=float(np.mean(stats.mean[-1])), steps_per_s=per_gen_steps * length / dt,
+                        diverged=int(stats.diverged.sum()), fitness=ev.kind))
+  compile_s = ev.compile_s - compile_before
+  run_s = time.perf_counter() - t_run - compile_s
+  hist = Stats(*(np.concatenate([getattr(h, name) for h in history]) for name in Stats._fields))
+  final = _better(states, kept)
+  best = ga.GAState(population=final.best[..., None, :], fitness=final.best_fitness[..., None], key=final.key)
+  return EvolveResult(states=best, initial_fitness=hist.best[0][..., None], history=hist, compile_s=compile_s,
+                      run_s=run_s, env_steps=env_steps, resumed_from=0 if restored is None else restored.generation)
