@@ -23,6 +23,8 @@ import sys
 
 import numpy as np
 
+from mjx_recover.config import Config
+
 
 def _runs(path: str) -> tuple[float, dict]:
   """(intact distance, {damage: row}) of one file, each row with run distances and counts."""
@@ -32,8 +34,7 @@ def _runs(path: str) -> tuple[float, dict]:
     intact = raw["intact"]["distance_x"]
     rows = raw.get("table2") or raw["upper_bound"]
     # The GA's initial population and offspring; CMA-ES (--recovery cmaes) scores as many.
-    p = raw["config"]["population"]
-    evaluations = p + raw["config"]["generations"] * (p - p // 2)
+    evaluations = Config.from_dict(raw["config"]).evaluations_per_run
     wall = raw.get("timing", {}).get("wall_s")
   else:  # benchmarks/recovery_methods.py
     intact, rows = raw["intact_distance_x"], raw["rows"]

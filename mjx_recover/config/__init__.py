@@ -140,10 +140,9 @@ class Config:
       raise ValueError("recovery_method cmaes scores each sample once: resample_starts is the GA's")
     if self.cmaes_restarts < 0 or self.cmaes_restart_generations < 1:
       raise ValueError("cmaes_restarts must be 0 or more and cmaes_restart_generations at least 1")
-    cmaes_generations = self.generations + -(-self.population // self.ga.offspring)
-    if self.cmaes_restarts and (self.cmaes_restarts + 1) * self.cmaes_restart_generations >= cmaes_generations:
+    if self.cmaes_restarts and (self.cmaes_restarts + 1) * self.cmaes_restart_generations >= self.cmaes_generations:
       raise ValueError(f"{self.cmaes_restarts + 1} CMA-ES tries of {self.cmaes_restart_generations} generations "
-                       f"leave none of the {cmaes_generations} to continue the best")
+                       f"leave none of the {self.cmaes_generations} to continue the best")
     if self.processes < 0:
       raise ValueError(f"processes must be 0 (one per core) or more, got {self.processes}")
     if self.backend not in BACKENDS:
@@ -163,6 +162,18 @@ class Config:
   def ga(self) -> GAConfig:
     return GAConfig(population=self.population, generations=self.generations,
                        genome_size=self.controller.genome_size, clip=self.clip)
+
+  @property
+  def evaluations_per_run(self) -> int:
+    """Genomes one GA run scores from one start: its initial population, then its
+    offspring each generation (the paper's 50 + 300 x 25 = 7,550)."""
+    return self.population + self.generations * self.ga.offspring
+
+  @property
+  def cmaes_generations(self) -> int:
+    """CMA-ES generations of the GA's offspring (lambda) that score at least as many:
+    the paper's 302 x 25."""
+    return -(-self.evaluations_per_run // self.ga.offspring)
 
   @property
   def ga_params(self) -> GAParams:

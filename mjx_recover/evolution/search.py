@@ -36,15 +36,9 @@ def cmaes_params(cfg: Config) -> cmaes.CMAParams:
                          high=cfg.ga.init_high, sigma0=CMAES_SIGMA0)
 
 
-def cmaes_generations(cfg: Config) -> int:
-  """CMA-ES generations with the GA's evaluations per run: its initial population, then
-  its offspring in each of ``cfg.generations`` (the paper's 50 + 300 x 25 = 302 x 25)."""
-  return cfg.generations + -(-cfg.population // cfg.ga.offspring)
-
-
 def damaged_generations(cfg: Config) -> int:
   """Generations of a damaged body's search (:func:`evolve_damaged`)."""
-  return cmaes_generations(cfg) if cfg.recovery_method == "cmaes" else cfg.generations
+  return cfg.cmaes_generations if cfg.recovery_method == "cmaes" else cfg.generations
 
 
 def search_text(cfg: Config) -> str:
@@ -52,8 +46,8 @@ def search_text(cfg: Config) -> str:
   if cfg.recovery_method == "cmaes":
     tries = (f", the best of {cfg.cmaes_restarts + 1} tries of {cfg.cmaes_restart_generations} generations "
              "continued" if cfg.cmaes_restarts else "")
-    return (f"CMA-ES, {cmaes_params(cfg).lam} samples x {cmaes_generations(cfg)} generations{tries} (the GA's "
-            f"{cfg.population + cfg.generations * cfg.ga.offspring:,} evaluations per run)")
+    return (f"CMA-ES, {cmaes_params(cfg).lam} samples x {cfg.cmaes_generations} generations{tries} (the GA's "
+            f"{cfg.evaluations_per_run:,} evaluations per run)")
   return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"
 
 
@@ -125,7 +119,7 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
                  progress: Optional[Callable[[Progress], None]] = None, checkpoints=None,
                  should_stop: Optional[Callable[[], bool]] = None) -> EvolveResult:
   """CMA-ES for every (scenario, run), with the GA's evaluations per run
-  (:func:`cmaes_params`, :func:`cmaes_generations`) and ``cfg.cmaes_restarts``; host-side
+  (:func:`cmaes_params`, ``cfg.cmaes_generations``) and ``cfg.cmaes_restarts``; host-side
   driver with :func:`evolve`'s progress, checkpoints and stop.
 
   On MJX a chunk of generations is one program (``lax.scan`` of ask, rollouts, tell); on
@@ -143,7 +137,7 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
     (S, R, 1) the first generation's best.
   """
   cfg = ev.cfg
-  p, generations = cmaes_params(cfg), cmaes_generations(cfg)
+  p, generations = cmaes_params(cfg), cfg.cmaes_generations
   tries, per_try = cfg.cmaes_restarts + 1, cfg.cmaes_restart_generations
   sc = ev.place(jax.tree.map(jnp.asarray, scenarios))
   base = None if baseline is None else ev.place(jnp.asarray(baseline, jnp.float32))

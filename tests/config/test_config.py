@@ -83,7 +83,7 @@ def test_cmaes_recovery_scores_what_the_ga_scores_and_refuses_resampled_starts()
   for cfg, lam, generations in ((Config(recovery_method="cmaes"), 25, 302),
                                 (Config.quick(recovery_method="cmaes"), 8, 12)):
     assert (search.cmaes_params(cfg).lam, search.damaged_generations(cfg)) == (lam, generations)
-    assert lam * generations == cfg.population + cfg.generations * cfg.ga.offspring
+    assert lam * generations == cfg.population + cfg.generations * cfg.ga.offspring == cfg.evaluations_per_run
   assert search.damaged_generations(Config()) == paper.GENERATIONS
   assert "302 generations (the GA's 7,550 evaluations" in search.search_text(Config(recovery_method="cmaes"))
   with pytest.raises(ValueError, match="recovery_method must be one of"):
