@@ -149,8 +149,7 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
   ask_all = vmap2(lambda st: cmaes.ask(st, p))
   tell_all = vmap2(lambda st, x, f: cmaes.tell(st, x, f, p))
   m = None if means is None else ev.place(jnp.asarray(means, jnp.float32))
-  fresh = jax.jit(vmap2(lambda k, mean: cmaes.init(k, p, mean)) if means is not None
-                  else vmap2(lambda k, mean: cmaes.init(k, p)))
+  fresh = jax.jit(vmap2(lambda k, mean: cmaes.init(k, p, mean)))  # mean None: uniform
 
   def start(t: int) -> cmaes.CMAState:
     """Every run's try ``t`` (0: the run's own key; later tries fold in their number)."""
