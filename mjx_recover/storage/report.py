@@ -138,7 +138,7 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
     return "-" if x is None else f"{x:.2f}"
 
   mismatch = settings.get("mismatch")
-  lines = [f"Residual fault detection and diagnosis on the plant (C MuJoCo, genuinely damaged"
+  lines = ["Residual fault detection and diagnosis on the plant (C MuJoCo, genuinely damaged"
            + (f", parameter errors against the self-model at scale {mismatch['scale']:g}" if mismatch else "")
            + f"; fault at {settings['fault_time_s']:g} s; {len(settings['hypotheses'])} hypotheses ranked over "
            f"{settings['window_s']:g} s after the alarm; re-synchronised every {settings['resync_every']} "
