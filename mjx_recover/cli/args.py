@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
        action=argparse.BooleanOptionalAction, default=None)
   flag(det, "--plant-mismatch", "the plant's parameter errors against the self-model, drawn once from the seed: "
                                 "friction and damping x (1 +- S), each mass and motor gain x (1 +- S/2), each "
-                                "encoder biased by up to S x 2 deg (0.1: '10 %'; 0: the plant is the model)",
+                                "encoder biased by up to S x 2 deg (0.1: '10 %%'; 0: the plant is the model)",
        type=float, metavar="S")
   rep = p.add_argument_group("behaviour repertoire (--experiment repertoire)")
   flag(rep, "--repertoire-bins", "cells per duty factor", type=int, metavar="N")

@@ -106,6 +106,18 @@ def test_existing_results_are_refused_and_kept(intact_run, capsys):
   assert {p: p.read_bytes() for p in intact_run.rglob("*") if p.is_file()} == before
 
 
+def test_help_renders_and_states_the_paper_defaults(capsys):
+  with pytest.raises(SystemExit) as stop:
+    cli.main(["--help"])
+  assert stop.value.code == 0
+  text = " ".join(capsys.readouterr().out.split())
+  defaults = Config()
+  for flag, default in (("--population POPULATION genomes per GA run", defaults.ga.population),
+                        ("--generations GENERATIONS generations per GA run", defaults.ga.generations),
+                        ("--seed SEED random seed of the whole run", defaults.seed)):
+    assert flag in text and f"(default {default})" in text.split(flag, 1)[1][:200], flag
+
+
 def test_the_closed_loops_evolve_from_resampled_starts_unless_told_otherwise():
   def config(*flags, experiment="closed-loop"):
     return cli_args.spec_from_args(cli.build_parser().parse_args(["--experiment", experiment, *flags])).config
