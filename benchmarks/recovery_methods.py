@@ -1,13 +1,14 @@
 """Recovery by CMA-ES beside the paper's GA, at the paper's evaluations per run.
 
     python benchmarks/recovery_methods.py --intact DIR --damage 3,7 [--fitness recovery]
-        [--runs 5] [--lam 25] [--generations 302] [--tries K --try-generations G] [--json OUT]
+        [--upright] [--runs 5] [--lam 25] [--generations 302] [--tries K --try-generations G] [--json OUT]
 
 Each damaged body (our joint numbers) gets ``--runs`` independent CMA-ES runs of
 ``--lam`` offspring for ``--generations`` (default 25 x 302 = 7,550 evaluations, what
 the paper's GA scores per run: 50 initial genomes, then 25 offspring in each of 300
 generations), on the fitness the GA uses: the paper's trajectory error to the intact
-gait (``recovery``), or distance along +X (``distance_x``: a bound's search). Rollouts
+gait (``recovery``, ``--upright`` adding the term that makes an upside-down sample cost
+at least standing still), or distance along +X (``distance_x``: a bound's search). Rollouts
 run on the configured backend (C MuJoCo on a CPU), 10 s episodes. The best genome of
 each run is re-simulated on its damaged body; the table gives the distance along +X
 as a ratio of the intact gait's, the upright share and the runs that end upside down,
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
   ap.add_argument("--intact", required=True, help="a results folder holding the intact gait")
   ap.add_argument("--damage", default="3,7", help="our joint numbers, comma-separated")
   ap.add_argument("--fitness", choices=("recovery", "distance_x"), default="recovery")
+  ap.add_argument("--upright", action="store_true",
+                  help="recovery with the upright term (an upside-down sample costs at least standing still)")
   ap.add_argument("--runs", type=int, default=5)
   ap.add_argument("--lam", type=int, default=25)
   ap.add_argument("--generations", type=int, default=302)
@@ -56,7 +59,7 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
 
   robot = load_robot()
-  cfg = Config(recovery_runs=args.runs, seed=args.seed, backend=args.backend)
+  cfg = Config(recovery_runs=args.runs, seed=args.seed, backend=args.backend, upright=args.upright)
   intact, _ = intact_exp.load(args.intact, cfg, robot)
   damages = [dmg.parse(j.strip(), robot) for j in args.damage.split(",")]
   sc = start_scenarios(robot, cfg, damages)
@@ -93,7 +96,8 @@ def main(argv=None) -> int:
   up = np.asarray(traj.up)
   rows = []
   tries = f", each the best of {args.tries} tries of {args.try_generations} generations" if args.tries > 1 else ""
-  print(f"CMA-ES ({args.fitness}{tries}), {args.runs} runs x {args.lam} x {args.generations} "
+  upright = " with the upright term" if args.upright else ""
+  print(f"CMA-ES ({args.fitness}{upright}{tries}), {args.runs} runs x {args.lam} x {args.generations} "
         f"({args.lam * args.generations:,} evaluations per run), {backend}, {wall:.0f} s; "
         f"intact gait {intact.distance_x:.3f} m")
   for i, damage in enumerate(damages):
@@ -108,7 +112,7 @@ def main(argv=None) -> int:
           f"{row['upside_down_runs']} of {args.runs} upside down")
   if args.json:
     with open(args.json, "w") as f:
-      json.dump({"method": "cmaes", "fitness": args.fitness, "runs": args.runs, "lam": args.lam,
+      json.dump({"method": "cmaes", "fitness": args.fitness, "upright": args.upright, "runs": args.runs, "lam": args.lam,
                  "generations": args.generations, "evaluations_per_run": args.lam * args.generations,
                  "sigma0": args.sigma0, "seed": args.seed, "tries": args.tries,
                  "try_generations": args.try_generations if args.tries > 1 else None, "backend": backend, "wall_s": wall,
