@@ -21,6 +21,7 @@ from mjx_recover.faults import plant as pl
 from mjx_recover.faults import residuals
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import rollout as ro
+from mjx_recover.sim.backends import resolve_backend
 from mjx_recover.sim.poses import perturbed_pose
 from mjx_recover.sim.robot import Robot
 from mjx_recover.storage import report
@@ -121,9 +122,11 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   ``cfg.detection``). Each episode is tracked by the intact self-model with every sensor
   and with the torso and touch sensors only; each fault detected within ``detect_s`` is
   then diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
-  ``cfg.faults.diagnosis.window_s`` from the alarm. ``check_stop()`` is called before each
-  plant episode (it raises to stop); ``progress`` gets a :class:`Step` after each plant
-  episode and after the tracking and the bank. Impure: C MuJoCo plant runs, two MJX programs.
+  ``cfg.faults.diagnosis.window_s`` from the alarm. The self-model runs on C MuJoCo where
+  the configured backend is C MuJoCo (the CPU default), else on MJX. ``check_stop()`` is
+  called before each plant episode (it raises to stop); ``progress`` gets a :class:`Step`
+  after each plant episode and after the tracking and the bank. Impure: C MuJoCo plant
+  runs; on MJX, two compiled programs.
   """
   trials = cfg.faults
   dcfg, noise, fault_time, seed = trials.diagnosis, trials.noise, trials.fault_time, cfg.seed
@@ -168,7 +171,9 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   logs = intact_logs + fault_logs + free_logs
   first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs)}  # each level's intact episodes
   ch = pl.Channels.of(robot)
-  tracker = observer.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold)
+  self_model = "mujoco" if resolve_backend(cfg.backend) == "mujoco" else "mjx"
+  tracker = observer.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold,
+                             backend=self_model)
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
@@ -246,7 +251,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
               "lock_refinements": dcfg.lock_refinements, "still_factor": dcfg.still_factor,
               "offsets": dcfg.offsets,
               "calibration_episodes": calibration, "holdout_episodes": holdout,
-              "hypotheses": bank.names, "noise": dataclasses.asdict(noise), "seed": seed,
+              "hypotheses": bank.names, "self_model": self_model, "noise": dataclasses.asdict(noise), "seed": seed,
               "mismatch": None if mismatch is None else mismatch.to_dict()}
   return DiagnosisResult(rows=rows, false_alarms=false_alarms, settings=settings,
                          calibration={_calibration_name(*key): c for key, c in cal.items()})

@@ -23,10 +23,12 @@ import hashlib
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
 
 from mjx_recover.sim import damage as dmg
+from mjx_recover.sim import mujoco_backend as mb
 from mjx_recover.faults.plant import Channels
 from mjx_recover.sim.robot import Robot
 from mjx_recover.storage import programs
@@ -104,6 +106,40 @@ def _track(model: mjx.Model, data0: mjx.Data, fields: dict, encoder_mask, touch_
   return out
 
 
+def _track_c(base: mujoco.MjModel, fields: dict, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs,
+             sync_joints, velocity_gain: float, idx: _Index) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """:func:`_track` on C MuJoCo: the same re-synchronisation, motor targets and
+  predictions, stepped by ``mujoco.mj_step`` on the hypothesis' model."""
+  m = mb.scenario_model(base, fields)
+  d = mujoco.MjData(m)
+  ch = idx.channels
+  root, joints, act = np.array(idx.root_qpos), np.array(idx.joint_qpos), np.array(idx.actuators)
+  linear = np.arange(idx.root_dof, idx.root_dof + 3)
+  gyro = np.arange(idx.root_dof + 3, idx.root_dof + 6)
+  joint_dof, touch_adr = np.array(idx.joint_dof), np.array(idx.touch_adr)
+  d.qpos[:], d.qvel[:] = qpos0, qvel0
+  steps = len(ctrl)
+  preds = np.zeros((steps, obs.shape[-1]))
+  qpos, qvel = np.zeros((steps, m.nq)), np.zeros((steps, m.nv))
+  for k in range(steps):
+    o = obs[k]
+    if k % idx.resync_every == 0:
+      gain = velocity_gain / idx.interval if k > 0 else 0.0
+      missed_xyz = o[ch.position] - d.qpos[root[:3]]
+      missed_joints = np.where(sync_joints, o[ch.encoders] - d.qpos[joints], 0.0)
+      d.qpos[root] = np.concatenate([o[ch.position], o[ch.quaternion] / np.linalg.norm(o[ch.quaternion])])
+      d.qpos[joints] += missed_joints
+      d.qvel[gyro] = o[ch.gyro]
+      d.qvel[linear] += gain * missed_xyz
+      d.qvel[joint_dof] += gain * missed_joints
+    d.ctrl[act] = ctrl[k]
+    mujoco.mj_step(m, d, nstep=idx.substeps)
+    touch = (d.sensordata[touch_adr] * touch_mask > idx.touch_threshold).astype(np.float64)
+    preds[k] = np.concatenate([d.qpos[joints] * encoder_mask, d.qpos[root], d.qvel[gyro], touch])
+    qpos[k], qvel[k] = d.qpos, d.qvel
+  return preds, qpos, qvel
+
+
 # Compiled tracking programs of this process, by (tracker identity, argument shapes): a
 # later Tracker of the same robot and settings (the next experiment, test or resume)
 # reuses them instead of tracing again.
@@ -118,12 +154,16 @@ class Tracker:
   larger batch shapes of MJX programs (README, known issues); 64 runs. Programs are
   kept for the process and, on one device of one process, in the program store
   (:mod:`mjx_recover.storage.programs`), so that a later process loads them untraced.
+  With ``backend="mujoco"`` (the CPU default) C MuJoCo runs the same steps pair by pair
+  (:func:`_track_c`) and nothing is compiled.
   """
 
   def __init__(self, robot: Robot, substeps: int, resync_every: int, touch_threshold: float,
-               batch: int = BATCH):
-    self.robot, self.batch = robot, batch
+               batch: int = BATCH, backend: str = "mjx"):
+    self.robot, self.batch, self.backend = robot, batch, backend
     self.idx = _Index.of(robot, substeps, resync_every, touch_threshold)
+    if backend == "mujoco":  # C MuJoCo, pair by pair: no program to build
+      return
     self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
     self.data0 = dmg.scenario(robot, dmg.INTACT).data0
     batched = jax.vmap(functools.partial(_track, idx=self.idx), in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0, None))
@@ -153,6 +193,10 @@ class Tracker:
     """
     args = (fields, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints)
     n = len(sync_joints)
+    if self.backend == "mujoco":
+      pairs = [_track_c(self.robot.mj_model, *jax.tree.map(lambda a: np.asarray(a)[i], args), gain, self.idx)
+               for i in range(n)]
+      return tuple(np.stack(x) for x in zip(*pairs))
     outs = []
     for start in range(0, n, self.batch):  # one compiled shape: chunks, the last one padded
       idx = np.minimum(np.arange(start, start + self.batch), n - 1)
