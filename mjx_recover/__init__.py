@@ -14,9 +14,11 @@ if (_sys.platform.startswith("linux") and not _os.environ.get("DISPLAY")
   _os.environ.setdefault("MUJOCO_GL", "egl")
 
 # mujoco.mjx prints "Failed to import warp" to stdout when the optional warp backend
-# is absent; import it once here, quietly, so the CLI's output stays clean.
-with _contextlib.redirect_stdout(_io.StringIO()):
-  from mujoco import mjx as _mjx  # noqa: F401
+# is absent; import it once here, quietly, so the CLI's output stays clean. Not in the
+# C MuJoCo pool's workers (mjx_recover.sim.mujoco_backend), which never use it.
+if not _os.environ.get("MJX_RECOVER_POOL_WORKER"):
+  with _contextlib.redirect_stdout(_io.StringIO()):
+    from mujoco import mjx as _mjx  # noqa: F401
 
 __version__ = "0.1.0"
 

@@ -2,7 +2,6 @@
 
 import sys
 
-from mjx_recover.cli import main
-
-if __name__ == "__main__":
+if __name__ == "__main__":  # not in the C MuJoCo pool's workers, which import this module too
+  from mjx_recover.cli import main
   sys.exit(main())

@@ -14,9 +14,10 @@ a tanh hidden layer, or signed touch (+1 down, -1 up).
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
-import jax
-import jax.numpy as jnp
+if TYPE_CHECKING:
+  import jax
 
 TOUCH_ENCODINGS = ("binary", "signed")
 
@@ -64,8 +65,18 @@ class ControllerConfig:
     return sum(a * b for a, b in self.layer_shapes)
 
 
-def encode_touch(touch_force: jax.Array, cfg: ControllerConfig, xp=jnp) -> jax.Array:
-  """Touch sensor readings (F,) in newtons -> network inputs (F,); ``xp`` jnp or np."""
+def _xp(xp):
+  """The array module: ``xp``, or JAX's NumPy when None (imported only then, so that the C
+  MuJoCo backend's pool workers never import JAX)."""
+  if xp is None:
+    import jax.numpy as jnp
+    return jnp
+  return xp
+
+
+def encode_touch(touch_force: jax.Array, cfg: ControllerConfig, xp=None) -> jax.Array:
+  """Touch sensor readings (F,) in newtons -> network inputs (F,); ``xp`` jnp (None) or np."""
+  xp = _xp(xp)
   down = touch_force > cfg.touch_threshold
   if cfg.touch_encoding == "binary":
     return down.astype(touch_force.dtype)
@@ -81,7 +92,7 @@ def decode(genome: jax.Array, cfg: ControllerConfig) -> tuple[jax.Array, ...]:
   return tuple(mats)
 
 
-def network(genome: jax.Array, inputs: jax.Array, t: jax.Array, cfg: ControllerConfig, xp=jnp
+def network(genome: jax.Array, inputs: jax.Array, t: jax.Array, cfg: ControllerConfig, xp=None
             ) -> jax.Array:
   """Network outputs in [-1, 1].
 
@@ -90,11 +101,12 @@ def network(genome: jax.Array, inputs: jax.Array, t: jax.Array, cfg: ControllerC
     inputs: (num_inputs,) encoded touch.
     t: scalar simulated time (used only by the oscillator).
     cfg: the architecture.
-    xp: ``jnp`` (MJX) or ``np`` (the C MuJoCo backend): one definition for both.
+    xp: ``jnp`` (MJX; None) or ``np`` (the C MuJoCo backend): one definition for both.
 
   Returns:
     (num_outputs,) outputs.
   """
+  xp = _xp(xp)
   x = inputs
   if cfg.oscillator_hz > 0:
     phase = 2 * xp.pi * cfg.oscillator_hz * t

@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from mjx_recover.sim import controller as ctl
-from mjx_recover.sim.rollout import EpisodeConfig, Layout, Trajectory, lowest_point, up_axis_z
+from mjx_recover.sim.episode import EpisodeConfig, Layout, Trajectory, lowest_point, up_axis_z
 
 
 def rollout(model: mujoco.MjModel, genome: np.ndarray, *, layout: Layout,
@@ -140,10 +140,10 @@ def _run_block(task) -> list[Trajectory]:
                   touch_mask=mask, record_touch=record_touch, data=d, qpos=qpos) for g in genomes]
 
 
-# This process's worker pools, by size. Starting a worker imports MuJoCo and JAX (seconds
-# on a small CPU), so a pool serves every :class:`Pool` of that size open at once and,
-# after :func:`keep_pools`, every later one too (the next experiment's, the next test's)
-# until the process ends. Without it a pool ends with its last user, as an idle worker
+# This process's worker pools, by size. A worker imports MuJoCo, NumPy and the modules of
+# one episode, not JAX or MJX; still, a pool serves every :class:`Pool` of that size open
+# at once and, after :func:`keep_pools`, every later one too (the next experiment's, the
+# next test's) until the process ends. Without it a pool ends with its last user, as an idle worker
 # holds a few hundred MB (a notebook on a many-core machine would keep gigabytes).
 _POOLS: dict = {}
 _USERS: dict = {}  # size -> open Pool objects using it
@@ -167,10 +167,12 @@ def _shared_pool(processes: int):
     # Here it is ignored only while the processes are launched (well under a second).
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    os.environ["MJX_RECOVER_POOL_WORKER"] = "1"  # the workers skip the package's MJX import
     try:
       pool = _POOLS[processes] = mp.get_context("spawn").Pool(processes, initializer=_init_worker)
       _ANSWERED.discard(processes)
     finally:
+      os.environ.pop("MJX_RECOVER_POOL_WORKER", None)
       if main:
         signal.signal(signal.SIGINT, previous)
   return pool
@@ -301,3 +303,4 @@ class Pool:
 
   def __exit__(self, *exc):
     self.close()
+

@@ -18,10 +18,8 @@ hide the difference from the episode below.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import os
-from typing import NamedTuple, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -30,82 +28,14 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_recover.sim import controller as ctl
-from mjx_recover.sim.robot import Robot
+from mjx_recover.sim.episode import (EpisodeConfig, EpisodeError, Layout, Trajectory,  # noqa: F401
+                                     lowest_point, up_axis_z)
 
 
 IMPLS = ("jax", "warp")
 # Contact overflows print; the solver's iteration cap, which the episode hits by design
 # on a few steps, does not (mujoco_warp OverflowType.ITERATIONS | LS_ITERATIONS).
 _WARP_QUIET = (1 << 9) | (1 << 10)
-
-
-class EpisodeError(ValueError):
-  """Episode settings that cannot be simulated; the message says why."""
-
-
-@dataclasses.dataclass(frozen=True)
-class EpisodeConfig:
-  """Episode length and rates.
-
-  Attributes:
-    seconds: simulated duration (default 10 s).
-    control_substeps: physics steps per control step (with the MJCF's 10 ms timestep,
-      2 gives a 50 Hz controller).
-    samples: torso positions recorded per episode (the paper's 100).
-  """
-
-  seconds: float = 10.0
-  control_substeps: int = 2
-  samples: int = 100
-
-  def control_dt(self, timestep: float) -> float:
-    return timestep * self.control_substeps
-
-  def control_steps(self, timestep: float) -> int:
-    """Number of control steps; raises EpisodeError unless they fill the samples evenly."""
-    if self.control_substeps < 1:
-      raise EpisodeError(f"control_substeps must be >= 1, got {self.control_substeps}")
-    if self.samples < 1:
-      raise EpisodeError(f"samples must be >= 1, got {self.samples}")
-    dt = self.control_dt(timestep)
-    steps = round(self.seconds / dt)
-    if not math.isclose(steps * dt, self.seconds, rel_tol=1e-6) or steps < self.samples:
-      raise EpisodeError(
-          f"an episode of {self.seconds} s at a {dt * 1000:g} ms control step gives "
-          f"{self.seconds / dt:g} control steps; it needs a whole number of at least "
-          f"{self.samples} (one per sample)")
-    if steps % self.samples:
-      unit = self.samples * dt
-      raise EpisodeError(
-          f"an episode of {self.seconds} s has {steps} control steps, which do not split into "
-          f"{self.samples} equal sample intervals; use a multiple of {unit:g} s")
-    return steps
-
-  def physics_steps(self, timestep: float) -> int:
-    return self.control_steps(timestep) * self.control_substeps
-
-
-@dataclasses.dataclass(frozen=True)
-class Layout:
-  """Static index arrays the jitted episode gathers with (hashable, so jit-static)."""
-
-  root_xy: tuple[int, ...]
-  root_quat: tuple[int, ...]
-  actuators: tuple[int, ...]
-  touch_adr: tuple[int, ...]
-  collision_geoms: tuple[int, ...]
-  collision_types: tuple[int, ...]
-
-  @classmethod
-  def of(cls, robot: Robot) -> Layout:
-    return cls(
-        root_xy=tuple(int(i) for i in robot.root_qpos[:2]),
-        root_quat=tuple(int(i) for i in robot.root_qpos[3:7]),
-        actuators=tuple(int(i) for i in robot.actuator_ids),
-        touch_adr=tuple(int(i) for i in robot.touch_adr),
-        collision_geoms=tuple(int(i) for i in robot.collision_geoms),
-        collision_types=tuple(int(robot.mj_model.geom_type[g]) for g in robot.collision_geoms),
-    )
 
 
 def keep_jax_streams_registered() -> None:
@@ -200,75 +130,6 @@ def start_data(model: mjx.Model, start: dict, template: mjx.Data) -> mjx.Data:
   return mjx.forward(model, template.replace(**start))
 
 
-class Trajectory(NamedTuple):
-  """What one episode returns; leading batch axes are added by vmap.
-
-  Attributes:
-    xy: (samples, 2) torso (x, y) at the end of each sample interval.
-    start_xy: (2,) torso (x, y) at the start.
-    touch: (control_steps, feet) bool, foot down at each control step; None unless
-      recorded.
-    min_height: scalar, lowest point of any collision geom over the episode (m);
-      clearly negative means a body part sank through the floor.
-    finite: scalar bool, the state stayed finite to the end.
-    up: (samples,) world z of the torso's up axis at the samples' instants (1 upright,
-      0 on its side, -1 upside down).
-  """
-
-  xy: jax.Array
-  start_xy: jax.Array
-  touch: Optional[jax.Array]
-  min_height: jax.Array
-  finite: jax.Array
-  up: jax.Array
-
-  @property
-  def displacement(self) -> jax.Array:
-    """(2,) final minus initial torso (x, y)."""
-    return self.xy[..., -1, :] - self.start_xy
-
-  @property
-  def upright_fraction(self) -> jax.Array:
-    """Fraction of the samples with the torso's up axis above the horizontal."""
-    return (self.up > 0).mean(axis=-1)
-
-  @property
-  def upside_down(self) -> jax.Array:
-    """Whether the episode ended with the torso's up axis below the horizontal."""
-    return self.up[..., -1] < 0
-
-  @property
-  def relative_xy(self) -> jax.Array:
-    """(samples, 2) torso (x, y) relative to the start (how baselines are compared)."""
-    return self.xy - self.start_xy[..., None, :]
-
-
-def up_axis_z(quat):
-  """World z of a body's up (local z) axis from its (w, x, y, z) orientation quaternion."""
-  return 1 - 2 * (quat[..., 1] ** 2 + quat[..., 2] ** 2)
-
-
-def lowest_point(geom_xpos, geom_xmat, geom_size, geom_rbound, layout: Layout, xp=jnp):
-  """Lowest world z over the collision geoms: exact for spheres, capsules and boxes.
-
-  Works on MJX arrays (``xp=jnp``) and on C MuJoCo's (``xp=np``); ``geom_xmat`` is
-  (ngeom, 3, 3) or (ngeom, 9).
-  """
-  g = np.array(layout.collision_geoms)
-  types = np.array(layout.collision_types)
-  z = geom_xpos[g, 2]
-  zrow = geom_xmat.reshape(-1, 3, 3)[g, 2, :]  # world-z row of each geom frame
-  size = geom_size[g]
-  sphere = z - size[:, 0]
-  capsule = z - xp.abs(zrow[:, 2]) * size[:, 1] - size[:, 0]
-  box = z - xp.sum(xp.abs(zrow) * size, axis=-1)
-  other = z - geom_rbound[g]
-  low = xp.where(types == int(mujoco.mjtGeom.mjGEOM_SPHERE), sphere,
-                 xp.where(types == int(mujoco.mjtGeom.mjGEOM_CAPSULE), capsule,
-                          xp.where(types == int(mujoco.mjtGeom.mjGEOM_BOX), box, other)))
-  return xp.min(low)
-
-
 def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Layout,
             controller: ctl.ControllerConfig, episode: EpisodeConfig, timestep: float,
             touch_mask: Optional[jax.Array] = None, record_touch: bool = False, unroll: int = 1
@@ -310,14 +171,14 @@ def rollout(model: mjx.Model, data0: mjx.Data, genome: jax.Array, *, layout: Lay
     out = ctl.network(genome, touch, d.time, controller)
     d = d.replace(ctrl=d.ctrl.at[actuators].set(ctl.targets(out, ctrl_range)))
     d, _ = jax.lax.scan(physics_step, d, None, length=episode.control_substeps, unroll=unroll > 1)
-    low = jnp.minimum(low, lowest_point(d.geom_xpos, d.geom_xmat, model.geom_size, model.geom_rbound, layout))
+    low = jnp.minimum(low, lowest_point(d.geom_xpos, d.geom_xmat, model.geom_size, model.geom_rbound, layout, jnp))
     return (d, low), (touch > 0 if record_touch else None)
 
   def sample(carry, _):
     carry, touch = jax.lax.scan(control_step, carry, None, length=per_sample, unroll=unroll)
     return carry, (carry[0].qpos[root_xy], up_axis_z(carry[0].qpos[root_quat]), touch)
 
-  low0 = lowest_point(data0.geom_xpos, data0.geom_xmat, model.geom_size, model.geom_rbound, layout)
+  low0 = lowest_point(data0.geom_xpos, data0.geom_xmat, model.geom_size, model.geom_rbound, layout, jnp)
   (d, low), (xy, up, touch) = jax.lax.scan(sample, (data0, low0), None, length=episode.samples)
   if record_touch:
     touch = touch.reshape(control_steps, len(touch_adr))

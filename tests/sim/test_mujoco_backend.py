@@ -58,3 +58,15 @@ def test_unless_kept_a_pool_ends_with_its_last_user(robot, monkeypatch):
   assert mb._POOLS[1] is b._pool and all(w.is_alive() for w in workers)
   b.close()
   assert 1 not in mb._POOLS and not any(w.is_alive() for w in workers)
+
+
+def test_a_worker_runs_episodes_without_importing_jax_or_mjx(robot):
+  """A pool's workers start in well under a second because they import MuJoCo and NumPy
+  only: an episode in one of them leaves JAX and MJX unimported there."""
+  cfg = Config(episode_seconds=2.0)
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  with mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes=1) as pool:
+    traj = pool.rollouts(sc, np.random.default_rng(0).uniform(-1, 1, (1, 1, 32)))
+    assert np.isfinite(traj.xy).all()
+    imported = pool._pool.apply(eval, ("[m for m in ('jax', 'mujoco.mjx') if m in __import__('sys').modules]",))
+  assert imported == []
