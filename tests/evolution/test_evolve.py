@@ -238,3 +238,22 @@ def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_
   np.testing.assert_allclose(np.degrees(again.jnt_range[:3, jid].mean(-1)), drawn, atol=1e-4)
   with pytest.raises(ValueError, match="starts of 2"):
     tiny_cfg.replace(lock_noise_deg=0.3)
+
+
+def test_diverging_rollouts_rank_last_and_are_counted(robot, tiny_cfg, intact_evaluator):
+  """NaN mutations (sigma = NaN) poison ~80% of the offspring: evolution goes on."""
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  params = tiny_cfg.ga_params._replace(mutation_sigma=float("nan"))
+  results = {"mjx": evolve.evolve(intact_evaluator, sc, ga.run_keys(0, 1, 3, stream=0), params=params)}
+  with evaluators.PoolEvaluator(robot, tiny_cfg, "distance_x", processes=2) as pool_ev:
+    results["mujoco"] = evolve.evolve(pool_ev, sc, ga.run_keys(0, 1, 3, stream=0), params=params)
+  offspring = tiny_cfg.ga.offspring * 3
+  for name, res in results.items():
+    diverged = res.history.diverged.sum(axis=(1, 2))  # per generation, over the 3 runs
+    assert np.all(diverged > 0) and np.all(diverged < offspring), (name, diverged)
+    fitness = np.asarray(res.states.fitness)
+    assert np.all(np.isfinite(res.history.best)), name
+    assert np.all(np.diff(res.history.best, axis=0) >= 0), name
+    genomes, best = ga.best_of(res.states)
+    assert np.all(np.isfinite(genomes)) and np.all(np.isfinite(best)), name
+    assert np.isneginf(fitness).any(), name  # the poisoned ones are kept only as -inf

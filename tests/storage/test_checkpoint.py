@@ -17,10 +17,6 @@ from conftest import PIPELINE_ARGS, TINY
 
 from mjx_recover import cli
 from mjx_recover.storage import checkpoint as ck
-from mjx_recover.evolution import evaluators
-from mjx_recover.evolution import ga
-from mjx_recover.sim import damage as dmg
-from mjx_recover.evolution import evolve
 
 # Everything in summary.json but the clock.
 RESULTS = ("intact", "table2", "detection", "diverged_rollouts", "diverged_rollouts_recovery", "config")
@@ -281,22 +277,3 @@ def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path
     assert "Traceback" not in done.stderr
     assert_same_results(pipeline_run, out)
     assert sorted(int(p.name) for p in (out / ck.FOLDER / "recovery").iterdir()) == [0, 2, 4]
-
-
-def test_diverging_rollouts_rank_last_and_are_counted(robot, tiny_cfg, intact_evaluator):
-  """NaN mutations (sigma = NaN) poison ~80% of the offspring: evolution goes on."""
-  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
-  params = tiny_cfg.ga_params._replace(mutation_sigma=float("nan"))
-  results = {"mjx": evolve.evolve(intact_evaluator, sc, ga.run_keys(0, 1, 3, stream=0), params=params)}
-  with evaluators.PoolEvaluator(robot, tiny_cfg, "distance_x", processes=2) as pool_ev:
-    results["mujoco"] = evolve.evolve(pool_ev, sc, ga.run_keys(0, 1, 3, stream=0), params=params)
-  offspring = tiny_cfg.ga.offspring * 3
-  for name, res in results.items():
-    diverged = res.history.diverged.sum(axis=(1, 2))  # per generation, over the 3 runs
-    assert np.all(diverged > 0) and np.all(diverged < offspring), (name, diverged)
-    fitness = np.asarray(res.states.fitness)
-    assert np.all(np.isfinite(res.history.best)), name
-    assert np.all(np.diff(res.history.best, axis=0) >= 0), name
-    genomes, best = ga.best_of(res.states)
-    assert np.all(np.isfinite(genomes)) and np.all(np.isfinite(best)), name
-    assert np.isneginf(fitness).any(), name  # the poisoned ones are kept only as -inf
