@@ -194,8 +194,8 @@ class Tracker:
     args = (fields, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints)
     n = len(sync_joints)
     if self.backend == "mujoco":
-      pairs = [_track_c(self.robot.mj_model, *jax.tree.map(lambda a: np.asarray(a)[i], args), gain, self.idx)
-               for i in range(n)]
+      host = jax.tree.map(np.asarray, args)
+      pairs = [_track_c(self.robot.mj_model, *jax.tree.map(lambda a: a[i], host), gain, self.idx) for i in range(n)]
       return tuple(np.stack(x) for x in zip(*pairs))
     outs = []
     for start in range(0, n, self.batch):  # one compiled shape: chunks, the last one padded
