@@ -15,7 +15,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
+from mjx_recover.sim.quiet_mjx import mjx
 
 from mjx_recover.sim import damage as dmg
 from mjx_recover.evolution import fitness as fit

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from mjx_recover.sim.quiet_mjx import mjx
 
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import mujoco_backend as mb

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from mjx_recover.sim.quiet_mjx import mjx
 
 from mjx_recover.sim.robot import Robot, RobotError
 

@@ -167,12 +167,10 @@ def _shared_pool(processes: int):
     # Here it is ignored only while the processes are launched (well under a second).
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-    os.environ["MJX_RECOVER_POOL_WORKER"] = "1"  # the workers skip the package's MJX import
     try:
       pool = _POOLS[processes] = mp.get_context("spawn").Pool(processes, initializer=_init_worker)
       _ANSWERED.discard(processes)
     finally:
-      os.environ.pop("MJX_RECOVER_POOL_WORKER", None)
       if main:
         signal.signal(signal.SIGINT, previous)
   return pool

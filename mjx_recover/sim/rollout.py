@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from mjx_recover.sim.quiet_mjx import mjx
 
 from mjx_recover.sim import controller as ctl
 from mjx_recover.sim.episode import (EpisodeConfig, EpisodeError, Layout, Trajectory,  # noqa: F401
