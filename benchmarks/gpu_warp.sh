@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait intact table2 table2c physics methods closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto intact table2 table2c physics methods closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -57,6 +57,10 @@ for stage in $stages; do
     intact) timeout 560 python3 -m mjx_recover.run --experiment intact --backend mjx-warp --out "$out/intact" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/intact.txt" | tail -8
             rm -rf "$out/intact/checkpoints" ;;
+    auto) # the README's main job on its defaults (--backend auto: each phase on its engine by the plan)
+          timeout ${AUTO_S:-900} python3 -m mjx_recover.run --out "$out/auto" ${AUTO_FLAGS:-} 2>&1 | tr '\r' '\n' \
+            | grep -v "gen/s\]$" | tee "$out/auto.txt" | tail -30
+          rm -rf "$out/auto/checkpoints" ;;
     table2) timeout 580 python3 -m mjx_recover.run --backend mjx-warp --intact .whl/intact --out "$out/table2" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/table2.txt" | tail -22
             rm -rf "$out/table2/checkpoints" ;;

@@ -26,7 +26,7 @@ from mjx_recover.experiments import videos
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import mujoco_backend
-from mjx_recover.sim.backends import resolve_backend
+from mjx_recover.sim.backends import phase_backend, resolve_backend
 from mjx_recover.sim.robot import RobotError, load_robot
 from mjx_recover.sim.rollout import EpisodeError
 from mjx_recover.storage import checkpoint as ck
@@ -111,6 +111,7 @@ def _main(args, stop: StopRequest, procs: Processes, where: dict) -> int:
   work = _work(spec, robot, plan)
   if work.phases:  # none for detect: its plant trials have a bar of their own
     print(work.text())
+    summary["plan"] = work.plan()
   ctx = RunContext(out=out, primary=primary(), bar=lambda label, total: ProgressBar(label, total, work),
                    stop=stop, checkpoint_every=spec.checkpoint_every)
   earlier = _earlier_parts(out) if args.resume else []
@@ -169,7 +170,8 @@ def _work(spec: RunSpec, robot, plan: experiments.Plan) -> Work:
   """The run's work per phase, for the start-up line and the time left."""
   import jax  # started by now (jax.distributed, where used, came first)
   cfg = spec.config
-  latency_bound = resolve_backend(cfg.backend) != "mujoco" and jax.default_backend() != "cpu"
+  processes = cfg.processes or os.cpu_count() or 1
   return Work.of(cfg, cfg.episode.physics_steps(robot.timestep), not spec.intact, plan.label,
                  len(plan.faults) if spec.experiment in experiments.CLOSED_LOOPS else len(plan.damages),
-                 plan.calibration, latency_bound)
+                 plan.calibration, engine=lambda batch: phase_backend(cfg.backend, batch, processes),
+                 accelerator=jax.default_backend() != "cpu", processes=processes)

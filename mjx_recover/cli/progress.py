@@ -7,49 +7,80 @@ import time
 
 from mjx_recover.cli.runtime import primary
 from mjx_recover.config import Config
-from mjx_recover.evolution.evolve import evolution_rollouts
+from mjx_recover.evolution.evolve import evolution_rollouts, generation_batch
+from mjx_recover.sim.backends import steps_per_second
 from mjx_recover.experiments.context import Step
 
 
 class Work:
-  """The run's work per phase (rollouts, env-steps), printed at start-up, and the
-  estimate of when the whole run ends, from the rate of the chunk just done.
+  """The run's work per phase (rollouts, env-steps, the engine that runs it), printed at
+  start-up as the run's plan, and the estimate of when the whole run ends.
 
-  On a CPU the time follows the env-steps. On an accelerator a batched program costs
-  about the same at any batch (the step's latency bounds it: MJX-Warp on an H200 runs a
-  step at batch 50 in 0.66 ms and at 2,000 in 1.1 ms), so there (``latency_bound``) the
-  estimate counts batched episodes, ``rounds``, instead: one a generation, plus the
-  initial population and the re-simulations.
+  A phase on C MuJoCo or on MJX over XLA:CPU costs its env-steps. On an accelerator
+  (``accelerator``) a batched program costs about the same at any batch (the step's
+  latency bounds it: MJX-Warp on an H200 runs a step at batch 50 in 0.66 ms and at 2,000
+  in 1.1 ms), so there the estimate counts a phase's batched episodes, ``rounds``, instead:
+  one a generation, plus the initial population and the re-simulations. Phases still to
+  come on the engine now running are estimated from the chunk just done; phases on
+  another engine from :func:`mjx_recover.sim.backends.steps_per_second`.
   """
 
   def __init__(self, phases: dict[str, tuple[int, int]], rounds: dict[str, int] | None = None,
-               latency_bound: bool = False):
+               engines: dict[str, str] | None = None, batches: dict[str, int] | None = None,
+               accelerator: bool = False, processes: int = 1):
     self.phases = phases  # label -> (rollouts, env-steps), in the order they run
     self.rounds = rounds or {k: 1 for k in phases}  # label -> batched episodes, one after another
-    self.latency_bound = latency_bound
+    self.engines = engines or {k: "mujoco" for k in phases}  # label -> "mujoco", "mjx" or "mjx-warp"
+    self.batches = batches or {k: 1 for k in phases}  # label -> rollouts a generation
+    self.accelerator, self.processes = accelerator, processes
 
   @classmethod
   def of(cls, cfg: Config, physics_steps: int, evolve_intact: bool, recovery: str | None,
-         scenarios: int, calibration: int | None, latency_bound: bool = False) -> Work:
+         scenarios: int, calibration: int | None, engine=lambda batch: "mujoco",
+         accelerator: bool = False, processes: int = 1) -> Work:
     """Intact gait (if evolved), the paper's detection before and after recovery (unless
-    ``calibration`` is None), and recovery."""
-    phases, rounds = {}, {}
+    ``calibration`` is None), and recovery; ``engine(batch)`` names each phase's engine
+    (:func:`mjx_recover.sim.backends.phase_backend`)."""
+    phases, rounds, batches = {}, {}, {}
     if evolve_intact:
       phases["intact gait"] = evolution_rollouts(cfg, 1, cfg.runs) + 1  # + the best's re-simulation
       rounds["intact gait"] = cfg.generations + 2
+      batches["intact gait"] = generation_batch(cfg, 1, cfg.runs)
+    recovery_batch = generation_batch(cfg, scenarios, cfg.recovery_runs)
     if recovery is not None and calibration is not None:
       phases["detection"], rounds["detection"] = 2 * (scenarios + calibration), 2
+      batches["detection"] = recovery_batch  # it runs on the recovery's evaluator
     if recovery is not None:
       phases[recovery] = evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * cfg.starts * (
           cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations from every start
       rounds[recovery] = cfg.generations + 3
-    return cls({k: (n, n * physics_steps) for k, n in phases.items()}, rounds, latency_bound)
+      batches[recovery] = recovery_batch
+    return cls({k: (n, n * physics_steps) for k, n in phases.items()}, rounds,
+               {k: engine(b) for k, b in batches.items()}, batches, accelerator, processes)
+
+  def latency_bound(self, label: str) -> bool:
+    """Whether phase ``label`` runs on the accelerator (its time follows its rounds)."""
+    return self.accelerator and self.engines.get(label, "mujoco") != "mujoco"
+
+  def modelled_seconds(self, label: str) -> float:
+    """Phase ``label``'s seconds by the plan's rules (compilation not counted)."""
+    engine, batch = self.engines[label], self.batches[label]
+    if self.latency_bound(label):  # rounds of the generation batch, each a whole episode
+      steps = self.phases[label][1] / max(1, self.phases[label][0])  # physics steps an episode
+      return self.rounds[label] * steps * batch / steps_per_second(engine, batch, self.processes)
+    return self.phases[label][1] / steps_per_second(engine, batch, self.processes)
+
+  def plan(self) -> list[dict]:
+    """One row per phase: label, engine, rollouts a generation, env-steps, modelled seconds."""
+    return [{"phase": k, "engine": self.engines[k], "batch": self.batches[k], "env_steps": steps,
+             "modelled_s": round(self.modelled_seconds(k), 1)} for k, (_, steps) in self.phases.items()]
 
   def text(self) -> str:
     def steps(n):
       return f"{n / 1e6:,.1f} M" if n >= 1e6 else f"{n / 1e3:,.0f} k"
 
-    parts = [f"{k} {n:,} rollouts ({steps(k_steps)} env-steps)" for k, (n, k_steps) in self.phases.items()]
+    parts = [f"{k} {n:,} rollouts ({steps(k_steps)} env-steps) on {self.engines[k]}"
+             for k, (n, k_steps) in self.phases.items()]
     total = sum(k_steps for _, k_steps in self.phases.values())
     return f"work: {'; '.join(parts)}; total {steps(total)} env-steps"
 
@@ -63,13 +94,20 @@ class Work:
 
   def seconds_left(self, label: str, fraction: float, steps_per_s: float) -> float:
     """Seconds the run still needs, phase ``label`` being ``fraction`` done at
-    ``steps_per_s`` (env-steps; or, latency-bound, that phase's seconds per round)."""
-    if not self.latency_bound or label not in self.phases:
+    ``steps_per_s`` (env-steps): the phases after it on the same engine at that rate
+    (latency-bound: that phase's seconds per round), the others by the plan's rules."""
+    if label not in self.phases:
       return self.left(label, fraction) / steps_per_s
     labels = list(self.phases)
-    per_round = self.phases[label][1] / self.rounds[label] / steps_per_s
-    later = sum(self.rounds[k] for k in labels[labels.index(label) + 1:])
-    return per_round * (self.rounds[label] * (1 - fraction) + later)
+    here = self.phases[label][1] / self.rounds[label] / steps_per_s  # seconds per round
+    bound = self.latency_bound(label)
+    seconds = here * self.rounds[label] * (1 - fraction) if bound else self.phases[label][1] * (1 - fraction) / steps_per_s
+    for k in labels[labels.index(label) + 1:]:
+      if self.engines[k] != self.engines[label]:
+        seconds += self.modelled_seconds(k)
+      else:
+        seconds += here * self.rounds[k] if bound else self.phases[k][1] / steps_per_s
+    return seconds
 
 
 def duration(seconds: float) -> str:
@@ -107,7 +145,7 @@ class ProgressBar:
       if not self.told and primary():
         self.told = True
         end = time.strftime("%H:%M", time.localtime(time.time() + seconds))
-        rate = ("this chunk's seconds a generation, for every batched episode left" if self.work.latency_bound
+        rate = ("this chunk's seconds a generation, for every batched episode left" if self.work.latency_bound(self.label)
                 else f"this chunk's {p.steps_per_s:,.0f} env-steps/s")
         self.tqdm.write(f"{self.label}: the whole run should end at about {end} (in {duration(seconds)}, "
                         f"at {rate}; compilation not counted)", file=sys.stderr)

@@ -139,11 +139,16 @@ def setup_compilation_cache(enabled: bool) -> str | None:
 
 def backend_line(cfg: Config) -> str:
   """The line that says which simulator runs the rollouts, and why."""
+  import jax
   backend = resolve_backend(cfg.backend)
   if backend == "mujoco":
     why = "no accelerator: C MuJoCo is faster on CPU" if cfg.backend == "auto" else "asked for"
     return f"backend: mujoco (C MuJoCo over {cfg.processes or os.cpu_count()} processes; {why})"
-  if backend == "mjx-warp":
-    why = "; one NVIDIA GPU with warp" if cfg.backend == "auto" else ""
-    return f"backend: mjx-warp (batched MuJoCo MJX, Warp implementation{why})"
-  return "backend: mjx (batched MuJoCo MJX, JAX implementation)"
+  impl = "Warp" if backend == "mjx-warp" else "JAX"
+  line = f"backend: {backend} (batched MuJoCo MJX, {impl} implementation"
+  if cfg.backend != "auto" or jax.process_count() > 1:
+    return line + ")"
+  pool = cfg.processes or os.cpu_count() or 1
+  return (line + ("; one NVIDIA GPU with warp" if backend == "mjx-warp" else "")
+          + f"), per phase: a phase the C MuJoCo pool of {pool} processes runs faster (its small batches) "
+          "runs there, the fault diagnosis' self-model too")

@@ -23,7 +23,7 @@ from mjx_recover.evolution import ga
 from mjx_recover.storage import programs
 from mjx_recover.sim import rollout as ro
 from mjx_recover.config import Config
-from mjx_recover.sim.backends import resolve_backend
+from mjx_recover.sim.backends import phase_backend
 from mjx_recover.evolution.ga import Stats, ask_all, initial_populations, tell_all, tell_rescored
 from mjx_recover.sim.robot import Robot, description_for
 
@@ -352,9 +352,10 @@ class PoolEvaluator(_Programs):
     self.pool.close()
 
 
-def make_evaluator(robot: Robot, cfg: Config, kind: str):
-  """The evaluator of ``cfg.backend`` (resolved: see :func:`resolve_backend`)."""
-  backend = resolve_backend(cfg.backend)
+def make_evaluator(robot: Robot, cfg: Config, kind: str, batch: Optional[int] = None):
+  """The evaluator of ``cfg.backend`` for a phase that scores ``batch`` rollouts a
+  generation (resolved: see :func:`phase_backend`; None: the accelerator's engine)."""
+  backend = phase_backend(cfg.backend, batch, cfg.processes or None)
   if backend == "mujoco":
     return PoolEvaluator(robot, cfg, kind, processes=cfg.processes or None)
   return Evaluator(robot, cfg, kind, impl="warp" if backend == "mjx-warp" else "jax")

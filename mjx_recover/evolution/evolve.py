@@ -31,6 +31,11 @@ def scored_per_generation(cfg: Config) -> int:
   return cfg.population if cfg.resample_starts else cfg.ga.offspring
 
 
+def generation_batch(cfg: Config, scenarios: int, runs: int) -> int:
+  """Rollouts one generation of :func:`evolve` scores at a time, over every scenario and run."""
+  return scenarios * runs * cfg.starts * scored_per_generation(cfg)
+
+
 def evolution_rollouts(cfg: Config, scenarios: int, runs: int) -> int:
   """Rollouts of one :func:`evolve`: the initial populations, then every generation's scored genomes."""
   return scenarios * runs * cfg.starts * (cfg.population + cfg.generations * scored_per_generation(cfg))

@@ -11,6 +11,7 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
+from mjx_recover.evolution.evolve import generation_batch
 from mjx_recover.evolution.starts import fresh_poses, start_poses
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.detect import diagnose
@@ -50,7 +51,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
           + (", resampled every generation" if cfg.resample_starts else "")
           + (f", lock angles jittered by up to {cfg.lock_noise_deg:g} deg" if cfg.lock_noise_deg else "")
           + ("" if cfg.starts == 1 else " (--starts 1: the paper's one start)"))
-    with ctx.progress(label(planned), cfg.generations) as bar, make_evaluator(robot, cfg, "recovery") as ev:
+    with ctx.progress(label(planned), cfg.generations) as bar, make_evaluator(
+        robot, cfg, "recovery", generation_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
       rec = recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, should_stop=ctx.stop,
                     checkpoints=ctx.checkpoints("recovery", cfg, robot, damages=[d.name for d in damages]))
       model_fresh = model_distances(robot, ev, rec.genomes, damages, fresh)  # (S, R)

@@ -21,7 +21,7 @@ from mjx_recover.faults import plant as pl
 from mjx_recover.faults import residuals
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import rollout as ro
-from mjx_recover.sim.backends import resolve_backend
+from mjx_recover.sim.backends import self_model_backend
 from mjx_recover.sim.poses import perturbed_pose
 from mjx_recover.sim.robot import Robot
 from mjx_recover.storage import report
@@ -122,8 +122,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   ``cfg.detection``). Each episode is tracked by the intact self-model with every sensor
   and with the torso and touch sensors only; each fault detected within ``detect_s`` is
   then diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
-  ``cfg.faults.diagnosis.window_s`` from the alarm. The self-model runs on C MuJoCo where
-  the configured backend is C MuJoCo (the CPU default), else on MJX. ``check_stop()`` is
+  ``cfg.faults.diagnosis.window_s`` from the alarm. The self-model runs on
+  :func:`mjx_recover.sim.backends.self_model_backend`'s engine (C MuJoCo by default). ``check_stop()`` is
   called before each plant episode (it raises to stop); ``progress`` gets a :class:`Step`
   after each plant episode and after the tracking and the bank. Impure: C MuJoCo plant
   runs; on MJX, two compiled programs.
@@ -171,7 +171,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   logs = intact_logs + fault_logs + free_logs
   first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs)}  # each level's intact episodes
   ch = pl.Channels.of(robot)
-  self_model = "mujoco" if resolve_backend(cfg.backend) == "mujoco" else "mjx"
+  self_model = self_model_backend(cfg.backend)
   tracker = observer.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold,
                              backend=self_model)
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))

@@ -11,7 +11,7 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult, evolve
+from mjx_recover.evolution.evolve import EvolveResult, evolve, generation_batch
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
 from mjx_recover.experiments.context import RunContext
@@ -47,7 +47,7 @@ def evolve_intact(robot: Robot, cfg: Config, progress=None, checkpoints=None, sh
   ``checkpoints`` and ``should_stop`` are passed to :func:`evolve`; ``evaluator``
   defaults to :func:`make_evaluator`'s (closed here if made here).
   """
-  ev = evaluator or make_evaluator(robot, cfg, "distance_x")
+  ev = evaluator or make_evaluator(robot, cfg, "distance_x", generation_batch(cfg, 1, cfg.runs))
   try:
     sc = start_scenarios(robot, cfg, [dmg.INTACT])
     res = evolve(ev, sc, run_keys(cfg.seed, 1, cfg.runs, stream=0), progress=progress,

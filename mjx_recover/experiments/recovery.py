@@ -17,7 +17,7 @@ from mjx_recover.config import Config
 from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult
+from mjx_recover.evolution.evolve import EvolveResult, generation_batch
 from mjx_recover.evolution.search import damaged_generations, evolve_damaged, search_text
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
@@ -88,7 +88,7 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   """
   if cfg.recovery_init == "repertoire" and seeds is None:
     raise ValueError("--recovery-init repertoire needs a repertoire (--repertoire DIR)")
-  ev = evaluator or make_evaluator(robot, cfg, "recovery")
+  ev = evaluator or make_evaluator(robot, cfg, "recovery", generation_batch(cfg, len(damages), cfg.recovery_runs))
   compile_before = ev.compile_s
   try:
     sc = start_scenarios(robot, cfg, damages)
@@ -214,7 +214,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   videos); returns the summary's part."""
   plant, plant_s = on_the_plant(ctx, robot, cfg, intact, damages) if name == LABEL else (None, 0.0)
   ctx.check_stop("the paper's detector")
-  with make_evaluator(robot, cfg, "recovery") as ev:
+  with make_evaluator(robot, cfg, "recovery", generation_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
     seeds = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else None
     before = detect(robot, cfg, intact, damages, evaluator=ev)
     detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,

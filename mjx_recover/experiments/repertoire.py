@@ -27,7 +27,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, intact_folde
   (the Table 2 of ``intact_folder``, when that folder holds one)."""
   rcfg = cfg.repertoire
   damages = dmg.amputations(robot)
-  with make_evaluator(robot, cfg, "distance_x") as ev:
+  with make_evaluator(robot, cfg, "distance_x", rcfg.batch) as ev:
     with ctx.progress(LABEL, rcfg.iterations + 1) as bar:
       def progress(done, total, coverage, best):
         bar(Step(done, total, f"cells filled {100 * coverage:.0f} % best {best:.3f} m"))

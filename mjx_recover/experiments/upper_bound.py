@@ -10,7 +10,7 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult
+from mjx_recover.evolution.evolve import EvolveResult, generation_batch
 from mjx_recover.evolution.search import damaged_generations, evolve_damaged, search_text
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
@@ -45,7 +45,7 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
   gait's fitness) on the damaged body: the upper bound of any recovery's distance, which
   the paper's trajectory-matching fitness only approaches; by ``cfg.recovery_method``. All scenarios in one program;
   its own key stream (2), so it shares no random numbers with recovery (1)."""
-  ev = evaluator or make_evaluator(robot, cfg, "distance_x")
+  ev = evaluator or make_evaluator(robot, cfg, "distance_x", generation_batch(cfg, len(damages), cfg.recovery_runs))
   compile_before = ev.compile_s
   try:
     sc = start_scenarios(robot, cfg, damages)

@@ -10,6 +10,7 @@ from mjx_recover import cli
 from mjx_recover import config as configs
 from mjx_recover.cli import args as cli_args
 from mjx_recover.cli.progress import Work
+from mjx_recover.sim.backends import POOL_STEPS_PER_PROCESS, faster_engine
 from mjx_recover.sim import damage as dmg
 from mjx_recover.config import Config
 from mjx_recover import paper
@@ -153,10 +154,30 @@ def test_the_start_up_work_line_counts_every_rollout_of_the_run():
   # population and re-simulation; detection's 2; recovery's 4 + 3), each at the current
   # phase's seconds per episode.
   gpu = Work.of(cfg, 200, evolve_intact=True, recovery="table 2", scenarios=8, calibration=32,
-                    latency_bound=True)
+                engine=lambda batch: "mjx-warp", accelerator=True)
   assert gpu.rounds == {"intact gait": 6, "detection": 2, "table 2": 7}
   per_round = intact * 200 / 6 / 1000.0
   assert gpu.seconds_left("intact gait", 0.5, 1000.0) == pytest.approx(per_round * (3 + 2 + 7))
+
+
+def test_auto_puts_each_phase_on_the_engine_its_batch_runs_fastest_on():
+  """The paper's run on a 16-core host with one GPU: the intact gait's 25 offspring a
+  generation on the C MuJoCo pool, Table 2's 8 x 5 x 25 on MJX-Warp; the time left after
+  the intact gait is Table 2's modelled time, not the pool's rate applied to it."""
+  cfg = Config()
+  assert faster_engine("mjx-warp", 25, 16) == "mujoco"
+  assert faster_engine("mjx-warp", 1000, 16) == "mjx-warp"
+  assert faster_engine("mjx-warp", 1000, 2000) == "mujoco"  # a pool wider than a GPU's edge
+  plan = Work.of(cfg, 500, evolve_intact=True, recovery="table 2", scenarios=8, calibration=100,
+                 engine=lambda batch: faster_engine("mjx-warp", batch, 16), accelerator=True, processes=16)
+  assert {r["phase"]: (r["engine"], r["batch"]) for r in plan.plan()} == {
+      "intact gait": ("mujoco", 25), "detection": ("mjx-warp", 1000), "table 2": ("mjx-warp", 1000)}
+  steps = plan.phases["intact gait"][1]
+  assert plan.modelled_seconds("intact gait") == pytest.approx(steps / (16 * POOL_STEPS_PER_PROCESS))
+  step_s = 0.66e-3 + 0.21e-6 * 1000  # MJX-Warp's step at batch 1,000, a round being one episode
+  assert plan.modelled_seconds("table 2") == pytest.approx(303 * 500 * step_s)
+  later = plan.modelled_seconds("detection") + plan.modelled_seconds("table 2")
+  assert plan.seconds_left("intact gait", 1.0, 123.0) == pytest.approx(later)
 
 
 def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tmp_path):
