@@ -33,7 +33,7 @@ from mjx_recover.storage import checkpoint as ck
 from mjx_recover.storage import results as rs
 
 USER_ERRORS = (RobotError, dmg.DamageError, EpisodeError, rs.ResultsError, ck.CheckpointError, ValueError,
-               FileNotFoundError, PermissionError)
+               OSError)  # OSError: a missing file, a read-only or full disk
 build_parser = cli_args.build_parser  # the parser, for tests and docs
 
 

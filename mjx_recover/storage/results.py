@@ -53,15 +53,26 @@ def choose_folder(out: str | None, experiment: str, overwrite: bool, root: str =
                          "or choose another folder")
   if not create:
     return path
-  path.mkdir(parents=True, exist_ok=True)
+  try:
+    path.mkdir(parents=True, exist_ok=True)
+  except OSError as e:
+    raise ResultsError(f"cannot make results folder {path}: {e.strerror or e}") from e
   if not os.access(path, os.W_OK):
     raise ResultsError(f"results folder {path} is not writable")
   return path
 
 
 def write_bytes(path: pathlib.Path, data: bytes) -> None:
-  """Writes ``data`` to ``path`` atomically (temporary file, fsync, rename)."""
+  """Writes ``data`` to ``path`` atomically (temporary file, fsync, rename): a failed write
+  (a full or read-only disk) leaves what ``path`` held and raises :class:`ResultsError`."""
   path = pathlib.Path(path)
+  try:
+    _write_atomically(path, data)
+  except OSError as e:
+    raise ResultsError(f"cannot write {path}: {e.strerror or e}") from e
+
+
+def _write_atomically(path: pathlib.Path, data: bytes) -> None:
   fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
   try:
     os.fchmod(fd, 0o666 & ~_UMASK)  # as open() would have made it, not mkstemp's 0600

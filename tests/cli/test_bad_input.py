@@ -8,6 +8,9 @@ a C library's or JAX's own warnings would count as lines too); one of them also 
 case cost ~6 s of interpreter start and imports each, ~130 s of the suite for 18 cases.
 """
 
+import errno
+import os
+import pathlib
 import shutil
 import subprocess
 import sys
@@ -16,6 +19,7 @@ import pytest
 
 from mjx_recover import cli
 from mjx_recover.sim.robot import DEFAULT_XML
+from mjx_recover.storage import results as rs
 
 
 def robot_copy(tmp_path, edit):
@@ -118,3 +122,36 @@ def test_odd_population_is_handled_not_refused():
   from mjx_recover.config import Config
   cfg = Config(population=7)
   assert (cfg.ga.survivors, cfg.ga.offspring) == (3, 4)  # P // 2 survive, P - P // 2 are bred
+
+
+def _failing(errno_, real, when=lambda *a: True):
+  """``real`` (an os function) that raises OSError(errno_) where ``when(args)`` holds."""
+  def call(*args, **kwargs):
+    if when(*args):
+      raise OSError(errno_, os.strerror(errno_))
+    return real(*args, **kwargs)
+  return call
+
+
+def test_a_read_only_results_folder_is_one_line(tmp_path, capfd, monkeypatch):
+  """A --out on a read-only file system (EROFS from mkdir; as root, chmod cannot make one)."""
+  out = tmp_path / "ro" / "out"
+  monkeypatch.setattr(pathlib.Path, "mkdir", _failing(errno.EROFS, pathlib.Path.mkdir))
+  code = cli.main(["--out", str(out), "--quick"])
+  lines = capfd.readouterr().err.strip().splitlines()
+  assert code == 2 and len(lines) == 1, lines
+  assert lines[0] == f"error: cannot make results folder {out}: Read-only file system"
+
+
+def test_a_full_disk_is_one_line_and_keeps_the_earlier_results(tmp_path, capfd, monkeypatch):
+  """A disk that fills up (ENOSPC when the data reaches it) while results are written:
+  one line, exit 2, the earlier file whole and no temporary file left."""
+  out = tmp_path / "out"
+  out.mkdir()
+  (out / "run.json").write_text("earlier")
+  monkeypatch.setattr(rs.os, "fsync", _failing(errno.ENOSPC, os.fsync))
+  code = cli.main(["--out", str(out), "--overwrite", "--quick"])
+  lines = capfd.readouterr().err.strip().splitlines()
+  assert code == 2 and len(lines) == 1, lines
+  assert lines[0] == f"error: cannot write {out / 'run.json'}: No space left on device"
+  assert [p.name for p in out.iterdir()] == ["run.json"] and (out / "run.json").read_text() == "earlier"
