@@ -91,13 +91,15 @@ def test_bad_config_is_refused(field, value, message):
     Config(**{field: value})
 
 
-def test_recovery_through_mjx(robot, tiny_cfg, intact_evaluator):
-  """The GPU default path (MJX recovery) on CPU: two amputations x 2 runs in one program.
+def test_recovery_through_mjx_warp(robot, tiny_cfg, intact_evaluator):
+  """The GPU default path (MJX-Warp recovery, the GA inside the compiled chunk) on Warp's
+  CPU build: two amputations x 2 runs in one program.
 
-  The CLI tests run the C MuJoCo backend (the CPU default); this one keeps the MJX
-  recovery program, the one a GPU runs, under test.
+  The CLI tests run the C MuJoCo backend (the CPU default); this one keeps the recovery
+  program an NVIDIA GPU runs under test. (MJX-JAX runs the same chunk, the session
+  evaluator's; on XLA:CPU its recovery programs cost 100 s of compilation here.)
   """
-  cfg = tiny_cfg.replace(backend="mjx")
+  cfg = tiny_cfg.replace(backend="mjx-warp")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
   # (1, 3): the shape test_fitness_is_the_simulated_distance compiled already (one program fewer)
