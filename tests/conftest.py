@@ -116,17 +116,3 @@ def c_open_loop(model, ctrl):
     mujoco.mj_step(model, d)
     out.append(d.qpos.copy())
   return np.array(out)
-
-
-# The longest test files first (seconds of one worker, CI's 2-core machine): pytest-xdist's
-# loadfile hands whole files out in collection order, and a long file handed out last
-# leaves the other worker idle (the alphabetical order ended on test_checkpoint.py's
-# 150 s, one worker 110 s after the other). Longest first, the workers end together.
-LONGEST_FIRST = ("cli/test_devices.py", "evolution/test_evolve.py", "storage/test_checkpoint.py",
-                 "faults/test_diagnosis.py", "cli/test_notebooks.py", "storage/test_programs.py",
-                 "cli/test_install.py", "sim/test_rollout.py", "sim/test_warp.py", "cli/test_other_robot.py")
-
-
-def pytest_collection_modifyitems(items):
-  rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-  items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0].removeprefix("tests/"), len(rank)))
