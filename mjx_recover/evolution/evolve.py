@@ -61,10 +61,11 @@ class Progress(NamedTuple):
 class Interrupted(Exception):
   """The run was asked to stop (SIGINT/SIGTERM); a checkpoint of ``generation`` was written."""
 
-  def __init__(self, generation: int, generations: int, before: str = "", during: str = ""):
+  def __init__(self, generation: int, generations: int, before: str = "", during: str = "",
+               unit: str = "generation"):
     super().__init__(f"stopped before {before}" if before else
                      f"stopped during {during}, which starts again on --resume" if during else
-                     f"stopped after generation {generation} of {generations}")
+                     f"stopped after {unit} {generation} of {generations}")
     self.generation, self.generations = generation, generations
 
 

@@ -28,6 +28,8 @@ from mjx_recover.config.parts import RepertoireConfig
 from mjx_recover.sim import damage as dmg
 from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import ga
+from mjx_recover.evolution.evolve import Interrupted
+from mjx_recover.storage import checkpoint as ck
 from mjx_recover.sim import rollout as ro
 
 
@@ -106,23 +108,49 @@ class RepertoireResult(NamedTuple):
   wall_s: float
 
 
-def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_stop=None) -> RepertoireResult:
+def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_stop=None,
+          checkpoints=None) -> RepertoireResult:
   """MAP-Elites on the intact body with ``evaluator`` (any kind: only ``simulate`` is used).
 
   Host-side loop over iterations; each iteration is one batched simulation.
-  ``check_stop()``, if given, is called before each iteration (it raises to stop; the
-  build keeps no checkpoint).
+  ``check_stop()``, if given, is called before each iteration (it raises to stop).
+  ``checkpoints`` (:class:`mjx_recover.storage.checkpoint.Checkpoints`), if given, holds
+  the archive every ``checkpoints.every`` iterations and after the last; a build that
+  finds one continues from it, to the same archive as one never stopped.
   """
   dims = robot.num_feet
   gcfg, params = cfg.ga, cfg.ga_params
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   archive = empty(rcfg.bins ** dims, gcfg.genome_size, dims)
   key = jax.random.fold_in(jax.random.key(cfg.seed), 3)  # stream 3: the repertoire
+  total = rcfg.iterations + 1
   coverage, best = [], []
+  done = 0
+  if checkpoints is not None:
+    like = ck.RepertoireSnapshot(0, *jax.tree.map(np.asarray, archive), np.asarray(jax.random.key_data(key)),
+                                 np.zeros(total), np.zeros(total), 0)
+    snap = checkpoints.latest(like)
+    if snap is not None:
+      done = snap.generation
+      archive = Archive(jnp.asarray(snap.genomes), jnp.asarray(snap.fitness), jnp.asarray(snap.descriptors))
+      key = jax.random.wrap_key_data(jnp.asarray(snap.key_data))
+      coverage, best = list(np.asarray(snap.coverage)[:done]), list(np.asarray(snap.best)[:done])
+  def save(done):
+    history = [np.pad(np.asarray(h, np.float64), (0, total - len(h))) for h in (coverage, best)]
+    checkpoints.save(ck.RepertoireSnapshot(done, *jax.tree.map(np.asarray, archive),
+                                           np.asarray(jax.random.key_data(key)), *history, rcfg.batch * done))
+
   t = time.perf_counter()
-  for it in range(rcfg.iterations + 1):
+  for it in range(done, total):
     if check_stop is not None:
-      check_stop()
+      try:
+        check_stop()
+      except Interrupted:
+        if checkpoints is None or not it:
+          raise
+        if it not in checkpoints.steps():
+          save(it)
+        raise Interrupted(it, total, unit="iteration") from None
     key, k = jax.random.split(key)
     if it == 0:
       genomes = jax.random.uniform(k, (rcfg.batch, gcfg.genome_size), minval=gcfg.init_low,
@@ -135,7 +163,9 @@ def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_st
     coverage.append(float(archive.filled.mean()))
     best.append(float(archive.fitness.max()))
     if progress is not None:
-      progress(it + 1, rcfg.iterations + 1, coverage[-1], best[-1])
+      progress(it + 1, total, coverage[-1], best[-1])
+    if checkpoints is not None and ((it + 1) % checkpoints.every == 0 or it + 1 == total):
+      save(it + 1)
   archive = jax.tree.map(np.asarray, archive)
   return RepertoireResult(archive, np.array(coverage), np.array(best), rcfg.batch * (rcfg.iterations + 1),
                           time.perf_counter() - t)

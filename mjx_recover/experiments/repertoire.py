@@ -4,6 +4,7 @@ intact body, then recovery of each amputation by the repertoire's best elite on 
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 from typing import Optional
 
@@ -32,7 +33,9 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, intact_folde
       def progress(done, total, coverage, best):
         bar(Step(done, total, f"cells filled {100 * coverage:.0f} % best {best:.3f} m"))
 
-      built = rp.build(robot, cfg, rcfg, ev, progress=progress, check_stop=lambda: ctx.check_stop("the repertoire build", True))
+      built = rp.build(robot, cfg, rcfg, ev, progress=progress,
+                       check_stop=lambda: ctx.check_stop("the repertoire build", True),
+                       checkpoints=ctx.checkpoints(LABEL, cfg, robot, repertoire=dataclasses.asdict(rcfg)))
     rec = rp.recover(robot, intact, built.archive, damages, ev)
   ga_rows, ga_wall = {}, None
   if intact_folder is not None:

@@ -125,6 +125,21 @@ class CMASnapshot(NamedTuple):
   baseline: Optional[np.ndarray]  # (S, samples, 2)
 
 
+class RepertoireSnapshot(NamedTuple):
+  """The MAP-Elites build (:func:`mjx_recover.evolution.repertoire.build`) after
+  ``generation`` of its iterations: the archive, the key and the per-iteration history
+  (zero after ``generation``)."""
+
+  generation: int
+  genomes: np.ndarray  # (C, G)
+  fitness: np.ndarray  # (C,), -inf in empty cells
+  descriptors: np.ndarray  # (C, D)
+  key_data: np.ndarray  # uint32, jax.random.key_data of the build's key
+  coverage: np.ndarray  # (iterations + 1,)
+  best: np.ndarray  # (iterations + 1,)
+  env_steps: int
+
+
 def _quiet_orbax():
   logging.getLogger("absl").setLevel(logging.ERROR)
   for name in ("orbax", "orbax.checkpoint"):
@@ -159,7 +174,7 @@ class Checkpoints:
   def steps(self) -> list[int]:
     return sorted(self.manager.all_steps())
 
-  def save(self, snap: Snapshot | CMASnapshot) -> None:
+  def save(self, snap: Snapshot | CMASnapshot | RepertoireSnapshot) -> None:
     ocp = self.ocp
     tree = {k: np.asarray(v) for k, v in snap._asdict().items() if k not in COUNTERS and v is not None}
     counters = {"generation": snap.generation, "env_steps": int(snap.env_steps)}
@@ -168,7 +183,7 @@ class Checkpoints:
         force=True)
     self.manager.wait_until_finished()
 
-  def latest(self, like: Snapshot | CMASnapshot, sharding=None) -> Optional[Snapshot | CMASnapshot]:
+  def latest(self, like, sharding=None):
     """The newest readable checkpoint, of ``like``'s type, shapes and dtypes.
 
     Newer steps that cannot be read are moved aside (:meth:`set_aside`) with one

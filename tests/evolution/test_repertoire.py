@@ -74,8 +74,8 @@ def test_repertoire_flags_are_checked(tmp_path, capsys):
 
 
 def test_a_stop_request_ends_the_build_before_its_next_iteration(robot, tiny_cfg, tmp_path):
-  """The repertoire build keeps no checkpoint: a stop ends it before the next batched
-  simulation, with the line that says it starts again on --resume."""
+  """A build without checkpoints: a stop ends it before the next batched simulation,
+  with the line that says it starts again on --resume."""
   from mjx_recover.evolution.evolve import Interrupted
   from mjx_recover.experiments.context import RunContext
 
@@ -86,3 +86,38 @@ def test_a_stop_request_ends_the_build_before_its_next_iteration(robot, tiny_cfg
   ctx = RunContext(tmp_path, stop=lambda: True)
   with pytest.raises(Interrupted, match="during the repertoire build, which starts again on --resume"):
     rp.build(robot, tiny_cfg, tiny_cfg.repertoire, NoSimulation(), check_stop=lambda: ctx.check_stop("the repertoire build", True))
+
+
+def test_a_stopped_build_resumes_from_its_checkpoint_to_the_uninterrupted_archive(robot, tiny_cfg, tmp_path):
+  """Stopped after its third iteration and built again over the same checkpoints, the
+  archive, coverage and best are those of a build never stopped."""
+  import dataclasses
+  from mjx_recover.config.parts import RepertoireConfig
+  from mjx_recover.evolution import evaluators
+  from mjx_recover.evolution.evolve import Interrupted
+  from mjx_recover.experiments.context import RunContext
+
+  cfg = tiny_cfg.replace(backend="mujoco")
+  rcfg = RepertoireConfig(bins=2, batch=8, iterations=4)
+  ev = evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=1)
+
+  def checkpoints(folder):
+    return RunContext(folder, checkpoint_every=2).checkpoints("repertoire", cfg, robot, repertoire=dataclasses.asdict(rcfg))
+
+  whole = rp.build(robot, cfg, rcfg, ev)
+  calls = []
+  ctx = RunContext(tmp_path, stop=lambda: len(calls) > 3)  # a stop asked for before iteration 3
+
+  def check_stop():
+    calls.append(1)
+    ctx.check_stop("the repertoire build", True)
+
+  with pytest.raises(Interrupted, match="stopped after iteration 3 of 5"):
+    rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path), check_stop=check_stop)
+  assert checkpoints(tmp_path).steps() == [2, 3]  # every 2 iterations, and where it stopped
+  resumed = rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path))
+  for a, b in zip(whole.archive, resumed.archive):
+    np.testing.assert_array_equal(a, b)
+  np.testing.assert_array_equal(whole.coverage, resumed.coverage)
+  np.testing.assert_array_equal(whole.best, resumed.best)
+  assert np.isfinite(whole.archive.fitness).sum() >= 2  # the archive holds elites to compare
