@@ -101,7 +101,8 @@ class Work:
     labels = list(self.phases)
     here = self.phases[label][1] / self.rounds[label] / steps_per_s  # seconds per round
     bound = self.latency_bound(label)
-    seconds = here * self.rounds[label] * (1 - fraction) if bound else self.phases[label][1] * (1 - fraction) / steps_per_s
+    rest = 1 - fraction
+    seconds = here * self.rounds[label] * rest if bound else self.phases[label][1] * rest / steps_per_s
     for k in labels[labels.index(label) + 1:]:
       if self.engines[k] != self.engines[label]:
         seconds += self.modelled_seconds(k)

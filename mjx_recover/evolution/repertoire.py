@@ -135,10 +135,11 @@ def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_st
       archive = Archive(jnp.asarray(snap.genomes), jnp.asarray(snap.fitness), jnp.asarray(snap.descriptors))
       key = jax.random.wrap_key_data(jnp.asarray(snap.key_data))
       coverage, best = list(np.asarray(snap.coverage)[:done]), list(np.asarray(snap.best)[:done])
-  def save(done):
+
+  def save(iterations):  # the archive, key and history after ``iterations``
     history = [np.pad(np.asarray(h, np.float64), (0, total - len(h))) for h in (coverage, best)]
-    checkpoints.save(ck.RepertoireSnapshot(done, *jax.tree.map(np.asarray, archive),
-                                           np.asarray(jax.random.key_data(key)), *history, rcfg.batch * done))
+    checkpoints.save(ck.RepertoireSnapshot(iterations, *jax.tree.map(np.asarray, archive),
+                                           np.asarray(jax.random.key_data(key)), *history, rcfg.batch * iterations))
 
   t = time.perf_counter()
   for it in range(done, total):
