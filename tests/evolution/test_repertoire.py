@@ -99,25 +99,28 @@ def test_a_stopped_build_resumes_from_its_checkpoint_to_the_uninterrupted_archiv
 
   cfg = tiny_cfg.replace(backend="mujoco")
   rcfg = RepertoireConfig(bins=2, batch=8, iterations=4)
-  ev = evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=1)
+  ev = evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=2)  # the session's pool size
 
   def checkpoints(folder):
     return RunContext(folder, checkpoint_every=2).checkpoints("repertoire", cfg, robot, repertoire=dataclasses.asdict(rcfg))
 
-  whole = rp.build(robot, cfg, rcfg, ev)
-  calls = []
-  ctx = RunContext(tmp_path, stop=lambda: len(calls) > 3)  # a stop asked for before iteration 3
+  try:
+    whole = rp.build(robot, cfg, rcfg, ev)
+    calls = []
+    ctx = RunContext(tmp_path, stop=lambda: len(calls) > 3)  # a stop asked for before iteration 3
 
-  def check_stop():
-    calls.append(1)
-    ctx.check_stop("the repertoire build", True)
+    def check_stop():
+      calls.append(1)
+      ctx.check_stop("the repertoire build", True)
 
-  with pytest.raises(Interrupted, match="stopped after iteration 3 of 5"):
-    rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path), check_stop=check_stop)
-  assert checkpoints(tmp_path).steps() == [2, 3]  # every 2 iterations, and where it stopped
-  resumed = rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path))
-  for a, b in zip(whole.archive, resumed.archive):
-    np.testing.assert_array_equal(a, b)
-  np.testing.assert_array_equal(whole.coverage, resumed.coverage)
-  np.testing.assert_array_equal(whole.best, resumed.best)
-  assert np.isfinite(whole.archive.fitness).sum() >= 2  # the archive holds elites to compare
+    with pytest.raises(Interrupted, match="stopped after iteration 3 of 5"):
+      rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path), check_stop=check_stop)
+    assert checkpoints(tmp_path).steps() == [2, 3]  # every 2 iterations, and where it stopped
+    resumed = rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path))
+    for a, b in zip(whole.archive, resumed.archive):
+      np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(whole.coverage, resumed.coverage)
+    np.testing.assert_array_equal(whole.best, resumed.best)
+    assert np.isfinite(whole.archive.fitness).sum() >= 2  # the archive holds elites to compare
+  finally:
+    ev.close()
