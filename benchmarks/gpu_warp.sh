@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods gaup closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -81,11 +81,16 @@ for stage in $stages; do
               | tee "$out/table2.txt" | tail -40
             tar czf "$out/table2.tgz" -C /tmp table2 ;;
     methods) # Table 2 by CMA-ES (--recovery cmaes, the GA's evaluations per run; METHODS_FLAGS, e.g.
-             # "--cmaes-restarts 3") on the gait carried in .whl/intact, into table2_cmaes${TAG}
-             timeout ${METHODS_S:-580} python3 -m mjx_recover.run --experiment table2 --recovery cmaes --backend mjx-warp \
-               --intact .whl/intact --out "$out/table2_cmaes${TAG:-}" ${METHODS_FLAGS:-} 2>&1 | tr '\r' '\n' \
-               | grep -v "gen/s\]$" | tee "$out/table2_cmaes${TAG:-}.txt" | tail -22
-             rm -rf "$out/table2_cmaes${TAG:-}/checkpoints" ;;
+             # "--cmaes-restarts 3") on the gait carried in .whl/intact, into table2_cmaes${TAG};
+             # RECOVERY=ga runs the paper's GA instead (into table2_ga${TAG})
+             name=table2_${RECOVERY:-cmaes}${TAG:-}
+             timeout ${METHODS_S:-580} python3 -m mjx_recover.run --experiment table2 --recovery ${RECOVERY:-cmaes} \
+               --backend mjx-warp --intact .whl/intact --out "$out/$name" ${METHODS_FLAGS:-} 2>&1 | tr '\r' '\n' \
+               | grep -v "gen/s\]$" | tee "$out/$name.txt" | tail -22
+             rm -rf "$out/$name/checkpoints" ;;
+    gaup) # the paper's GA with --upright (table2_ga_upright)
+          OUT=$out RECOVERY=ga TAG=_upright METHODS_FLAGS=--upright METHODS_S=${GAUP_S:-500} \
+            bash benchmarks/gpu_warp.sh methods ;;
     closed) mkdir -p /tmp/q8 && cp .whl/q8/* /tmp/q8/  # the gait's summary names /tmp/q8/quadruped.xml
             what=${CLOSED:+--experiment closed-loop --damage $CLOSED}
             timeout ${CLOSED_S:-580} python3 -m mjx_recover.run ${what:---experiment closed-loop-table} \
