@@ -250,8 +250,9 @@ def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Sc
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:
-  """Stacks scenarios along a new leading axis (device arrays)."""
-  return jax.tree.map(lambda *xs: jax.numpy.stack(xs), *scenarios)
+  """Stacks scenarios along a new leading axis (device arrays), on the host: ``jnp.stack``
+  would compile one small program per field and scenario count."""
+  return jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *scenarios)
 
 
 class Restart(NamedTuple):

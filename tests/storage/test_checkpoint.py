@@ -58,9 +58,21 @@ def assert_same_results(a, b):
 
 
 @pytest.mark.slow
-def test_sigkill_mid_recovery_then_resume_is_bit_identical(pipeline_run, tmp_path):
-  out = tmp_path / "killed"
+def test_sigterm_then_sigkill_then_resume_is_bit_identical(pipeline_run, tmp_path):
+  """SIGTERM in the intact gait checkpoints and says how to resume; the resumed run,
+  SIGKILLed mid-recovery, resumes again; the results are the uninterrupted run's bit for bit."""
+  out = tmp_path / "stopped"
   proc = start(out)
+  wait_for(out / ck.FOLDER / "intact" / "0", proc)
+  proc.send_signal(signal.SIGTERM)
+  log = proc.communicate(timeout=300)[0]
+  assert proc.returncode == 128 + signal.SIGTERM, log[-2000:]
+  assert f"--resume {out}" in log
+  steps = sorted(int(p.name) for p in (out / ck.FOLDER / "intact").iterdir() if p.name.isdigit())
+  assert steps and steps[-1] < TINY["generations"]
+
+  proc = subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--resume", str(out)],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   wait_for(out / ck.FOLDER / "recovery" / "2", proc)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
@@ -72,23 +84,8 @@ def test_sigkill_mid_recovery_then_resume_is_bit_identical(pipeline_run, tmp_pat
   # (compared below with the uninterrupted run's) are the same.
   assert "as measured before the run was stopped" in done.stdout
   assert_same_results(pipeline_run, out)
-
-
-@pytest.mark.slow
-def test_sigterm_writes_a_checkpoint_and_says_how_to_resume(pipeline_run, tmp_path):
-  out = tmp_path / "stopped"
-  proc = start(out)
-  wait_for(out / ck.FOLDER / "intact" / "0", proc)
-  proc.send_signal(signal.SIGTERM)
-  log = proc.communicate(timeout=300)[0]
-  assert proc.returncode == 128 + signal.SIGTERM, log[-2000:]
-  assert f"--resume {out}" in log
-  steps = sorted(int(p.name) for p in (out / ck.FOLDER / "intact").iterdir() if p.name.isdigit())
-  assert steps and steps[-1] < TINY["generations"]
-  done = resume(out)
-  assert done.returncode == 0, done.stderr[-2000:]
-  assert_same_results(pipeline_run, out)
-  # The run's wall time is the sum of its two parts, the stopped one and the resumed one.
+  # The run's wall time is the sum of its parts: the stopped one and the resumed one
+  # that finished (the killed one could write none).
   timing = json.loads((out / "summary.json").read_text())["timing"]
   first, second = timing["parts_wall_s"]
   assert first > 0 and second > 0 and timing["wall_s"] == pytest.approx(first + second)
