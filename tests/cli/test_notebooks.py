@@ -47,6 +47,7 @@ def test_the_results_folder_notebook_opens_a_folder_made_by_the_command_line(pip
   assert f"the runs: {row['run_distances_x']}" in text
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(PARAMETERS))
 def test_notebook_runs(name, tmp_path):
   nb, text = execute(name, PARAMETERS[name], tmp_path)

@@ -32,6 +32,7 @@ def evolved(robot, tiny_cfg, intact_evaluator, compile_counter):
   return sc, res, again, (names[first:second], names[second:])
 
 
+@pytest.mark.slow
 def test_generations_run_as_one_compiled_chunk(evolved, tiny_cfg, intact_evaluator):
   sc, res, again, (compiled_first, compiled_again) = evolved
   # 4 generations in chunks of 2, two experiments: the chunk ran four times but exists
@@ -45,6 +46,7 @@ def test_generations_run_as_one_compiled_chunk(evolved, tiny_cfg, intact_evaluat
   assert programs.count(intact_evaluator._evolve) == 1 and programs.count(intact_evaluator._init) == 1
 
 
+@pytest.mark.slow
 def test_best_never_gets_worse_and_the_search_improves_on_the_initial_best(evolved):
   """Elitism: no run's best ever drops. Search: 4 generations of 4 offspring need not
   beat a run's initial best (on the converged physics 2 of these 3 runs do not), but
@@ -57,12 +59,14 @@ def test_best_never_gets_worse_and_the_search_improves_on_the_initial_best(evolv
   assert np.any(best[-1] > initial_best), (initial_best, best[-1])
 
 
+@pytest.mark.slow
 def test_runs_are_independent(evolved):
   sc, res, _, _ = evolved
   pop = np.asarray(res.states.population)[0]
   assert not np.array_equal(pop[0], pop[1]) and not np.array_equal(pop[1], pop[2])
 
 
+@pytest.mark.slow
 def test_same_seed_is_bit_identical(evolved, intact_evaluator):
   sc, res, again, _ = evolved
   np.testing.assert_array_equal(np.asarray(again.states.population), np.asarray(res.states.population))
@@ -71,6 +75,7 @@ def test_same_seed_is_bit_identical(evolved, intact_evaluator):
   assert not np.array_equal(np.asarray(other.states.population), np.asarray(res.states.population))
 
 
+@pytest.mark.slow
 def test_fitness_is_the_simulated_distance(evolved, intact_evaluator):
   """The GA's stored fitness equals a fresh simulation of the genome it belongs to."""
   sc, res, _, _ = evolved
@@ -91,6 +96,7 @@ def test_bad_config_is_refused(field, value, message):
     Config(**{field: value})
 
 
+@pytest.mark.slow
 def test_recovery_through_mjx_warp(robot, tiny_cfg, intact_evaluator):
   """The GPU default path (MJX-Warp recovery, the GA inside the compiled chunk) on Warp's
   CPU build: two amputations x 2 runs in one program.
@@ -141,6 +147,7 @@ def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():
   assert float(fit.fitness("distance_x", traj)) == float(fit.fitness("distance_x", traj, upright=True))
 
 
+@pytest.mark.slow
 def test_several_starts_score_each_genome_by_its_mean_over_them(robot, tiny_cfg):
   """With ``starts`` 3 the GA's fitness of a genome is the mean of its distances from the
   damage's own start and two perturbed ones (a locked joint at its lock angle in each);
@@ -168,6 +175,7 @@ def test_several_starts_score_each_genome_by_its_mean_over_them(robot, tiny_cfg)
   np.testing.assert_allclose(f, each.mean(1), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_resampled_starts_score_every_genome_again_from_each_generations_poses(robot, tiny_cfg, tmp_path):
   """With ``resample_starts`` generation g draws its own perturbed starts (the damage's own
   start, and a locked joint's angle, stay) and scores survivors with offspring: after the
@@ -242,6 +250,7 @@ def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_
     tiny_cfg.replace(lock_noise_deg=0.3)
 
 
+@pytest.mark.slow
 def test_diverging_rollouts_rank_last_and_are_counted(robot, tiny_cfg, intact_evaluator):
   """NaN mutations (sigma = NaN) poison ~80% of the offspring: evolution goes on."""
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])

@@ -17,6 +17,7 @@ from mjx_recover.faults import plant as pl
 from mjx_recover.sim.rollout import EpisodeConfig
 
 
+@pytest.mark.slow
 def test_the_self_model_on_c_mujoco_is_the_plant_and_mjx_follows_it(robot):
   """Noise-free intact plant episode of 1 s. The C MuJoCo self-model, synchronised only at
   the start, steps the plant's own engine and model: it predicts every observation. With

@@ -57,6 +57,7 @@ def test_lost_segment_fields(robot):
   assert sc.fields["body_subtreemass"][0] == pytest.approx(m.body_subtreemass[0] - 0.4, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_batched_lost_segments_track_amputated_models(robot):
   """Joint 2 (upper) and 7 (lower) in one vmapped MJX program vs MjSpec amputations."""
   joints = [2, 7]

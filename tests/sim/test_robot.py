@@ -66,6 +66,7 @@ def test_the_sky_and_floor_textures_are_visual_only(robot):
   np.testing.assert_array_equal(*traces)
 
 
+@pytest.mark.slow
 def test_mjx_matches_c_mujoco_open_loop(robot):
   m = robot.mj_model
   steps = 200  # 2 s at 10 ms

@@ -23,6 +23,7 @@ def full_episode(robot):
   return cfg, ev, genomes[0], jax.tree.map(lambda a: a[0], ev.simulate(sc, genomes))
 
 
+@pytest.mark.slow
 def test_random_genomes_stay_finite_and_above_the_floor(full_episode):
   cfg, ev, genomes, traj = full_episode
   assert traj.xy.shape == (24, 100, 2)
@@ -36,6 +37,7 @@ def test_random_genomes_stay_finite_and_above_the_floor(full_episode):
   assert np.abs(traj.xy[:, -1, 0] - traj.start_xy[:, 0]).max() > 0.2
 
 
+@pytest.mark.slow
 def test_closed_loop_matches_c_mujoco_over_one_second(full_episode, robot):
   """Same genome, same controller code, MJX float32 vs C MuJoCo float64.
 

@@ -49,6 +49,7 @@ def _open_loop(robot, damages, ctrl):
 
 
 
+@pytest.mark.slow
 def test_warp_matches_c_mujoco_open_loop_and_amputations(robot):
   """2 s open loop on the intact body (the JAX check's controls), and 1 s on all 8
   amputated bodies against MjSpec amputations, each world in one vmapped Warp program;
@@ -70,6 +71,7 @@ def test_warp_matches_c_mujoco_open_loop_and_amputations(robot):
     assert np.abs(amputated[-1, :3] - q[0, 99, :3]).max() > 10 * AMPUTATION_TOL_M, damage.name
 
 
+@pytest.mark.slow
 def test_three_backends_hold_together_in_closed_loop(robot, tiny_cfg):
   """One physics: the same 2 scenarios x 3 genomes through MJX-Warp, MJX-JAX and C MuJoCo
   over 1 s of closed loop, each rollout on its own damaged body (a Warp world given another

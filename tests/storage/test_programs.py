@@ -24,6 +24,7 @@ def no_tracing(*args, **kwargs):
   raise RuntimeError("traced, not loaded from the store")
 
 
+@pytest.mark.slow
 def test_stored_program_is_loaded_not_traced_and_computes_the_same(tmp_path, monkeypatch, robot, tiny_cfg):
   store = tmp_path / "store"
   monkeypatch.setattr(programs, "folder", lambda: store)
