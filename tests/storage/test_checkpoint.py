@@ -255,6 +255,7 @@ def test_a_population_evolved_under_other_physics_is_not_resumed(tmp_path, robot
     ctx.checkpoints("intact", cfg, old).latest(_snapshot(0, 0.0))
 
 
+@pytest.mark.slow
 def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path):
   """The newest steps damaged every way (arrays; metadata and commit marker, the newest two);
   the resumed run saves them again. Each way on its own: the test above."""
