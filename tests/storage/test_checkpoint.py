@@ -22,9 +22,15 @@ from mjx_recover.storage import checkpoint as ck
 RESULTS = ("intact", "table2", "detection", "diverged_rollouts", "diverged_rollouts_recovery", "config")
 
 
-def start(out, *extra):
-  return subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *PIPELINE_ARGS, *extra],
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def launch(*args, **popen):
+  """``python -m mjx_recover.run ARGS`` in the background, its output in one pipe."""
+  return subprocess.Popen([sys.executable, "-m", "mjx_recover.run", *map(str, args)],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+
+
+def start(out, **popen):
+  """The tiny main job into ``out``, in the background."""
+  return launch("--out", out, *PIPELINE_ARGS, **popen)
 
 
 def wait_for(path, proc, timeout=300):
@@ -71,8 +77,7 @@ def test_sigterm_then_sigkill_then_resume_is_bit_identical(pipeline_run, tmp_pat
   steps = sorted(int(p.name) for p in (out / ck.FOLDER / "intact").iterdir() if p.name.isdigit())
   assert steps and steps[-1] < TINY["generations"]
 
-  proc = subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--resume", str(out)],
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+  proc = launch("--resume", out)
   wait_for(out / ck.FOLDER / "recovery" / "2", proc)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
@@ -111,8 +116,7 @@ def test_ctrl_c_while_the_pool_starts_is_one_stop_without_worker_tracebacks(tmp_
   pool's workers are starting: only the parent takes it, checkpoints and says how to
   resume, within seconds."""
   out = tmp_path / "stopped"
-  proc = subprocess.Popen([sys.executable, "-m", "mjx_recover.run", "--out", str(out), *PIPELINE_ARGS],
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+  proc = start(out, start_new_session=True)
   children = pathlib.Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
   t = time.monotonic()
   while len(children.read_text().split()) < 2:  # the pool's workers (and its resource tracker) are starting
