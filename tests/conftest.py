@@ -41,6 +41,22 @@ TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episo
 PIPELINE_ARGS = [*TINY_ARGS, "--intact-episodes", "10"]
 
 
+# The long test files, longest first; the rest follow in pytest's order. With
+# --dist loadfile and --no-loadscope-reorder (pyproject.toml) the workers take files in
+# this order, so the two end together, and the two files that start processes of their
+# own (the devices and the kill/resume tests) fall on one worker, one after the other.
+LONG_FILES = ("cli/test_devices.py", "evolution/test_evolve.py", "cli/test_notebooks.py",
+              "faults/test_diagnosis.py", "storage/test_checkpoint.py", "cli/test_install.py",
+              "storage/test_programs.py", "sim/test_rollout.py", "sim/test_warp.py", "cli/test_other_robot.py")
+
+
+def pytest_collection_modifyitems(config, items):
+  def rank(item):
+    path = item.nodeid.split("::")[0].removeprefix("tests/")
+    return LONG_FILES.index(path) if path in LONG_FILES else len(LONG_FILES)
+  items.sort(key=rank)  # stable: tests keep their order within a file
+
+
 @pytest.fixture(scope="session")
 def robot():
   return load_robot()

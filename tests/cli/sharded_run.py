@@ -28,7 +28,7 @@ TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_
 CLI_ARGS = ["-m", "mjx_recover.run", "--experiment", "intact", "--population", "8", "--generations", "4",
             "--chunk", "2", "--episode-seconds", "2", "--recovery-runs", "2", "--checkpoint-every", "2",
             "--backend", "mjx"]
-GENOMES, PER_DEVICE = 28, 14
+GENOMES = 28  # 14 a device
 
 
 def genomes() -> np.ndarray:

@@ -11,16 +11,17 @@ the rollout batch sharded over its 2-device mesh. Against it:
   the same per-device program: the results must agree bit for bit. A 2-process recovery
   (``--experiment recover --damage 5``) was checked the same way by hand, bit-identical
   too, but takes three minutes on two cores, so the suite runs the intact gait only.
-* the one-device run and the one-device evaluator of this process. Results are not
+* the one-device run, and C MuJoCo in this process' worker pool. Results are not
   bit-identical across device counts on XLA:CPU: the compiler emits different code for
   a different batch shape, and even an SPMD-partitioned program differs in the last bits
-  from a one-device program of the same per-device size (checked with 4 devices: all 28
-  distances differ, median by ~4e-6 m). The reflex gait is chaotic, so a few rollouts
-  part by millimetres (up to ~9 mm over 2 s), and a GA run's selection, hence the whole
+  from a one-device program of the same per-device size. The reflex gait is chaotic, so a
+  few rollouts part by millimetres over 2 s, and a GA run's selection, hence the whole
   evolution, then differs. Within one device count runs are bit-reproducible
-  (test_experiment.py, test_checkpoint.py). So the check is that sharded rollouts
-  compute the same physics for the same genomes: a sharding bug (genomes or scenarios
-  mixed up across devices) moves distances by tenths of metres.
+  (test_evolve.py, test_checkpoint.py). So the check is that sharded rollouts compute
+  the physics C MuJoCo computes for the same genomes (the MJCF's solve converges, so the
+  engines agree to float32 rounding until the chaos grows it): a sharding bug (genomes or
+  scenarios mixed up across devices) moves distances by tenths of metres. C MuJoCo is the
+  reference because it compiles nothing; a one-device MJX program would cost a compile.
 
 Every run resumes rather than starts because a second set of programs in one process
 would not come from the persistent compilation cache: JAX names a program's private
@@ -37,11 +38,12 @@ import sys
 
 import numpy as np
 import pytest
-from sharded_run import CLI_ARGS, GENOMES, PER_DEVICE, TINY, fitness, genomes, interrupted
+from sharded_run import CLI_ARGS, TINY, genomes, interrupted
 
 from mjx_recover import cli
 from mjx_recover.config import Config
 from mjx_recover.evolution import evaluators
+from mjx_recover.sim import damage as dmg
 
 
 def free_port() -> int:
@@ -116,15 +118,14 @@ def test_two_devices_shard_exactly_and_resume_a_one_device_checkpoint(robot, two
   assert best.shape == reference.shape == (TINY["generations"],)
   np.testing.assert_array_equal(best[:2], reference[:2])
   assert np.all(np.diff(best) >= 0)
-  # Sharded rollouts compute the per-device batches' physics, up to float rounding, which
-  # the chaotic 2 s gait grows on a few genomes (on the converged solve one of 28 ends 6 cm
-  # off); a mix-up of genomes would be off on most.
-  ev = evaluators.Evaluator(robot, Config(**TINY), "distance_x")
-  x = genomes()
-  blocks = np.concatenate([fitness(ev, x[:, i:i + PER_DEVICE]) for i in range(0, GENOMES, PER_DEVICE)], axis=1)
-  diff = np.abs(np.array(sharded["fitness"]) - blocks)
+  # Sharded rollouts compute C MuJoCo's physics up to float rounding, which the chaotic 2 s
+  # gait grows on a few genomes (one of 28 ends 3 cm off); a mix-up of genomes would be
+  # off on most.
+  with evaluators.PoolEvaluator(robot, Config(**{**TINY, "backend": "mujoco"}), "distance_x") as ev:
+    c_mujoco = np.asarray(ev._fitness(dmg.stack([dmg.scenario(robot, dmg.INTACT)]), None, genomes()))
+  diff = np.abs(np.array(sharded["fitness"]) - c_mujoco)
   assert np.median(diff) < 1e-4 and np.mean(diff < 1e-3) > 0.8 and diff.max() < 0.2, diff
-  assert np.abs(blocks - np.roll(blocks, 1)).min() > 1e-3  # a mix-up of genomes would show
+  assert np.abs(c_mujoco - np.roll(c_mujoco, 1)).min() > 1e-3  # a mix-up of genomes would show
 
 
 def test_processes_refuse_an_existing_results_folder_before_connecting(tmp_path, capsys):
