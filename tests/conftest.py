@@ -43,8 +43,8 @@ PIPELINE_ARGS = [*TINY_ARGS, "--intact-episodes", "10"]
 
 # The long test files, longest first; the rest follow in pytest's order. With
 # --dist loadfile and --no-loadscope-reorder (pyproject.toml) the workers take files in
-# this order, so the two end together, and the two files that start processes of their
-# own (the devices and the kill/resume tests) fall on one worker, one after the other.
+# this order: meant so that the two end together, and that the two files that start
+# processes of their own (the devices and the kill/resume tests) run one after the other.
 LONG_FILES = ("cli/test_devices.py", "evolution/test_evolve.py", "cli/test_notebooks.py",
               "faults/test_diagnosis.py", "storage/test_checkpoint.py", "cli/test_install.py",
               "storage/test_programs.py", "sim/test_rollout.py", "sim/test_warp.py", "cli/test_other_robot.py")
