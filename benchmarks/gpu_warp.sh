@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods gaup closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods rep reprec gaup closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -61,11 +61,13 @@ for stage in $stages; do
           timeout ${AUTO_S:-900} python3 -m mjx_recover.run --out "$out/auto" ${AUTO_FLAGS:-} 2>&1 | tr '\r' '\n' \
             | grep -v "gen/s\]$" | tee "$out/auto.txt" | tail -30
           rm -rf "$out/auto/checkpoints" ;;
-    upper) # the upper bound of every amputation at 12.7x the paper's evaluations per run (400 x 120)
+    upper) # the upper bound of every amputation at 12.7x the paper's evaluations per run (400 x 120);
+           # UPPER_FLAGS after (e.g. "--recovery map-elites --recovery-runs 1"), into upper${UPPER_TAG}
+           u=upper${UPPER_TAG:-}
            timeout ${UPPER_S:-900} python3 -m mjx_recover.run --experiment upper-bound --backend mjx-warp \
-             --intact .whl/intact --population 400 --generations 120 --recovery-runs 2 --out "$out/upper" ${UPPER_FLAGS:-} \
-             2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/upper.txt" | tail -20
-           rm -rf "$out/upper/checkpoints" ;;
+             --intact .whl/intact --population 400 --generations 120 --recovery-runs 2 --out "$out/$u" ${UPPER_FLAGS:-} \
+             2>&1 | tr '\r' '\n' | grep -v "gen/s\]$\|step\]$" | tee "$out/$u.txt" | tail -20
+           rm -rf "$out/$u/checkpoints" ;;
     table2) timeout 580 python3 -m mjx_recover.run --backend mjx-warp --intact .whl/intact --out "$out/table2" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/table2.txt" | tail -22
             rm -rf "$out/table2/checkpoints" ;;
@@ -88,6 +90,14 @@ for stage in $stages; do
                --backend mjx-warp --intact .whl/intact --out "$out/$name" ${METHODS_FLAGS:-} 2>&1 | tr '\r' '\n' \
                | grep -v "gen/s\]$" | tee "$out/$name.txt" | tail -22
              rm -rf "$out/$name/checkpoints" ;;
+    rep) # the intact body's MAP-Elites repertoire on its defaults (rep/repertoire.npz), for reprec
+         timeout ${REP_S:-300} python3 -m mjx_recover.run --experiment repertoire --backend mjx-warp \
+           --intact .whl/intact --out "$out/rep" 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/rep.txt" | tail -14
+         rm -rf "$out/rep/checkpoints" ;;
+    reprec) # the paper's GA seeded with the repertoire of rep (--recovery-init repertoire), REPREC_FLAGS
+            # beside it (e.g. --upright), into table2_ga_repertoire${REPREC_TAG}
+            OUT=$out RECOVERY=ga TAG=_repertoire${REPREC_TAG:-} METHODS_S=${REPREC_S:-500} \
+              METHODS_FLAGS="--recovery-init repertoire --repertoire $out/rep ${REPREC_FLAGS:-}" bash benchmarks/gpu_warp.sh methods ;;
     gaup) # the paper's GA with --upright (table2_ga_upright)
           OUT=$out RECOVERY=ga TAG=_upright METHODS_FLAGS=--upright METHODS_S=${GAUP_S:-500} \
             bash benchmarks/gpu_warp.sh methods ;;

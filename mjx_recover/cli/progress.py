@@ -50,7 +50,11 @@ class Work:
     if recovery is not None and calibration is not None:
       phases["detection"], rounds["detection"] = 2 * (scenarios + calibration), 2
       batches["detection"] = recovery_batch  # it runs on the recovery's evaluator
-    if recovery is not None:
+    if recovery is not None and cfg.recovery_method == "map-elites":  # the upper bound's archives
+      archives, rep = scenarios * cfg.recovery_runs, cfg.repertoire
+      phases[recovery] = archives * (rep.batch * (rep.iterations + 1) + 1)  # + the best elites' re-simulation
+      rounds[recovery], batches[recovery] = rep.iterations + 2, archives * rep.batch
+    elif recovery is not None:
       phases[recovery] = evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * cfg.starts * (
           cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations from every start
       rounds[recovery] = cfg.generations + 3

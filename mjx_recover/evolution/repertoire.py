@@ -101,46 +101,89 @@ def offspring(key: jax.Array, archive: Archive, n: int, params: ga.GAParams, gcf
 
 
 class RepertoireResult(NamedTuple):
-  archive: Archive  # host arrays
-  coverage: np.ndarray  # (iterations + 1,) filled share of the cells after each iteration
-  best: np.ndarray  # (iterations + 1,) best distance after each iteration
+  """A MAP-Elites build: for :func:`build` one archive; for :func:`build_many` one per
+  body and run, with a leading (S, R) on every array of ``archive``, ``coverage`` and
+  ``best``.
+
+  Attributes:
+    archive: host arrays.
+    coverage: (iterations + 1,) filled share of the cells after each iteration.
+    best: (iterations + 1,) best distance after each iteration.
+    rollouts: genomes simulated per archive.
+    wall_s: the build's wall time.
+    resumed_from: the iteration a checkpoint resumed it from (0: none).
+  """
+
+  archive: Archive
+  coverage: np.ndarray
+  best: np.ndarray
   rollouts: int
   wall_s: float
+  resumed_from: int = 0
 
 
 def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_stop=None,
           checkpoints=None) -> RepertoireResult:
   """MAP-Elites on the intact body with ``evaluator`` (any kind: only ``simulate`` is used).
 
-  Host-side loop over iterations; each iteration is one batched simulation.
-  ``check_stop()``, if given, is called before each iteration (it raises to stop).
-  ``checkpoints`` (:class:`mjx_recover.storage.checkpoint.Checkpoints`), if given, holds
-  the archive every ``checkpoints.every`` iterations and after the last; a build that
-  finds one continues from it, to the same archive as one never stopped.
+  Its own key stream (3). ``check_stop()``, if given, is called before each iteration
+  (it raises to stop). ``checkpoints``
+  (:class:`mjx_recover.storage.checkpoint.Checkpoints`), if given, holds the archive
+  every ``checkpoints.every`` iterations and after the last; a build that finds one
+  continues from it, to the same archive as one never stopped.
   """
+  key = jax.random.fold_in(jax.random.key(cfg.seed), 3)[None, None]  # stream 3: the repertoire
+  res = build_many(robot, cfg, rcfg, evaluator, [dmg.INTACT], key, progress=progress, check_stop=check_stop,
+                   checkpoints=checkpoints)
+  one = lambda a: np.asarray(a)[0, 0]  # noqa: E731
+  return res._replace(archive=jax.tree.map(one, res.archive), coverage=one(res.coverage), best=one(res.best))
+
+
+def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, damages: list, keys: jax.Array, progress=None,
+               check_stop=None, checkpoints=None) -> RepertoireResult:
+  """MAP-Elites on each of S bodies (``damages``; ``dmg.INTACT`` is the intact one), R
+  independent archives each (``keys`` (S, R)), every archive's batch of every iteration
+  in one call of ``evaluator.simulate``. Performance: distance along +X from the body's
+  own start; descriptors: each foot's duty factor (a lost foot's is 0, so its dimension
+  holds one bin). ``progress(done, total, coverage, best)`` gets the mean coverage and
+  the best distance over all archives; stop and checkpoints as :func:`build` (a
+  checkpoint of one archive holds unbatched arrays, as :func:`build` always has)."""
   dims = robot.num_feet
   gcfg, params = cfg.ga, cfg.ga_params
-  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
-  archive = empty(rcfg.bins ** dims, gcfg.genome_size, dims)
-  key = jax.random.fold_in(jax.random.key(cfg.seed), 3)  # stream 3: the repertoire
+  s, r = keys.shape
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages for _ in range(r)])
+  keys = keys.reshape(s * r)
+  archive = jax.vmap(lambda _: empty(rcfg.bins ** dims, gcfg.genome_size, dims))(keys)
   total = rcfg.iterations + 1
-  coverage, best = [], []
+  coverage, best = [], []  # per iteration, (S * R,) each
   done = 0
+  single = s * r == 1  # a checkpoint of one archive: unbatched arrays
+  flat = (lambda a: np.asarray(a)[0]) if single else np.asarray
   if checkpoints is not None:
-    like = ck.RepertoireSnapshot(0, *jax.tree.map(np.asarray, archive), np.asarray(jax.random.key_data(key)),
-                                 np.zeros(total), np.zeros(total), 0)
+    zeros = np.zeros(total) if single else np.zeros((total, s * r))
+    like = ck.RepertoireSnapshot(0, *jax.tree.map(flat, archive), flat(jax.random.key_data(keys)), zeros, zeros, 0)
     snap = checkpoints.latest(like)
     if snap is not None:
       done = snap.generation
-      archive = Archive(jnp.asarray(snap.genomes), jnp.asarray(snap.fitness), jnp.asarray(snap.descriptors))
-      key = jax.random.wrap_key_data(jnp.asarray(snap.key_data))
-      coverage, best = list(np.asarray(snap.coverage)[:done]), list(np.asarray(snap.best)[:done])
+      lift = (lambda a: jnp.asarray(a)[None]) if single else jnp.asarray
+      archive = Archive(lift(snap.genomes), lift(snap.fitness), lift(snap.descriptors))
+      keys = jax.random.wrap_key_data(lift(snap.key_data))
+      hist = [np.asarray(h).reshape(total, s * r)[:done] for h in (snap.coverage, snap.best)]
+      coverage, best = list(hist[0]), list(hist[1])
 
-  def save(iterations):  # the archive, key and history after ``iterations``
-    history = [np.pad(np.asarray(h, np.float64), (0, total - len(h))) for h in (coverage, best)]
-    checkpoints.save(ck.RepertoireSnapshot(iterations, *jax.tree.map(np.asarray, archive),
-                                           np.asarray(jax.random.key_data(key)), *history, rcfg.batch * iterations))
+  def save(iterations):  # the archives, keys and history after ``iterations``
+    history = [np.pad(np.asarray(h, np.float64).reshape(-1, s * r), ((0, total - len(h)), (0, 0)))
+               for h in (coverage, best)]
+    if single:
+      history = [h[:, 0] for h in history]
+    checkpoints.save(ck.RepertoireSnapshot(iterations, *jax.tree.map(flat, archive),
+                                           flat(jax.random.key_data(keys)), *history, rcfg.batch * iterations))
 
+  split = jax.vmap(jax.random.split)
+  uniform = jax.vmap(lambda k: jax.random.uniform(k, (rcfg.batch, gcfg.genome_size), minval=gcfg.init_low,
+                                                  maxval=gcfg.init_high))
+  children = jax.vmap(lambda k, a: offspring(k, a, rcfg.batch, params, gcfg))
+  insert_all = jax.vmap(lambda a, g, f, d: insert(a, g, f, d, rcfg.bins))
   t = time.perf_counter()
   for it in range(done, total):
     if check_stop is not None:
@@ -152,24 +195,22 @@ def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_st
         if it not in checkpoints.steps():
           save(it)
         raise Interrupted(it, total, unit="iteration") from None
-    key, k = jax.random.split(key)
-    if it == 0:
-      genomes = jax.random.uniform(k, (rcfg.batch, gcfg.genome_size), minval=gcfg.init_low,
-                                   maxval=gcfg.init_high)
-    else:
-      genomes = offspring(k, archive, rcfg.batch, params, gcfg)
-    traj = evaluator.simulate(sc, np.asarray(genomes)[None])
-    distance = np.where(traj.finite[0], traj.displacement[0, :, 0], -np.inf)
-    archive = insert(archive, genomes, distance, duty_factors(traj.touch[0]), rcfg.bins)
-    coverage.append(float(archive.filled.mean()))
-    best.append(float(archive.fitness.max()))
+    pair = split(keys)
+    keys, k = pair[:, 0], pair[:, 1]
+    genomes = uniform(k) if it == 0 else children(k, archive)
+    traj = evaluator.simulate(sc, np.asarray(genomes))
+    distance = np.where(traj.finite, traj.displacement[..., 0], -np.inf)
+    archive = insert_all(archive, genomes, distance, duty_factors(traj.touch))
+    coverage.append(np.asarray(archive.filled.mean(axis=1), np.float64))
+    best.append(np.asarray(archive.fitness.max(axis=1), np.float64))
     if progress is not None:
-      progress(it + 1, total, coverage[-1], best[-1])
+      progress(it + 1, total, float(np.mean(coverage[-1])), float(np.max(best[-1])))
     if checkpoints is not None and ((it + 1) % checkpoints.every == 0 or it + 1 == total):
       save(it + 1)
-  archive = jax.tree.map(np.asarray, archive)
-  return RepertoireResult(archive, np.array(coverage), np.array(best), rcfg.batch * (rcfg.iterations + 1),
-                          time.perf_counter() - t)
+  shape = lambda a: np.asarray(a).reshape((s, r) + np.shape(a)[1:])  # noqa: E731
+  history = lambda h: np.stack(h, axis=-1).reshape(s, r, total)  # noqa: E731
+  return RepertoireResult(jax.tree.map(shape, archive), history(coverage), history(best),
+                          rcfg.batch * (rcfg.iterations + 1), time.perf_counter() - t, done)
 
 
 class RepertoireRecovery(NamedTuple):

@@ -1,4 +1,5 @@
-"""A damaged body's search (recovery, upper bound): the paper's GA or CMA-ES.
+"""A damaged body's search (recovery, upper bound): the paper's GA or CMA-ES (MAP-Elites,
+the upper bound's third search, is :func:`mjx_recover.evolution.repertoire.build_many`).
 
 :func:`evolve_damaged` picks by ``cfg.recovery_method``. CMA-ES
 (:mod:`mjx_recover.evolution.cmaes`) runs here with the GA's evaluations per run and the
@@ -37,8 +38,9 @@ def cmaes_params(cfg: Config) -> cmaes.CMAParams:
 
 
 def damaged_generations(cfg: Config) -> int:
-  """Generations of a damaged body's search (:func:`evolve_damaged`)."""
-  return cfg.cmaes_generations if cfg.recovery_method == "cmaes" else cfg.generations
+  """Generations (MAP-Elites: iterations) of a damaged body's search."""
+  return {"cmaes": cfg.cmaes_generations, "map-elites": cfg.repertoire.iterations + 1}.get(
+      cfg.recovery_method, cfg.generations)
 
 
 def search_text(cfg: Config) -> str:
@@ -48,6 +50,10 @@ def search_text(cfg: Config) -> str:
              "continued" if cfg.cmaes_restarts else "")
     return (f"CMA-ES, {cmaes_params(cfg).lam} samples x {cfg.cmaes_generations} generations{tries} (the GA's "
             f"{cfg.evaluations_per_run:,} evaluations per run)")
+  if cfg.recovery_method == "map-elites":
+    r = cfg.repertoire
+    return (f"MAP-Elites on the damaged body over the feet's duty factors ({r.bins} bins each), {r.batch} "
+            f"genomes x {r.iterations + 1} iterations ({r.batch * (r.iterations + 1):,} evaluations per run)")
   return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"
 
 
@@ -57,6 +63,9 @@ def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
   or CMA-ES (:func:`evolve_cmaes`, each run's mean at the seed: the intact genome, or the
   ``r % K``-th of a damage's K repertoire elites for run r). ``restarts`` are the GA's
   resampled start poses (None for CMA-ES, which the config ensures)."""
+  if ev.cfg.recovery_method == "map-elites":
+    raise ValueError("--recovery map-elites searches each damaged body for distance: it bounds a recovery "
+                     "(--experiment upper-bound), it does not recover one")
   if ev.cfg.recovery_method == "ga":
     return evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
                   checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)

@@ -120,6 +120,9 @@ def plan(spec: RunSpec, robot: Robot) -> Plan:
   """The checked plan of ``spec`` (one clear ``ValueError`` before any work)."""
   if spec.experiment not in EXPERIMENTS:
     raise ValueError(f"unknown experiment {spec.experiment!r}; one of {', '.join(EXPERIMENTS)}")
+  if spec.config.recovery_method == "map-elites" and spec.experiment != "upper-bound":
+    raise ValueError("--recovery map-elites searches each damaged body for distance: it goes with "
+                     "--experiment upper-bound")
   return EXPERIMENTS[spec.experiment].plan(spec, robot)
 
 

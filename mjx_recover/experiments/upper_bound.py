@@ -1,5 +1,6 @@
-"""The upper bound: each damaged body evolved directly for distance along +X (the intact
-gait's fitness), the most a recovery of that body reached with this search."""
+"""The upper bound: each damaged body searched directly for distance along +X (the intact
+gait's fitness) by the GA, CMA-ES or MAP-Elites: the most a recovery of that body could
+travel, as far as that search finds."""
 
 from __future__ import annotations
 
@@ -10,11 +11,12 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult, generation_batch
+from mjx_recover.evolution import repertoire as rp
+from mjx_recover.evolution.evolve import Interrupted, generation_batch
 from mjx_recover.evolution.search import damaged_generations, evolve_damaged, search_text
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
-from mjx_recover.experiments.context import RunContext
+from mjx_recover.experiments.context import RunContext, Step
 from mjx_recover.experiments.intact import Intact
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import Robot
@@ -22,44 +24,80 @@ from mjx_recover.storage import report
 
 
 class UpperBoundResult(NamedTuple):
-  """Each damaged body evolved directly for distance along +X: what it can do at all.
+  """Each damaged body searched directly for distance along +X: what it can do at all.
 
   Attributes:
     damages: the S scenarios.
     genomes: (S, R, G) best controller of every run.
     distance_x: (S, R) its re-simulated distance along +X on its damaged body.
-    evolve: the GA's result.
+    best_fitness: (generations, S, R) the search's best distance after each generation
+      (MAP-Elites: iteration).
+    run_s: the search's wall time.
+    env_steps: its simulated environment steps.
+    resumed_from: the generation a checkpoint resumed it from (0: none).
     compile_s: all compilation of this experiment.
   """
 
   damages: list
   genomes: np.ndarray
   distance_x: np.ndarray
-  evolve: EvolveResult
+  best_fitness: np.ndarray
+  run_s: float
+  env_steps: int
+  resumed_from: int
   compile_s: float
 
 
 def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluator=None,
                 checkpoints=None, should_stop=None) -> UpperBoundResult:
-  """Evolves ``cfg.recovery_runs`` runs per damage for distance along +X (the intact
-  gait's fitness) on the damaged body: the upper bound of any recovery's distance, which
-  the paper's trajectory-matching fitness only approaches; by ``cfg.recovery_method``. All scenarios in one program;
-  its own key stream (2), so it shares no random numbers with recovery (1)."""
-  ev = evaluator or make_evaluator(robot, cfg, "distance_x", generation_batch(cfg, len(damages), cfg.recovery_runs))
+  """Searches ``cfg.recovery_runs`` runs per damage for distance along +X (the intact
+  gait's fitness) on the damaged body: the most a recovery of it could travel, which the
+  paper's trajectory-matching fitness only approaches. By ``cfg.recovery_method``: the
+  paper's GA or CMA-ES (all scenarios in one program), or MAP-Elites with
+  ``cfg.repertoire``'s settings (the best elite of each archive). Its own key stream (2),
+  so it shares no random numbers with recovery (1)."""
+  keys = run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2)
+  map_elites = cfg.recovery_method == "map-elites"
+  width = (len(damages) * cfg.recovery_runs * cfg.repertoire.batch if map_elites
+           else generation_batch(cfg, len(damages), cfg.recovery_runs))
+  ev = evaluator or make_evaluator(robot, cfg, "distance_x", width)
   compile_before = ev.compile_s
   try:
     sc = start_scenarios(robot, cfg, damages)
-    res = evolve_damaged(ev, sc, run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2),
-                         progress=progress, checkpoints=checkpoints, should_stop=should_stop,
-                         restarts=generation_starts(robot, cfg, damages))
-    genomes, _ = best_of(res.states)
     own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
+    if map_elites:
+      res = _map_elites(robot, cfg, ev, damages, keys, progress, checkpoints, should_stop)
+    else:
+      res = evolve_damaged(ev, sc, keys, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
+                           restarts=generation_starts(robot, cfg, damages))
+      genomes, _ = best_of(res.states)
+      res = (genomes, res.history.best, res.run_s, res.env_steps, res.resumed_from)
+    genomes, best, run_s, env_steps, resumed_from = res
     distance = ev.simulate(own, genomes).displacement[..., 0]
   finally:
     if evaluator is None:
       ev.close()
-  return UpperBoundResult(damages=damages, genomes=np.asarray(genomes), distance_x=np.asarray(distance),
-                          evolve=res, compile_s=ev.compile_s - compile_before)
+  return UpperBoundResult(damages, np.asarray(genomes), np.asarray(distance), np.asarray(best), run_s, env_steps,
+                          resumed_from, ev.compile_s - compile_before)
+
+
+def _map_elites(robot, cfg, ev, damages, keys, progress, checkpoints, should_stop):
+  """MAP-Elites on each damaged body, one archive per run: the best elite of each, with
+  the search's history, wall time, steps and resumed iteration."""
+  def report(done, total, coverage, best):
+    if progress is not None:
+      progress(Step(done, total, f"cells filled {100 * coverage:.0f} % best {best:.3f} m"))
+
+  def check_stop():
+    if should_stop is not None and should_stop():
+      raise Interrupted(0, 0, during="the upper bound's MAP-Elites")
+
+  built = rp.build_many(robot, cfg, cfg.repertoire, ev, damages, keys, progress=report,
+                        check_stop=check_stop, checkpoints=checkpoints)
+  fitness = built.archive.fitness  # (S, R, C)
+  genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
+  steps = built.rollouts * len(damages) * cfg.recovery_runs * ev.physics_steps
+  return genomes, np.moveaxis(built.best, -1, 0), built.wall_s, steps, built.resumed_from
 
 
 def upper_bound_rows(robot: Robot, ub: UpperBoundResult, intact_distance: float) -> list[dict]:
@@ -85,7 +123,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   ctx.table("upper_bound.md", report.upper_bound_markdown(rows, intact.distance_x, cfg.recovery_runs,
                                                           search_text(cfg)))
   ctx.write_npz("upper_bound.npz", genomes=ub.genomes, distance_x=ub.distance_x,
-                best_fitness=ub.evolve.history.best, damages=np.array([d.name for d in damages]))
+                best_fitness=ub.best_fitness, damages=np.array([d.name for d in damages]))
   return {"upper_bound": rows,
-          "upper_bound_timing": {"compile_s": ub.compile_s, "run_s": ub.evolve.run_s,
-                                 "env_steps": ub.evolve.env_steps, "resumed_from": ub.evolve.resumed_from}}
+          "upper_bound_timing": {"compile_s": ub.compile_s, "run_s": ub.run_s, "method": cfg.recovery_method,
+                                 "env_steps": ub.env_steps, "resumed_from": ub.resumed_from}}

@@ -180,13 +180,17 @@ def test_auto_puts_each_phase_on_the_engine_its_batch_runs_fastest_on():
   assert plan.seconds_left("intact gait", 1.0, 123.0) == pytest.approx(later)
 
 
-def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tmp_path):
-  """--experiment upper-bound at tiny size: its table's distance is the saved controller's,
-  re-simulated in C MuJoCo on the damaged body, and it is at least the GA's first best."""
+@pytest.mark.parametrize("search", [[], ["--recovery", "map-elites", "--repertoire-batch", "8",
+                                          "--repertoire-iterations", "1", "--repertoire-bins", "2"]],
+                         ids=["ga", "map-elites"])
+def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tmp_path, search):
+  """--experiment upper-bound at tiny size, by the GA and by MAP-Elites: its table's
+  distance is the saved controller's, re-simulated in C MuJoCo on the damaged body, and
+  the search's own best on that body (the GA's last generation, the archive's best elite)."""
   out = tmp_path / "ub"
   code = cli.main(["--experiment", "upper-bound", "--intact", str(intact_run), "--damage", "5",
                    "--out", str(out), *TINY_ARGS, "--population", "4", "--generations", "2",
-                   "--recovery-runs", "1", "--backend", "mujoco", "--processes", "1"])
+                   "--recovery-runs", "1", "--backend", "mujoco", "--processes", "1", *search])
   assert code == 0
   summary = json.loads((out / "summary.json").read_text())
   (row,) = summary["upper_bound"]

@@ -88,24 +88,34 @@ def test_a_stop_request_ends_the_build_before_its_next_iteration(robot, tiny_cfg
     rp.build(robot, tiny_cfg, tiny_cfg.repertoire, NoSimulation(), check_stop=lambda: ctx.check_stop("the repertoire build", True))
 
 
-def test_a_stopped_build_resumes_from_its_checkpoint_to_the_uninterrupted_archive(robot, tiny_cfg, tmp_path):
+@pytest.mark.parametrize("archives", ["intact", "two on a damaged body"])
+def test_a_stopped_build_resumes_from_its_checkpoint_to_the_uninterrupted_archive(robot, tiny_cfg, tmp_path,
+                                                                                   archives):
   """Stopped after its third iteration and built again over the same checkpoints, the
-  archive, coverage and best are those of a build never stopped."""
+  archive, coverage and best are those of a build never stopped: the intact repertoire
+  (one archive), and the upper bound's two archives of one damaged body."""
   import dataclasses
   from mjx_recover.config.parts import RepertoireConfig
   from mjx_recover.evolution import evaluators
   from mjx_recover.evolution.evolve import Interrupted
+  from mjx_recover.evolution.ga import run_keys
   from mjx_recover.experiments.context import RunContext
+  from mjx_recover.sim import damage as dmg
 
   cfg = tiny_cfg.replace(backend="mujoco")
   rcfg = RepertoireConfig(bins=2, batch=8, iterations=4)
   ev = evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=2)  # the session's pool size
+  if archives == "intact":
+    build = lambda **kw: rp.build(robot, cfg, rcfg, ev, **kw)  # noqa: E731
+  else:
+    damage = dmg.parse("1", robot)
+    build = lambda **kw: rp.build_many(robot, cfg, rcfg, ev, [damage], run_keys(0, 1, 2, stream=2), **kw)  # noqa: E731
 
   def checkpoints(folder):
     return RunContext(folder, checkpoint_every=2).checkpoints("repertoire", cfg, robot, repertoire=dataclasses.asdict(rcfg))
 
   try:
-    whole = rp.build(robot, cfg, rcfg, ev)
+    whole = build()
     calls = []
     ctx = RunContext(tmp_path, stop=lambda: len(calls) > 3)  # a stop asked for before iteration 3
 
@@ -114,13 +124,16 @@ def test_a_stopped_build_resumes_from_its_checkpoint_to_the_uninterrupted_archiv
       ctx.check_stop("the repertoire build", True)
 
     with pytest.raises(Interrupted, match="stopped after iteration 3 of 5"):
-      rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path), check_stop=check_stop)
+      build(checkpoints=checkpoints(tmp_path), check_stop=check_stop)
     assert checkpoints(tmp_path).steps() == [2, 3]  # every 2 iterations, and where it stopped
-    resumed = rp.build(robot, cfg, rcfg, ev, checkpoints=checkpoints(tmp_path))
+    resumed = build(checkpoints=checkpoints(tmp_path))
+    assert resumed.resumed_from == 3
     for a, b in zip(whole.archive, resumed.archive):
       np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(whole.coverage, resumed.coverage)
     np.testing.assert_array_equal(whole.best, resumed.best)
     assert np.isfinite(whole.archive.fitness).sum() >= 2  # the archive holds elites to compare
+    if archives != "intact":  # the two runs' archives, from their own keys
+      assert not np.array_equal(whole.archive.genomes[0, 0], whole.archive.genomes[0, 1])
   finally:
     ev.close()
