@@ -2,9 +2,9 @@
 
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python tests/sharded_run.py RUN_DIR
 
-Resumes the tiny intact job of the CLI in RUN_DIR (checkpointed at generation 2 on one
-device, interrupted there) and finishes it on 2 devices: what two processes of one
-device each must reproduce bit for bit. Then, with the same rollout code, scores 28
+Runs the tiny intact job of the CLI into RUN_DIR on 2 devices, checkpointed every 2
+generations: what two processes of one device each, resuming its checkpoint of
+generation 2, must reproduce bit for bit. Then, with the same rollout code, scores 28
 fixed genomes with the rollout batch sharded 14 per device. Prints the numbers as JSON,
 last.
 """
@@ -51,7 +51,7 @@ def interrupted(finished, folder):
 
 
 if __name__ == "__main__":
-  if cli.main(["--resume", sys.argv[1]]) != 0:
-    sys.exit("the resumed CLI job failed")
+  if cli.main([*CLI_ARGS[2:], "--out", sys.argv[1]]) != 0:
+    sys.exit("the CLI job failed")
   ev = evaluators.Evaluator(load_robot(), Config(**TINY), "distance_x")
   print(json.dumps({"devices": jax.device_count(), "mesh": ev.mesh.size, "fitness": fitness(ev, genomes()).tolist()}))

@@ -1,17 +1,16 @@
 """Several devices and several processes, on CPU devices.
 
-This process (one CPU device) runs the tiny intact job of the CLI, checkpointed every 2
-generations; a copy of its folder as it stood at generation 2 is the interrupted run
-every other run resumes. One process with two forced CPU devices (``sharded_run.py``,
-run once for the module) resumes it with ``--resume``, then scores fixed genomes with
-the rollout batch sharded over its 2-device mesh. Against it:
+One process with two forced CPU devices (``sharded_run.py``, run once for the module)
+runs the tiny intact job of the CLI, checkpointed every 2 generations, then scores fixed
+genomes with the rollout batch sharded over its 2-device mesh. A copy of its folder as
+it stood at generation 2 is the interrupted run that other layouts resume. Against it:
 
 * two processes through ``jax.distributed`` (localhost, gloo collectives, one CPU device
   each) resume the same run. Both shard the batch over a 2-device mesh and so compile
   the same per-device program: the results must agree bit for bit. A 2-process recovery
   (``--experiment recover --damage 5``) was checked the same way by hand, bit-identical
   too, but takes three minutes on two cores, so the suite runs the intact gait only.
-* the one-device run, and C MuJoCo in this process' worker pool. Results are not
+* C MuJoCo in this process' worker pool. Results are not
   bit-identical across device counts on XLA:CPU: the compiler emits different code for
   a different batch shape, and even an SPMD-partitioned program differs in the last bits
   from a one-device program of the same per-device size. The reflex gait is chaotic, so a
@@ -23,10 +22,11 @@ the rollout batch sharded over its 2-device mesh. Against it:
   scenarios mixed up across devices) moves distances by tenths of metres. C MuJoCo is the
   reference because it compiles nothing; a one-device MJX program would cost a compile.
 
-Every run resumes rather than starts because a second set of programs in one process
-would not come from the persistent compilation cache: JAX names a program's private
-functions in the order its process first traced them, so a job traced after another
-lowers to a module that differs in those names (and compiles again, ~40 s on 2 cores).
+No one-device MJX run is made here: each device layout compiles the job's programs
+afresh (~47 s each on 2 cores), and the layouts' caches cannot be shared (the cache key
+holds the device assignment). That a one-device checkpoint resumes on a 2-device mesh is
+therefore not checked here; restoring onto a mesh of another layout is (the two
+processes restore the 2-device process' checkpoint).
 """
 
 import json
@@ -38,7 +38,7 @@ import sys
 
 import numpy as np
 import pytest
-from sharded_run import CLI_ARGS, TINY, genomes, interrupted
+from sharded_run import TINY, genomes, interrupted
 
 from mjx_recover import cli
 from mjx_recover.config import Config
@@ -59,23 +59,20 @@ def clean_env(**extra) -> dict:
 
 @pytest.fixture(scope="module")
 def two_devices(tmp_path_factory):
-  """The one-device run, the interrupted run two processes resume, the same resumed by
-  the 2-device process, and that process' numbers (JSON)."""
+  """The 2-device process' run, the same as it stood when stopped after generation 2,
+  and that process' numbers (JSON)."""
   tmp = tmp_path_factory.mktemp("devices")
-  one = tmp / "one_device"
-  assert cli.main([*CLI_ARGS[2:], "--out", str(one)]) == 0  # this process: one CPU device
-  stopped = interrupted(one, tmp / "stopped")
-  out = interrupted(one, tmp / "one_process")
+  out = tmp / "one_process"
   proc = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "sharded_run.py"), str(out)],
                         capture_output=True, text=True, timeout=900,
                         env=clean_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
   assert proc.returncode == 0, proc.stderr[-3000:]
-  return one, stopped, out, json.loads(proc.stdout.strip().splitlines()[-1])
+  return out, interrupted(out, tmp / "stopped"), json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 @pytest.mark.slow
 def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path, two_devices):
-  _, stopped, ref, _ = two_devices
+  ref, stopped, _ = two_devices
   out = tmp_path / "two_processes"
   shutil.copytree(stopped, out)
   hosts = ["--resume", str(out), "--coordinator", f"localhost:{free_port()}", "--num-processes", "2"]
@@ -97,7 +94,8 @@ def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path
   two, one = (json.loads((d / "summary.json").read_text()) for d in (out, ref))
   assert two["device"]["processes"] == 2 and one["device"]["processes"] == 1
   assert two["device"]["count"] == one["device"]["count"] == 2
-  for key in set(one) - {"timing", "device"}:
+  assert two["resumed_from"] == 2 and one["resumed_from"] == 0
+  for key in set(one) - {"timing", "device", "resumed_from"}:
     assert two[key] == one[key], key
   with np.load(out / "intact.npz") as a, np.load(ref / "intact.npz") as b:
     assert sorted(a.files) == sorted(b.files)
@@ -107,17 +105,13 @@ def test_two_processes_give_the_results_of_one_process_with_two_devices(tmp_path
 
 
 @pytest.mark.slow
-def test_two_devices_shard_exactly_and_resume_a_one_device_checkpoint(robot, two_devices):
-  one, _, out, sharded = two_devices
+def test_two_devices_shard_the_rollouts_exactly(robot, two_devices):
+  out, _, sharded = two_devices
   summary = json.loads((out / "summary.json").read_text())
   assert sharded["devices"] == sharded["mesh"] == summary["device"]["count"] == 2
-  assert summary["resumed_from"] == 2
-  # The restored generations are the one-device run's; the best never gets worse after.
-  with np.load(out / "intact.npz") as a, np.load(one / "intact.npz") as b:
-    best, reference = a["best_fitness"][:, 0], b["best_fitness"][:, 0]
-  assert best.shape == reference.shape == (TINY["generations"],)
-  np.testing.assert_array_equal(best[:2], reference[:2])
-  assert np.all(np.diff(best) >= 0)
+  with np.load(out / "intact.npz") as a:
+    best = a["best_fitness"][:, 0]
+  assert best.shape == (TINY["generations"],) and np.all(np.diff(best) >= 0)  # elitism across the mesh
   # Sharded rollouts compute C MuJoCo's physics up to float rounding, which the chaotic 2 s
   # gait grows on a few genomes (one of 28 ends 3 cm off); a mix-up of genomes would be
   # off on most.
