@@ -24,6 +24,7 @@ import sys
 import numpy as np
 
 from mjx_recover.config import Config
+from mjx_recover.evolution.search import search_evaluations
 
 
 def _runs(path: str) -> tuple[float, dict]:
@@ -33,8 +34,7 @@ def _runs(path: str) -> tuple[float, dict]:
   if "table2" in raw or "upper_bound" in raw:  # a results folder's summary.json
     intact = raw["intact"]["distance_x"]
     rows = raw.get("table2") or raw["upper_bound"]
-    # The GA's initial population and offspring; CMA-ES (--recovery cmaes) scores as many.
-    evaluations = Config.from_dict(raw["config"]).evaluations_per_run
+    evaluations = search_evaluations(Config.from_dict(raw["config"]))
     wall = raw.get("timing", {}).get("wall_s")
   else:  # benchmarks/recovery_methods.py
     intact, rows = raw["intact_distance_x"], raw["rows"]

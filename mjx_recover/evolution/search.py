@@ -43,6 +43,12 @@ def damaged_generations(cfg: Config) -> int:
       cfg.recovery_method, cfg.generations)
 
 
+def search_evaluations(cfg: Config) -> int:
+  """Genomes one run of a damaged body's search scores (MAP-Elites: one archive's build)."""
+  r = cfg.repertoire
+  return r.batch * (r.iterations + 1) if cfg.recovery_method == "map-elites" else cfg.evaluations_per_run
+
+
 def search_text(cfg: Config) -> str:
   """A damaged body's search and budget in words, for tables."""
   if cfg.recovery_method == "cmaes":
@@ -53,7 +59,7 @@ def search_text(cfg: Config) -> str:
   if cfg.recovery_method == "map-elites":
     r = cfg.repertoire
     return (f"MAP-Elites on the damaged body over the feet's duty factors ({r.bins} bins each), {r.batch} "
-            f"genomes x {r.iterations + 1} iterations ({r.batch * (r.iterations + 1):,} evaluations per run)")
+            f"genomes x {r.iterations + 1} iterations ({search_evaluations(cfg):,} evaluations per run)")
   return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"
 
 

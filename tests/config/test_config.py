@@ -88,6 +88,22 @@ def test_cmaes_recovery_scores_what_the_ga_scores_and_refuses_resampled_starts()
   assert "302 generations (the GA's 7,550 evaluations" in search.search_text(Config(recovery_method="cmaes"))
   with pytest.raises(ValueError, match="recovery_method must be one of"):
     Config(recovery_method="pso")
+
+
+def test_map_elites_bound_scores_its_archives_builds_from_one_start():
+  """The upper bound's MAP-Elites scores the repertoire's batch each iteration, the
+  random one included (1,024 x 101 by default, 13.7x the GA's 7,550); it has one start
+  per body, so several starts are refused, and it recovers nothing."""
+  from mjx_recover.evolution import search
+  from mjx_recover.experiments import plan
+  cfg = Config(recovery_method="map-elites")
+  assert (search.search_evaluations(cfg), search.damaged_generations(cfg)) == (1024 * 101, 101)
+  assert search.search_evaluations(Config()) == 7550
+  assert "1024 genomes x 101 iterations (103,424 evaluations per run)" in search.search_text(cfg)
+  with pytest.raises(ValueError, match="its body's own start"):
+    Config(recovery_method="map-elites", starts=2)
+  with pytest.raises(ValueError, match="goes with --experiment upper-bound"):
+    plan(RunSpec(experiment="table2", config=cfg), None)
   with pytest.raises(ValueError, match="resample_starts is the GA's"):
     Config(recovery_method="cmaes", starts=2, resample_starts=True)
   with pytest.raises(ValueError, match="6 CMA-ES tries of 51 generations leave none of the 302"):
