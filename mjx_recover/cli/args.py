@@ -84,8 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(exp, "--damage", "for recover, upper-bound and closed-loop: e.g. 5, knee_front_left, limp:3,weak:2:0.5, "
                         "locked:4:20")
   flag(exp, "--recovery", "the search of each damaged body (recovery and upper bound): the paper's GA, "
-                          "CMA-ES with the GA's evaluations per run, or (upper bound only) MAP-Elites on the "
-                          "damaged body with the --repertoire-* settings", choices=RECOVERY_METHODS)
+                          "CMA-ES with the GA's evaluations per run, or MAP-Elites for distance on the damaged "
+                          "body (not the paper's fitness) with the --repertoire-* settings", choices=RECOVERY_METHODS)
   flag(exp, "--cmaes-restarts", "with --recovery cmaes: each run first makes N + 1 tries of "
                                "--cmaes-restart-generations from fresh distributions, then continues the best, "
                                "within the same evaluations", type=int, metavar="N")
@@ -219,7 +219,7 @@ def check(spec: RunSpec, flags: dict) -> None:
     raise ValueError("--scenarios goes with --experiment detect; Table 2 detects its own damages")
   if name != "repertoire" and cfg.recovery_method != "map-elites" and any(f in flags for f in REPERTOIRE_FLAGS):
     raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
-                     "--experiment repertoire (or upper-bound with --recovery map-elites)")
+                     "--experiment repertoire or --recovery map-elites")
   if name in ("detect", "repertoire") and (cfg.starts != 1 or "start_noise" in flags or cfg.resample_starts
                                            or cfg.lock_noise_deg):
     raise ValueError(f"--starts, --start-noise, --resample-starts and --lock-noise go with the experiments "

@@ -156,6 +156,8 @@ class ProgressBar:
                         f"at {rate}; compilation not counted)", file=sys.stderr)
     if p.fitness == "recovery":
       shown = f"error {-p.best:.3f} m (lower is better) mean {-p.mean:.3f}"
+    elif p.fitness == "archive":
+      shown = f"best {p.best:.3f} m cells filled {100 * p.mean:.0f} %"
     else:
       shown = f"best {p.best:.3f} m mean {p.mean:.3f}"
     self.bar.set_postfix_str(f"{shown} steps/s {p.steps_per_s:,.0f}"

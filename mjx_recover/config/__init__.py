@@ -23,9 +23,8 @@ from mjx_recover.config.parts import (DetectionConfig, DiagnosisConfig, FaultTri
 
 RECOVERY_INITS = ("random", "intact", "repertoire")
 # The search of a damaged body (recovery, upper bound): the paper's GA, or CMA-ES with the
-# GA's evaluations per run (mjx_recover.evolution.search); for the upper bound also
-# MAP-Elites on the damaged body with the repertoire's settings (it searches for distance,
-# not for the paper's recovery fitness).
+# GA's evaluations per run (mjx_recover.evolution.search), or MAP-Elites on the damaged
+# body with the repertoire's settings (for distance, not the paper's recovery fitness).
 RECOVERY_METHODS = ("ga", "cmaes", "map-elites")
 
 # --quick's repertoire: 128 genomes x (1 + 10) iterations instead of 1,024 x 101.
@@ -143,6 +142,9 @@ class Config:
     if self.recovery_method == "map-elites" and self.starts > 1:
       raise ValueError("recovery_method map-elites scores each genome from its body's own start: starts is the "
                        "GA's and CMA-ES's")
+    if self.recovery_method == "map-elites" and self.recovery_init != "random":
+      raise ValueError("recovery_method map-elites starts its archives from random genomes: recovery_init is "
+                       "the GA's and CMA-ES's")
     if self.cmaes_restarts < 0 or self.cmaes_restart_generations < 1:
       raise ValueError("cmaes_restarts must be 0 or more and cmaes_restart_generations at least 1")
     if self.cmaes_restarts and (self.cmaes_restarts + 1) * self.cmaes_restart_generations >= self.cmaes_generations:

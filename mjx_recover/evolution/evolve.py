@@ -55,7 +55,9 @@ class Progress(NamedTuple):
   mean: float
   steps_per_s: float
   diverged: int
-  fitness: str = "distance_x"  # the evaluator's fitness kind: "recovery" is minus the trajectory error
+  # the evaluator's fitness kind: "recovery" is minus the trajectory error; "archive" is
+  # MAP-Elites' (best distance, mean the share of the cells filled)
+  fitness: str = "distance_x"
 
 
 class Interrupted(Exception):

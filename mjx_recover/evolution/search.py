@@ -23,7 +23,8 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution import cmaes, ga
-from mjx_recover.evolution.evolve import EvolveResult, Interrupted, Progress, chunk_length, evolve
+from mjx_recover.evolution import repertoire as rp
+from mjx_recover.evolution.evolve import EvolveResult, Interrupted, Progress, chunk_length, evolve, generation_batch
 from mjx_recover.evolution.ga import Stats
 from mjx_recover.sim import damage as dmg
 
@@ -41,6 +42,13 @@ def damaged_generations(cfg: Config) -> int:
   """Generations (MAP-Elites: iterations) of a damaged body's search."""
   return {"cmaes": cfg.cmaes_generations, "map-elites": cfg.repertoire.iterations + 1}.get(
       cfg.recovery_method, cfg.generations)
+
+
+def search_batch(cfg: Config, scenarios: int, runs: int) -> int:
+  """Rollouts a damaged body's search scores at a time, over every scenario and run."""
+  if cfg.recovery_method == "map-elites":
+    return scenarios * runs * cfg.repertoire.batch
+  return generation_batch(cfg, scenarios, runs)
 
 
 def search_evaluations(cfg: Config) -> int:
@@ -70,8 +78,7 @@ def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
   ``r % K``-th of a damage's K repertoire elites for run r). ``restarts`` are the GA's
   resampled start poses (None for CMA-ES, which the config ensures)."""
   if ev.cfg.recovery_method == "map-elites":
-    raise ValueError("--recovery map-elites searches each damaged body for distance: it bounds a recovery "
-                     "(--experiment upper-bound), it does not recover one")
+    raise ValueError("MAP-Elites is map_elites_damaged's")
   if ev.cfg.recovery_method == "ga":
     return evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
                   checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
@@ -82,6 +89,39 @@ def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
     means = np.broadcast_to(seed, (s, r, seed.size)) if seed.ndim == 1 else seed[:, np.arange(r) % seed.shape[1]]
   return evolve_cmaes(ev, scenarios, keys, baseline=baseline, means=means, progress=progress,
                       checkpoints=checkpoints, should_stop=should_stop)
+
+
+def map_elites_damaged(robot, ev, damages: list, keys: jax.Array, progress=None, checkpoints=None,
+                       should_stop=None) -> tuple[np.ndarray, EvolveResult]:
+  """MAP-Elites for distance along +X on each damaged body (``ev.cfg.repertoire``'s
+  settings), one archive per run (``keys`` (S, R)); every archive's batch of an iteration
+  in one simulation. Returns each archive's best elite (S, R, G) and the search as an
+  :class:`EvolveResult` without GA states: history ``best`` the best distance after each
+  iteration, ``mean`` the share of the cells filled. ``progress`` gets
+  :class:`Progress` (fitness "distance_x"); stop and checkpoints as the GA's."""
+  cfg = ev.cfg
+  per_iteration = cfg.repertoire.batch * int(np.prod(keys.shape)) * ev.physics_steps
+  t0, restored = time.perf_counter(), []
+
+  def report(done, total, coverage, best):
+    if progress is not None:
+      restored[:] = restored or [done - 1]  # iterations a checkpoint restored
+      rate = (done - restored[0]) * per_iteration / max(time.perf_counter() - t0, 1e-9)
+      progress(Progress(done, total, best, coverage, rate, 0, fitness="archive"))
+
+  def check_stop():
+    if should_stop is not None and should_stop():
+      raise Interrupted(0, 0, during="MAP-Elites on the damaged bodies")
+
+  built = rp.build_many(robot, cfg, cfg.repertoire, ev, damages, keys, progress=report, check_stop=check_stop,
+                        checkpoints=checkpoints)
+  fitness = built.archive.fitness  # (S, R, C)
+  genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
+  history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),
+                  diverged=np.zeros(built.best.shape[-1:] + built.best.shape[:-1], np.int32))
+  steps = (cfg.repertoire.iterations + 1) * per_iteration
+  return genomes, EvolveResult(states=None, initial_fitness=None, history=history, compile_s=0.0,
+                               run_s=built.wall_s, env_steps=steps, resumed_from=built.resumed_from)
 
 
 _STATE = ("mean", "sigma", "cov", "path_c", "path_s", "best", "best_fitness")

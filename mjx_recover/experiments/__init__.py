@@ -120,9 +120,10 @@ def plan(spec: RunSpec, robot: Robot) -> Plan:
   """The checked plan of ``spec`` (one clear ``ValueError`` before any work)."""
   if spec.experiment not in EXPERIMENTS:
     raise ValueError(f"unknown experiment {spec.experiment!r}; one of {', '.join(EXPERIMENTS)}")
-  if spec.config.recovery_method == "map-elites" and spec.experiment != "upper-bound":
-    raise ValueError("--recovery map-elites searches each damaged body for distance: it goes with "
-                     "--experiment upper-bound")
+  if spec.config.recovery_method == "map-elites" and spec.experiment not in ("pipeline", "table2", "recover",
+                                                                              "upper-bound"):
+    raise ValueError("--recovery map-elites goes with the experiments that search a damaged body (pipeline, "
+                     "table2, recover, upper-bound)")
   return EXPERIMENTS[spec.experiment].plan(spec, robot)
 
 

@@ -17,8 +17,9 @@ from mjx_recover.config import Config
 from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.evolve import EvolveResult, generation_batch
-from mjx_recover.evolution.search import damaged_generations, evolve_damaged, search_text
+from mjx_recover.evolution.evolve import EvolveResult
+from mjx_recover.evolution.search import (damaged_generations, evolve_damaged, map_elites_damaged, search_batch,
+                                         search_text)
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
 from mjx_recover.experiments import videos
@@ -39,7 +40,8 @@ class RecoveryResult(NamedTuple):
     damages: the S scenarios.
     genomes: (S, R, G) best recovered controller of every run.
     error: (S, R) its re-simulated trajectory's error to the baseline (m; the paper's
-      fitness); the search's own value is ``-evolve.history.best[-1]``.
+      fitness); the search's own value is ``-evolve.history.best[-1]`` (MAP-Elites: the
+      best distance, ``evolve.history.best[-1]``; the search has no GA states).
     recovered: trajectories of those controllers on their damaged bodies from the damage's
       own start, (S, R, ...).
     unadapted: the intact controller on each damaged body, (S, ...).
@@ -73,9 +75,10 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
             evaluator=None, unadapted: Optional[ro.Trajectory] = None, checkpoints=None,
             should_stop=None, seeds: Optional[np.ndarray] = None) -> RecoveryResult:
   """Evolves ``cfg.recovery_runs`` recoveries for each damage, all in one program, by
-  ``cfg.recovery_method`` (the paper's GA, or CMA-ES at its evaluations).
-
-  Fitness: minus the paper's summed 100-point distance to the intact baseline.
+  ``cfg.recovery_method``: the paper's GA, or CMA-ES at its evaluations, with the fitness
+  minus the paper's summed 100-point distance to the intact baseline; or MAP-Elites for
+  distance along +X on the damaged body (not the paper's fitness), each run's controller
+  its archive's best elite.
 
   Args:
     evaluator: a "recovery" evaluator to reuse (default: :func:`make_evaluator`'s,
@@ -88,17 +91,22 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   """
   if cfg.recovery_init == "repertoire" and seeds is None:
     raise ValueError("--recovery-init repertoire needs a repertoire (--repertoire DIR)")
-  ev = evaluator or make_evaluator(robot, cfg, "recovery", generation_batch(cfg, len(damages), cfg.recovery_runs))
+  ev = evaluator or make_evaluator(robot, cfg, "recovery", search_batch(cfg, len(damages), cfg.recovery_runs))
   compile_before = ev.compile_s
   try:
     sc = start_scenarios(robot, cfg, damages)
     s = len(damages)
     baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
     seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
-    res = evolve_damaged(ev, sc, run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), baseline=baseline,
-                         seed_genome=seed, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
-                         restarts=generation_starts(robot, cfg, damages))
-    genomes, fitness = best_of(res.states)
+    keys = run_keys(cfg.seed, s, cfg.recovery_runs, stream=1)
+    if cfg.recovery_method == "map-elites":  # for distance: each archive's best elite
+      genomes, res = map_elites_damaged(robot, ev, damages, keys, progress=progress, checkpoints=checkpoints,
+                                        should_stop=should_stop)
+    else:
+      res = evolve_damaged(ev, sc, keys, baseline=baseline, seed_genome=seed, progress=progress,
+                           checkpoints=checkpoints, should_stop=should_stop,
+                           restarts=generation_starts(robot, cfg, damages))
+      genomes, _ = best_of(res.states)
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
     # ones as one more run: one program (one compilation) instead of two shapes. Every
     # start pose is re-simulated; the damage's own (the first) is the reported one.
@@ -214,7 +222,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   videos); returns the summary's part."""
   plant, plant_s = on_the_plant(ctx, robot, cfg, intact, damages) if name == LABEL else (None, 0.0)
   ctx.check_stop("the paper's detector")
-  with make_evaluator(robot, cfg, "recovery", generation_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
+  with make_evaluator(robot, cfg, "recovery", search_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
     seeds = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else None
     before = detect(robot, cfg, intact, damages, evaluator=ev)
     detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,
@@ -241,8 +249,9 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   ctx.write_npz("recovery.npz", genomes=rec.genomes, error=rec.error, distance_x=rec.distance_x,
                 xy=rec.recovered.xy, start_xy=rec.recovered.start_xy, touch=rec.recovered.touch,
                 unadapted_xy=rec.unadapted.xy, unadapted_start_xy=rec.unadapted.start_xy,
-                unadapted_touch=rec.unadapted.touch, best_error=-rec.evolve.history.best,
-                damages=np.array([d.name for d in damages]))
+                unadapted_touch=rec.unadapted.touch, damages=np.array([d.name for d in damages]),
+                **({"best_distance_x": rec.evolve.history.best} if cfg.recovery_method == "map-elites"
+                   else {"best_error": -rec.evolve.history.best}))
   _figures(ctx, robot, cfg, intact, rec, rows)
   if video and ctx.primary:
     videos.write(ctx, robot, cfg, intact, rec)
@@ -278,6 +287,13 @@ def _figures(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, rec: Re
                feet, dt, seconds=min(cfg.episode_seconds, 4.0), episode_seconds=cfg.episode_seconds,
                up={f"damaged ({name}), intact controller": rec.unadapted.up[i],
                    f"damaged ({name}), recovered controller": rec.recovered.up[i, best]})
+  if cfg.recovery_method == "map-elites":
+    ctx.figure(plots.fitness_curves, "recovery_curves.png",
+               {n: rec.evolve.history.best[:, i] for i, n in enumerate(names)},
+               "distance along +X (m), higher is better", "Recovery by MAP-Elites: best elite per iteration",
+               caption="MAP-Elites for distance on each damaged body (not the paper's fitness). Line: the mean "
+                       "over the runs of each iteration's best elite; band: the best to the worst run.")
+    return
   ctx.figure(plots.fitness_curves, "recovery_curves.png",
              {n: -rec.evolve.history.best[:, i] for i, n in enumerate(names)},
              "trajectory error to the baseline (m), lower is better", "Recovery: best per generation",

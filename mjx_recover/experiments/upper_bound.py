@@ -11,12 +11,11 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution import repertoire as rp
-from mjx_recover.evolution.evolve import Interrupted, generation_batch
-from mjx_recover.evolution.search import damaged_generations, evolve_damaged, search_text
+from mjx_recover.evolution.search import (damaged_generations, evolve_damaged, map_elites_damaged, search_batch,
+                                         search_text)
 from mjx_recover.evolution.ga import best_of, run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
-from mjx_recover.experiments.context import RunContext, Step
+from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.intact import Intact
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import Robot
@@ -57,47 +56,24 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
   ``cfg.repertoire``'s settings (the best elite of each archive). Its own key stream (2),
   so it shares no random numbers with recovery (1)."""
   keys = run_keys(cfg.seed, len(damages), cfg.recovery_runs, stream=2)
-  map_elites = cfg.recovery_method == "map-elites"
-  width = (len(damages) * cfg.recovery_runs * cfg.repertoire.batch if map_elites
-           else generation_batch(cfg, len(damages), cfg.recovery_runs))
-  ev = evaluator or make_evaluator(robot, cfg, "distance_x", width)
+  ev = evaluator or make_evaluator(robot, cfg, "distance_x", search_batch(cfg, len(damages), cfg.recovery_runs))
   compile_before = ev.compile_s
   try:
     sc = start_scenarios(robot, cfg, damages)
     own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
-    if map_elites:
-      res = _map_elites(robot, cfg, ev, damages, keys, progress, checkpoints, should_stop)
+    if cfg.recovery_method == "map-elites":
+      genomes, res = map_elites_damaged(robot, ev, damages, keys, progress=progress, checkpoints=checkpoints,
+                                        should_stop=should_stop)
     else:
       res = evolve_damaged(ev, sc, keys, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
                            restarts=generation_starts(robot, cfg, damages))
       genomes, _ = best_of(res.states)
-      res = (genomes, res.history.best, res.run_s, res.env_steps, res.resumed_from)
-    genomes, best, run_s, env_steps, resumed_from = res
     distance = ev.simulate(own, genomes).displacement[..., 0]
   finally:
     if evaluator is None:
       ev.close()
-  return UpperBoundResult(damages, np.asarray(genomes), np.asarray(distance), np.asarray(best), run_s, env_steps,
-                          resumed_from, ev.compile_s - compile_before)
-
-
-def _map_elites(robot, cfg, ev, damages, keys, progress, checkpoints, should_stop):
-  """MAP-Elites on each damaged body, one archive per run: the best elite of each, with
-  the search's history, wall time, steps and resumed iteration."""
-  def report(done, total, coverage, best):
-    if progress is not None:
-      progress(Step(done, total, f"cells filled {100 * coverage:.0f} % best {best:.3f} m"))
-
-  def check_stop():
-    if should_stop is not None and should_stop():
-      raise Interrupted(0, 0, during="the upper bound's MAP-Elites")
-
-  built = rp.build_many(robot, cfg, cfg.repertoire, ev, damages, keys, progress=report,
-                        check_stop=check_stop, checkpoints=checkpoints)
-  fitness = built.archive.fitness  # (S, R, C)
-  genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
-  steps = built.rollouts * len(damages) * cfg.recovery_runs * ev.physics_steps
-  return genomes, np.moveaxis(built.best, -1, 0), built.wall_s, steps, built.resumed_from
+  return UpperBoundResult(damages, np.asarray(genomes), np.asarray(distance), np.asarray(res.history.best),
+                          res.run_s, res.env_steps, res.resumed_from, ev.compile_s - compile_before)
 
 
 def upper_bound_rows(robot: Robot, ub: UpperBoundResult, intact_distance: float) -> list[dict]:

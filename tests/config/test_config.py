@@ -90,10 +90,11 @@ def test_cmaes_recovery_scores_what_the_ga_scores_and_refuses_resampled_starts()
     Config(recovery_method="pso")
 
 
-def test_map_elites_bound_scores_its_archives_builds_from_one_start():
-  """The upper bound's MAP-Elites scores the repertoire's batch each iteration, the
+def test_map_elites_scores_its_archives_builds_from_one_start():
+  """MAP-Elites on a damaged body scores the repertoire's batch each iteration, the
   random one included (1,024 x 101 by default, 13.7x the GA's 7,550); it has one start
-  per body, so several starts are refused, and it recovers nothing."""
+  per body and random archives, so several starts and a seeded start are refused, and it
+  goes only with experiments that search a damaged body."""
   from mjx_recover.evolution import search
   from mjx_recover.experiments import plan
   cfg = Config(recovery_method="map-elites")
@@ -102,8 +103,10 @@ def test_map_elites_bound_scores_its_archives_builds_from_one_start():
   assert "1024 genomes x 101 iterations (103,424 evaluations per run)" in search.search_text(cfg)
   with pytest.raises(ValueError, match="its body's own start"):
     Config(recovery_method="map-elites", starts=2)
-  with pytest.raises(ValueError, match="goes with --experiment upper-bound"):
-    plan(RunSpec(experiment="table2", config=cfg), None)
+  with pytest.raises(ValueError, match="starts its archives from random genomes"):
+    Config(recovery_method="map-elites", recovery_init="intact")
+  with pytest.raises(ValueError, match="goes with the experiments that search a damaged body"):
+    plan(RunSpec(experiment="closed-loop-table", config=cfg), None)
   with pytest.raises(ValueError, match="resample_starts is the GA's"):
     Config(recovery_method="cmaes", starts=2, resample_starts=True)
   with pytest.raises(ValueError, match="6 CMA-ES tries of 51 generations leave none of the 302"):
