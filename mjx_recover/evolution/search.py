@@ -1,7 +1,8 @@
-"""A damaged body's search (recovery, upper bound): the paper's GA or CMA-ES (MAP-Elites,
-the upper bound's third search, is :func:`mjx_recover.evolution.repertoire.build_many`).
+"""A damaged body's search (recovery, upper bound): the paper's GA, CMA-ES or MAP-Elites.
 
-:func:`evolve_damaged` picks by ``cfg.recovery_method``. CMA-ES
+:func:`evolve_damaged` runs the GA or CMA-ES by ``cfg.recovery_method``;
+:func:`map_elites_damaged` runs MAP-Elites for distance (one archive per run, the
+repertoire's grid, :mod:`mjx_recover.evolution.repertoire`). CMA-ES
 (:mod:`mjx_recover.evolution.cmaes`) runs here with the GA's evaluations per run and the
 GA loop's progress, checkpoints and stop: lambda is the GA's offspring per generation,
 for as many generations as score the GA's initial population and its generations. With
@@ -78,7 +79,7 @@ def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
   ``r % K``-th of a damage's K repertoire elites for run r). ``restarts`` are the GA's
   resampled start poses (None for CMA-ES, which the config ensures)."""
   if ev.cfg.recovery_method == "map-elites":
-    raise ValueError("MAP-Elites is map_elites_damaged's")
+    raise ValueError("evolve_damaged runs the GA or CMA-ES; MAP-Elites is map_elites_damaged")
   if ev.cfg.recovery_method == "ga":
     return evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
                   checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
@@ -98,7 +99,7 @@ def map_elites_damaged(robot, ev, damages: list, keys: jax.Array, progress=None,
   in one simulation. Returns each archive's best elite (S, R, G) and the search as an
   :class:`EvolveResult` without GA states: history ``best`` the best distance after each
   iteration, ``mean`` the share of the cells filled. ``progress`` gets
-  :class:`Progress` (fitness "distance_x"); stop and checkpoints as the GA's."""
+  :class:`Progress` (fitness "archive"); stop and checkpoints as the GA's."""
   cfg = ev.cfg
   per_iteration = cfg.repertoire.batch * int(np.prod(keys.shape)) * ev.physics_steps
   t0, restored = time.perf_counter(), []
