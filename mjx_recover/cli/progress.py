@@ -52,8 +52,9 @@ class Work:
       batches["detection"] = recovery_batch  # it runs on the recovery's evaluator
     if recovery is not None and cfg.recovery_method == "map-elites":  # the upper bound's archives
       archives, rep = scenarios * cfg.recovery_runs, cfg.repertoire
-      phases[recovery] = archives * (rep.batch * (rep.iterations + 1) + 1)  # + the best elites' re-simulation
-      rounds[recovery], batches[recovery] = rep.iterations + 2, archives * rep.batch
+      # + the best elites' re-simulation from every start
+      phases[recovery] = archives * cfg.starts * (rep.batch * (rep.iterations + 1) + 1)
+      rounds[recovery], batches[recovery] = rep.iterations + 2, archives * cfg.starts * rep.batch
     elif recovery is not None:
       phases[recovery] = evolution_rollouts(cfg, scenarios, cfg.recovery_runs) + scenarios * cfg.starts * (
           cfg.recovery_runs + 1)  # + the recovered and unadapted re-simulations from every start

@@ -139,9 +139,9 @@ class Config:
       raise ValueError(f"recovery_method must be one of {RECOVERY_METHODS}, got {self.recovery_method!r}")
     if self.recovery_method == "cmaes" and self.resample_starts:
       raise ValueError("recovery_method cmaes scores each sample once: resample_starts is the GA's")
-    if self.recovery_method == "map-elites" and self.starts > 1:
-      raise ValueError("recovery_method map-elites scores each genome from its body's own start: starts is the "
-                       "GA's and CMA-ES's")
+    if self.recovery_method == "map-elites" and self.resample_starts:
+      raise ValueError("recovery_method map-elites scores each genome once, from fixed starts: resample_starts "
+                       "is the GA's")
     if self.recovery_method == "map-elites" and self.recovery_init != "random":
       raise ValueError("recovery_method map-elites starts its archives from random genomes: recovery_init is "
                        "the GA's and CMA-ES's")

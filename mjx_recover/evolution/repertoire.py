@@ -133,25 +133,29 @@ def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_st
   continues from it, to the same archive as one never stopped.
   """
   key = jax.random.fold_in(jax.random.key(cfg.seed), 3)[None, None]  # stream 3: the repertoire
-  res = build_many(robot, cfg, rcfg, evaluator, [dmg.INTACT], key, progress=progress, check_stop=check_stop,
-                   checkpoints=checkpoints)
+  res = build_many(robot, cfg, rcfg, evaluator, dmg.stack([dmg.scenario(robot, dmg.INTACT)]), key,
+                   progress=progress, check_stop=check_stop, checkpoints=checkpoints)
   one = lambda a: np.asarray(a)[0, 0]  # noqa: E731
   return res._replace(archive=jax.tree.map(one, res.archive), coverage=one(res.coverage), best=one(res.best))
 
 
-def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, damages: list, keys: jax.Array, progress=None,
-               check_stop=None, checkpoints=None) -> RepertoireResult:
-  """MAP-Elites on each of S bodies (``damages``; ``dmg.INTACT`` is the intact one), R
-  independent archives each (``keys`` (S, R)), every archive's batch of every iteration
-  in one call of ``evaluator.simulate``. Performance: distance along +X from the body's
-  own start; descriptors: each foot's duty factor (a lost foot's is 0, so its dimension
+def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Scenario, keys: jax.Array,
+               starts: int = 1, progress=None, check_stop=None, checkpoints=None) -> RepertoireResult:
+  """MAP-Elites on each of S bodies, R independent archives each (``keys`` (S, R)), every
+  archive's batch of every iteration in one call of ``evaluator.simulate``.
+
+  ``scenarios`` (S x starts, damage-major; :func:`mjx_recover.evolution.starts.start_scenarios`)
+  are the poses each genome is scored from. Performance: the mean distance along +X over
+  them; descriptors: each foot's mean duty factor (a lost foot's is 0, so its dimension
   holds one bin). ``progress(done, total, coverage, best)`` gets the mean coverage and
-  the best distance over all archives; stop and checkpoints as :func:`build` (a
+  the best performance over all archives; stop and checkpoints as :func:`build` (a
   checkpoint of one archive holds unbatched arrays, as :func:`build` always has)."""
   dims = robot.num_feet
   gcfg, params = cfg.ga, cfg.ga_params
   s, r = keys.shape
-  sc = dmg.stack([dmg.scenario(robot, d) for d in damages for _ in range(r)])
+  # Every archive's scenarios, archive-major then start: (S * R * starts).
+  order = np.array([i * starts + k for i in range(s) for _ in range(r) for k in range(starts)])
+  sc = jax.tree.map(lambda a: a[order], scenarios)
   keys = keys.reshape(s * r)
   archive = jax.vmap(lambda _: empty(rcfg.bins ** dims, gcfg.genome_size, dims))(keys)
   total = rcfg.iterations + 1
@@ -198,9 +202,10 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, damages: list, key
     pair = split(keys)
     keys, k = pair[:, 0], pair[:, 1]
     genomes = uniform(k) if it == 0 else children(k, archive)
-    traj = evaluator.simulate(sc, np.asarray(genomes))
-    distance = np.where(traj.finite, traj.displacement[..., 0], -np.inf)
-    archive = insert_all(archive, genomes, distance, duty_factors(traj.touch))
+    traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), starts, axis=0))
+    per_start = lambda a: np.asarray(a).reshape((s * r, starts) + np.shape(a)[1:]).mean(1)  # noqa: E731
+    distance = per_start(np.where(traj.finite, traj.displacement[..., 0], -np.inf))
+    archive = insert_all(archive, genomes, distance, per_start(duty_factors(traj.touch)))
     coverage.append(np.asarray(archive.filled.mean(axis=1), np.float64))
     best.append(np.asarray(archive.fitness.max(axis=1), np.float64))
     if progress is not None:

@@ -48,7 +48,7 @@ def damaged_generations(cfg: Config) -> int:
 def search_batch(cfg: Config, scenarios: int, runs: int) -> int:
   """Rollouts a damaged body's search scores at a time, over every scenario and run."""
   if cfg.recovery_method == "map-elites":
-    return scenarios * runs * cfg.repertoire.batch
+    return scenarios * runs * cfg.starts * cfg.repertoire.batch
   return generation_batch(cfg, scenarios, runs)
 
 
@@ -92,16 +92,17 @@ def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
                       checkpoints=checkpoints, should_stop=should_stop)
 
 
-def map_elites_damaged(robot, ev, damages: list, keys: jax.Array, progress=None, checkpoints=None,
+def map_elites_damaged(robot, ev, scenarios: dmg.Scenario, keys: jax.Array, progress=None, checkpoints=None,
                        should_stop=None) -> tuple[np.ndarray, EvolveResult]:
   """MAP-Elites for distance along +X on each damaged body (``ev.cfg.repertoire``'s
-  settings), one archive per run (``keys`` (S, R)); every archive's batch of an iteration
-  in one simulation. Returns each archive's best elite (S, R, G) and the search as an
+  settings), one archive per run (``keys`` (S, R)), each genome scored by its mean over
+  the ``cfg.starts`` start poses of ``scenarios`` (S x starts, damage-major); every
+  archive's batch of an iteration in one simulation. Returns each archive's best elite (S, R, G) and the search as an
   :class:`EvolveResult` without GA states: history ``best`` the best distance after each
   iteration, ``mean`` the share of the cells filled. ``progress`` gets
   :class:`Progress` (fitness "archive"); stop and checkpoints as the GA's."""
   cfg = ev.cfg
-  per_iteration = cfg.repertoire.batch * int(np.prod(keys.shape)) * ev.physics_steps
+  per_iteration = cfg.repertoire.batch * int(np.prod(keys.shape)) * cfg.starts * ev.physics_steps
   t0, restored = time.perf_counter(), []
 
   def report(done, total, coverage, best):
@@ -114,8 +115,8 @@ def map_elites_damaged(robot, ev, damages: list, keys: jax.Array, progress=None,
     if should_stop is not None and should_stop():
       raise Interrupted(0, 0, during="MAP-Elites on the damaged bodies")
 
-  built = rp.build_many(robot, cfg, cfg.repertoire, ev, damages, keys, progress=report, check_stop=check_stop,
-                        checkpoints=checkpoints)
+  built = rp.build_many(robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
+                        check_stop=check_stop, checkpoints=checkpoints)
   fitness = built.archive.fitness  # (S, R, C)
   genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
   history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),

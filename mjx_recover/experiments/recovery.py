@@ -100,7 +100,7 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
     keys = run_keys(cfg.seed, s, cfg.recovery_runs, stream=1)
     if cfg.recovery_method == "map-elites":  # for distance: each archive's best elite
-      genomes, res = map_elites_damaged(robot, ev, damages, keys, progress=progress, checkpoints=checkpoints,
+      genomes, res = map_elites_damaged(robot, ev, sc, keys, progress=progress, checkpoints=checkpoints,
                                         should_stop=should_stop)
     else:
       res = evolve_damaged(ev, sc, keys, baseline=baseline, seed_genome=seed, progress=progress,

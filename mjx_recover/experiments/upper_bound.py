@@ -62,7 +62,7 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
     sc = start_scenarios(robot, cfg, damages)
     own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
     if cfg.recovery_method == "map-elites":
-      genomes, res = map_elites_damaged(robot, ev, damages, keys, progress=progress, checkpoints=checkpoints,
+      genomes, res = map_elites_damaged(robot, ev, sc, keys, progress=progress, checkpoints=checkpoints,
                                         should_stop=should_stop)
     else:
       res = evolve_damaged(ev, sc, keys, progress=progress, checkpoints=checkpoints, should_stop=should_stop,

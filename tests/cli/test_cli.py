@@ -203,17 +203,19 @@ def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tm
 
 def test_recovery_by_map_elites_keeps_each_archives_farthest_elite(intact_run, robot, tmp_path):
   """--recovery map-elites recovers by distance: each run's controller is its archive's
-  best elite, whose distance, re-simulated in C MuJoCo on the damaged body, is the row's
-  and the last iteration's best; the curves are distances, not the paper's error."""
+  best elite, scored by its mean over the starts; re-simulated from every start, that
+  mean is the last iteration's best, and from the damage's own start (in C MuJoCo) the
+  row's distance; the curves are distances, not the paper's error."""
   out = tmp_path / "me"
   assert cli.main(["--experiment", "recover", "--damage", "5", "--intact", str(intact_run), "--out", str(out),
                    *TINY_ARGS, "--recovery", "map-elites", "--repertoire-batch", "8", "--repertoire-iterations", "1",
-                   "--repertoire-bins", "2", "--processes", "1"]) == 0
+                   "--repertoire-bins", "2", "--starts", "2", "--processes", "1"]) == 0
   summary = json.loads((out / "summary.json").read_text())
   (row,) = summary["table2"]
   saved = np.load(out / "recovery.npz")
   assert "best_error" not in saved.files and saved["best_distance_x"].shape == (2, 1, 2)  # iterations, S, R
-  np.testing.assert_allclose(row["run_distances_x"], saved["best_distance_x"][-1, 0], atol=1e-4)
+  assert row["mean_distance_x_over_starts"] == pytest.approx(saved["best_distance_x"][-1, 0].mean(), abs=1e-4)
+  assert row["mean_distance_x_over_starts"] != pytest.approx(row["mean_distance_x"], abs=1e-3)  # two starts
   np.testing.assert_allclose(row["run_distances_x"][1], c_distance(robot, "5", saved["genomes"][0, 1]), atol=1e-4)
   assert summary["recovery"]["method"] == "map-elites" and "MAP-Elites" in (out / "table2.md").read_text()
 

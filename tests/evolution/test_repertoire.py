@@ -93,12 +93,14 @@ def test_a_stopped_build_resumes_from_its_checkpoint_to_the_uninterrupted_archiv
                                                                                    archives):
   """Stopped after its third iteration and built again over the same checkpoints, the
   archive, coverage and best are those of a build never stopped: the intact repertoire
-  (one archive), and the upper bound's two archives of one damaged body."""
+  (one archive), and a damaged body's two archives scored from two starts (the
+  recovery's and the bound's MAP-Elites)."""
   import dataclasses
   from mjx_recover.config.parts import RepertoireConfig
   from mjx_recover.evolution import evaluators
   from mjx_recover.evolution.evolve import Interrupted
   from mjx_recover.evolution.ga import run_keys
+  from mjx_recover.evolution.starts import start_scenarios
   from mjx_recover.experiments.context import RunContext
   from mjx_recover.sim import damage as dmg
 
@@ -108,8 +110,9 @@ def test_a_stopped_build_resumes_from_its_checkpoint_to_the_uninterrupted_archiv
   if archives == "intact":
     build = lambda **kw: rp.build(robot, cfg, rcfg, ev, **kw)  # noqa: E731
   else:
-    damage = dmg.parse("1", robot)
-    build = lambda **kw: rp.build_many(robot, cfg, rcfg, ev, [damage], run_keys(0, 1, 2, stream=2), **kw)  # noqa: E731
+    two = cfg.replace(starts=2)
+    sc = start_scenarios(robot, two, [dmg.parse("1", robot)])
+    build = lambda **kw: rp.build_many(robot, two, rcfg, ev, sc, run_keys(0, 1, 2, stream=2), starts=2, **kw)  # noqa: E731
 
   def checkpoints(folder):
     return RunContext(folder, checkpoint_every=2).checkpoints("repertoire", cfg, robot, repertoire=dataclasses.asdict(rcfg))
