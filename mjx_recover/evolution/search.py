@@ -1,8 +1,8 @@
 """A damaged body's search (recovery, upper bound): the paper's GA, CMA-ES or MAP-Elites.
 
-:func:`evolve_damaged` runs the GA or CMA-ES by ``cfg.recovery_method``;
-:func:`map_elites_damaged` runs MAP-Elites for distance (one archive per run, the
-repertoire's grid, :mod:`mjx_recover.evolution.repertoire`). CMA-ES
+:func:`search_damaged` runs the one ``cfg.recovery_method`` names and returns every run's
+best controller: the GA, CMA-ES, or MAP-Elites for distance (:func:`map_elites_damaged`:
+one archive per run, the repertoire's grid, :mod:`mjx_recover.evolution.repertoire`). CMA-ES
 (:mod:`mjx_recover.evolution.cmaes`) runs here with the GA's evaluations per run and the
 GA loop's progress, checkpoints and stop: lambda is the GA's offspring per generation,
 for as many generations as score the GA's initial population and its generations. With
@@ -72,27 +72,34 @@ def search_text(cfg: Config) -> str:
   return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"
 
 
-def evolve_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
-                   progress=None, checkpoints=None, should_stop=None, restarts=None) -> EvolveResult:
-  """A damaged body's search by ``cfg.recovery_method``: the paper's GA (:func:`evolve`)
-  or CMA-ES (:func:`evolve_cmaes`, each run's mean at the seed: the intact genome, or the
-  ``r % K``-th of a damage's K repertoire elites for run r). ``restarts`` are the GA's
-  resampled start poses (None for CMA-ES, which the config ensures)."""
-  if ev.cfg.recovery_method == "map-elites":
-    raise ValueError("evolve_damaged runs the GA or CMA-ES; MAP-Elites is map_elites_damaged")
-  if ev.cfg.recovery_method == "ga":
-    return evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
-                  checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
-  s, r = keys.shape
-  means = None
-  if seed_genome is not None:
-    seed = np.asarray(seed_genome, np.float32)
-    means = np.broadcast_to(seed, (s, r, seed.size)) if seed.ndim == 1 else seed[:, np.arange(r) % seed.shape[1]]
-  return evolve_cmaes(ev, scenarios, keys, baseline=baseline, means=means, progress=progress,
-                      checkpoints=checkpoints, should_stop=should_stop)
+def search_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
+                   progress=None, checkpoints=None, should_stop=None, restarts=None
+                   ) -> tuple[np.ndarray, EvolveResult]:
+  """A damaged body's search by ``cfg.recovery_method``: every run's best controller
+  (S, R, G) and the search's result. The paper's GA (:func:`evolve`), CMA-ES
+  (:func:`evolve_cmaes`, each run's mean at the seed: the intact genome, or the
+  ``r % K``-th of a damage's K repertoire elites for run r), both on ``ev``'s fitness; or
+  MAP-Elites for distance (:func:`map_elites_damaged`; no seed, no baseline, which the
+  config ensures). ``restarts`` are the GA's resampled start poses (None otherwise)."""
+  method = ev.cfg.recovery_method
+  if method == "map-elites":
+    return map_elites_damaged(ev, scenarios, keys, progress=progress, checkpoints=checkpoints,
+                              should_stop=should_stop)
+  if method == "ga":
+    res = evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
+                 checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
+  else:
+    s, r = keys.shape
+    means = None
+    if seed_genome is not None:
+      seed = np.asarray(seed_genome, np.float32)
+      means = np.broadcast_to(seed, (s, r, seed.size)) if seed.ndim == 1 else seed[:, np.arange(r) % seed.shape[1]]
+    res = evolve_cmaes(ev, scenarios, keys, baseline=baseline, means=means, progress=progress,
+                       checkpoints=checkpoints, should_stop=should_stop)
+  return ga.best_of(res.states)[0], res
 
 
-def map_elites_damaged(robot, ev, scenarios: dmg.Scenario, keys: jax.Array, progress=None, checkpoints=None,
+def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=None, checkpoints=None,
                        should_stop=None) -> tuple[np.ndarray, EvolveResult]:
   """MAP-Elites for distance along +X on each damaged body (``ev.cfg.repertoire``'s
   settings), one archive per run (``keys`` (S, R)), each genome scored by its mean over
@@ -115,7 +122,7 @@ def map_elites_damaged(robot, ev, scenarios: dmg.Scenario, keys: jax.Array, prog
     if should_stop is not None and should_stop():
       raise Interrupted(0, 0, during="MAP-Elites on the damaged bodies")
 
-  built = rp.build_many(robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
+  built = rp.build_many(ev.robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
                         check_stop=check_stop, checkpoints=checkpoints)
   fitness = built.archive.fitness  # (S, R, C)
   genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]

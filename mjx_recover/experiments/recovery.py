@@ -18,9 +18,8 @@ from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evaluators import make_evaluator
 from mjx_recover.evolution.evolve import EvolveResult
-from mjx_recover.evolution.search import (damaged_generations, evolve_damaged, map_elites_damaged, search_batch,
-                                         search_text)
-from mjx_recover.evolution.ga import best_of, run_keys
+from mjx_recover.evolution.search import damaged_generations, search_batch, search_damaged, search_text
+from mjx_recover.evolution.ga import run_keys
 from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
 from mjx_recover.experiments import videos
 from mjx_recover.experiments.detect import on_the_plant
@@ -99,14 +98,9 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
     seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
     keys = run_keys(cfg.seed, s, cfg.recovery_runs, stream=1)
-    if cfg.recovery_method == "map-elites":  # for distance: each archive's best elite
-      genomes, res = map_elites_damaged(robot, ev, sc, keys, progress=progress, checkpoints=checkpoints,
-                                        should_stop=should_stop)
-    else:
-      res = evolve_damaged(ev, sc, keys, baseline=baseline, seed_genome=seed, progress=progress,
-                           checkpoints=checkpoints, should_stop=should_stop,
-                           restarts=generation_starts(robot, cfg, damages))
-      genomes, _ = best_of(res.states)
+    genomes, res = search_damaged(ev, sc, keys, baseline=baseline, seed_genome=seed, progress=progress,
+                                  checkpoints=checkpoints, should_stop=should_stop,
+                                  restarts=generation_starts(robot, cfg, damages))
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
     # ones as one more run: one program (one compilation) instead of two shapes. Every
     # start pose is re-simulated; the damage's own (the first) is the reported one.

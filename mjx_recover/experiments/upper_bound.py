@@ -11,9 +11,8 @@ import numpy as np
 
 from mjx_recover.config import Config
 from mjx_recover.evolution.evaluators import make_evaluator
-from mjx_recover.evolution.search import (damaged_generations, evolve_damaged, map_elites_damaged, search_batch,
-                                         search_text)
-from mjx_recover.evolution.ga import best_of, run_keys
+from mjx_recover.evolution.search import damaged_generations, search_batch, search_damaged, search_text
+from mjx_recover.evolution.ga import run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.intact import Intact
@@ -61,13 +60,8 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
   try:
     sc = start_scenarios(robot, cfg, damages)
     own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
-    if cfg.recovery_method == "map-elites":
-      genomes, res = map_elites_damaged(robot, ev, sc, keys, progress=progress, checkpoints=checkpoints,
-                                        should_stop=should_stop)
-    else:
-      res = evolve_damaged(ev, sc, keys, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
-                           restarts=generation_starts(robot, cfg, damages))
-      genomes, _ = best_of(res.states)
+    genomes, res = search_damaged(ev, sc, keys, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
+                                  restarts=generation_starts(robot, cfg, damages))
     distance = ev.simulate(own, genomes).displacement[..., 0]
   finally:
     if evaluator is None:
