@@ -188,6 +188,7 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
                                                   maxval=gcfg.init_high))
   children = jax.vmap(lambda k, a: offspring(k, a, rcfg.batch, params, gcfg))
   insert_all = jax.vmap(lambda a, g, f, d: insert(a, g, f, d, rcfg.bins))
+  per_start = lambda a: np.asarray(a).reshape((s * r, starts) + np.shape(a)[1:]).mean(1)  # noqa: E731
   t = time.perf_counter()
   for it in range(done, total):
     if check_stop is not None:
@@ -203,7 +204,6 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
     keys, k = pair[:, 0], pair[:, 1]
     genomes = uniform(k) if it == 0 else children(k, archive)
     traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), starts, axis=0))
-    per_start = lambda a: np.asarray(a).reshape((s * r, starts) + np.shape(a)[1:]).mean(1)  # noqa: E731
     distance = per_start(np.where(traj.finite, traj.displacement[..., 0], -np.inf))
     archive = insert_all(archive, genomes, distance, per_start(duty_factors(traj.touch)))
     coverage.append(np.asarray(archive.filled.mean(axis=1), np.float64))
