@@ -50,7 +50,7 @@ class Work:
     if recovery is not None and calibration is not None:
       phases["detection"], rounds["detection"] = 2 * (scenarios + calibration), 2
       batches["detection"] = recovery_batch  # it runs on the recovery's evaluator
-    if recovery is not None and cfg.recovery_method == "map-elites":  # the upper bound's archives
+    if recovery is not None and cfg.recovery_method == "map-elites":  # one archive per damage and run
       archives, rep = scenarios * cfg.recovery_runs, cfg.repertoire
       # + the best elites' re-simulation from every start
       phases[recovery] = archives * cfg.starts * (rep.batch * (rep.iterations + 1) + 1)

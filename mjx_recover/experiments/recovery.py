@@ -281,15 +281,13 @@ def _figures(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, rec: Re
                feet, dt, seconds=min(cfg.episode_seconds, 4.0), episode_seconds=cfg.episode_seconds,
                up={f"damaged ({name}), intact controller": rec.unadapted.up[i],
                    f"damaged ({name}), recovered controller": rec.recovered.up[i, best]})
-  if cfg.recovery_method == "map-elites":
-    ctx.figure(plots.fitness_curves, "recovery_curves.png",
-               {n: rec.evolve.history.best[:, i] for i, n in enumerate(names)},
-               "distance along +X (m), higher is better", "Recovery by MAP-Elites: best elite per iteration",
-               caption="MAP-Elites for distance on each damaged body (not the paper's fitness). Line: the mean "
-                       "over the runs of each iteration's best elite; band: the best to the worst run.")
-    return
+  if cfg.recovery_method == "map-elites":  # the search's own value is a distance
+    sign, label, title = 1, "distance along +X (m), higher is better", "Recovery by MAP-Elites: best elite per iteration"
+    caption = ("MAP-Elites for distance on each damaged body (not the paper's fitness). Line: the mean over the "
+               "runs of each iteration's best elite; band: the best to the worst run.")
+  else:  # minus the paper's error
+    sign, label, title = -1, "trajectory error to the baseline (m), lower is better", "Recovery: best per generation"
+    caption = ("The paper's fitness: the summed distance of 100 torso positions to the intact gait's. "
+               "Line: the mean over the runs of each generation's best; band: the best to the worst run.")
   ctx.figure(plots.fitness_curves, "recovery_curves.png",
-             {n: -rec.evolve.history.best[:, i] for i, n in enumerate(names)},
-             "trajectory error to the baseline (m), lower is better", "Recovery: best per generation",
-             caption="The paper's fitness: the summed distance of 100 torso positions to the intact gait's. "
-                     "Line: the mean over the runs of each generation's best; band: the best to the worst run.")
+             {n: sign * rec.evolve.history.best[:, i] for i, n in enumerate(names)}, label, title, caption=caption)
