@@ -2,7 +2,7 @@
 
 Warp's CPU backend (the full ``warp-lang`` wheel, in the test extra) runs the small
 checks on any machine; the 1,000-genome check needs a CUDA GPU and skips elsewhere.
-On a GPU: ``python -m pytest tests/test_warp.py`` (benchmarks/RESULTS.md has its output).
+On a GPU: ``python -m pytest tests/sim/test_warp.py`` (benchmarks/RESULTS.md has its output).
 The tolerances are the JAX implementation's (tests/test_robot.py, tests/test_damage.py).
 """
 
@@ -99,7 +99,7 @@ def test_three_backends_hold_together_in_closed_loop(robot, tiny_cfg):
 
 
 @pytest.mark.skipif(not _gpu(), reason="1,000 rollouts of 10 s need a CUDA GPU "
-                    "(python -m pytest tests/test_warp.py there)")
+                    "(python -m pytest tests/sim/test_warp.py there)")
 def test_warp_random_genomes_stay_finite_and_above_the_floor(robot):
   from mjx_recover.config import Config
   e = ev.Evaluator(robot, Config(), "distance_x", impl="warp")
