@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ga mep mew mews rep reprec gaup closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ga gaw mep mew mews rep reprec gaup closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -107,6 +107,10 @@ for stage in $stages; do
     mews) # the same wall time, each genome scored by its mean over 2 fixed starts (256 x 60 x 2)
           OUT=$out RECOVERY=map-elites TAG=_ga_wall_starts2 METHODS_S=${MEWS_S:-450} \
             METHODS_FLAGS="--repertoire-batch 256 --repertoire-iterations 59 --starts 2" bash benchmarks/gpu_warp.sh methods ;;
+    gaw) # the paper's GA with the population the GPU fits in about its wall time (1,024 x 59:
+         # 512 offspring a run a generation, mew's width)
+         OUT=$out RECOVERY=ga TAG=_ga_wall METHODS_S=${GAW_S:-450} \
+           METHODS_FLAGS="--population 1024 --generations 59" bash benchmarks/gpu_warp.sh methods ;;
     ga) # the reproduction row: Table 2 by the paper's GA and fitness (table2_ga; its wall time is
         # the budget that mew matches)
         OUT=$out RECOVERY=ga TAG= METHODS_S=${GA_S:-500} bash benchmarks/gpu_warp.sh methods ;;
