@@ -3,7 +3,7 @@
 Warp's CPU backend (the full ``warp-lang`` wheel, in the test extra) runs the small
 checks on any machine; the 1,000-genome check needs a CUDA GPU and skips elsewhere.
 On a GPU: ``python -m pytest tests/sim/test_warp.py`` (benchmarks/RESULTS.md has its output).
-The tolerances are the JAX implementation's (tests/test_robot.py, tests/test_damage.py).
+The tolerances are the JAX implementation's (tests/sim/test_robot.py, tests/sim/test_damage.py).
 """
 
 import jax
