@@ -180,9 +180,10 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
   """With ``resample_starts`` generation g draws its own perturbed starts (the damage's own
   start, and a locked joint's angle, stay) and scores survivors with offspring: after the
   last generation every genome's fitness is its mean from that generation's poses, also
-  when interrupted and resumed. A restarted scenario is the scenario built from that
-  pose, in C and (forward-computed) MJX."""
-  from mujoco import mjx
+  when interrupted and resumed. A restarted scenario, forward-computed, is the scenario
+  built from that pose."""
+  import mujoco
+  from mjx_recover.sim import mujoco_backend as mb
   from mjx_recover.sim.damage import restarted
   cfg = tiny_cfg.replace(population=4, generations=2, chunk=1, starts=2, resample_starts=True)
   damages = [dmg.INTACT, dmg.parse("locked:4:-20", robot)]
@@ -194,15 +195,16 @@ def test_resampled_starts_score_every_genome_again_from_each_generations_poses(r
   assert np.abs(at(1).qpos[1::2] - at(2).qpos[1::2]).max() > 1e-3
   np.testing.assert_allclose(at(2).qpos[2:, robot.joint_qpos[3]], np.radians(-20.0), atol=1e-6)
   built = dmg.stack([dmg.scenario(robot, damages[i // 2], qpos=q) for i, q in enumerate(at(2).qpos)])
-  m = mjx.put_model(robot.mj_model)
-
-  @jax.jit
-  def forward(sc):
-    return jax.vmap(lambda f, d: mjx.forward(dmg.apply(m, f), d))(sc.fields, sc.data0)
-
-  mine, theirs = forward(restarted(sc, at(2))), built.data0
-  for name in ("qpos", "xpos", "sensordata"):
-    np.testing.assert_allclose(getattr(mine, name), getattr(theirs, name), atol=1e-5, err_msg=name)
+  # Forward-computed (in C MuJoCo: what MJX's in-program forward computes, to float32,
+  # without compiling one), each restarted scenario is the one built from its pose.
+  again = restarted(sc, at(2))
+  for i in range(len(built.data0.qpos)):
+    m = mb.scenario_model(robot.mj_model, jax.tree.map(lambda a: np.asarray(a)[i], again.fields))
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(again.data0.qpos)[i]
+    mujoco.mj_forward(m, d)
+    for name in ("qpos", "xpos", "sensordata"):
+      np.testing.assert_allclose(getattr(d, name), np.asarray(getattr(built.data0, name))[i], atol=1e-5, err_msg=name)
   with evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
     res = evolve.evolve(ev, sc, ga.run_keys(0, 2, 1, stream=0), restarts=at)
     pop = np.asarray(res.states.population)  # (2, 1, 4, G)

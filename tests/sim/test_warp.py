@@ -72,17 +72,19 @@ def test_warp_matches_c_mujoco_open_loop_and_amputations(robot):
 
 
 @pytest.mark.slow
-def test_three_backends_hold_together_in_closed_loop(robot, tiny_cfg):
+def test_three_backends_hold_together_in_closed_loop(robot, tiny_cfg, intact_evaluator):
   """One physics: the same 2 scenarios x 3 genomes through MJX-Warp, MJX-JAX and C MuJoCo
   over 1 s of closed loop, each rollout on its own damaged body (a Warp world given another
-  scenario's model is 0.1 m off; the MJCF's old 4-iteration solve put Warp 0.4 m off C)."""
+  scenario's model is 0.1 m off; the MJCF's old 4-iteration solve put Warp 0.4 m off C).
+  MJX-JAX is the session's evaluator, one scenario a call: the (1, 3) program that
+  tests/evolution and tests/storage simulate, so no program is compiled for it here."""
   damages = [dmg.INTACT, dmg.parse("lost:6", robot)]
   sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
   g = np.asarray(jax.random.uniform(jax.random.key(1), (2, 3, 32), minval=-1, maxval=1))
   warp = ev.make_evaluator(robot, tiny_cfg.replace(backend="mjx-warp"), "distance_x")
-  assert warp.backend == "mjx-warp"
-  xy = {"warp": warp.simulate(sc, g), "jax": ev.make_evaluator(robot, tiny_cfg.replace(backend="mjx"),
-                                                              "distance_x").simulate(sc, g)}
+  assert warp.backend == "mjx-warp" and intact_evaluator.backend == "mjx" and intact_evaluator.impl == "jax"
+  each = [intact_evaluator.simulate(dmg.stack([dmg.scenario(robot, d)]), g[i:i + 1]) for i, d in enumerate(damages)]
+  xy = {"warp": warp.simulate(sc, g), "jax": jax.tree.map(lambda *a: np.concatenate(a), *each)}
   layout = ro.Layout.of(robot)
   c = np.array([[mb.rollout(dmg.damaged_mj_model(robot, d), g[i, j], layout=layout, controller=tiny_cfg.controller,
                             episode=tiny_cfg.episode, touch_mask=dmg.touch_mask(robot, d)).xy
