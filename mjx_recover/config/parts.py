@@ -111,6 +111,12 @@ class DiagnosisConfig:
 
   Attributes:
     resync_every: control steps between re-synchronisations to the observed state.
+    torso_resync_every: the same for the detector with the torso and touch sensors only
+      (the bank keeps ``resync_every``): a longer prediction lets a fault's effect on the
+      torso grow above the noise before the next re-synchronisation.
+    torso_onset_s, torso_onset_step_s: how far before its alarm, and in what steps, the
+      torso-only bank also starts its hypotheses (the fault's onset; 0 s: from the
+      alarm only).
     detector_gain, bank_gain: how much of a re-synchronisation's position correction
       (observed - predicted, over the interval since the last one) is added to the
       velocities the sensors do not see, while detecting and while ranking hypotheses
@@ -137,6 +143,9 @@ class DiagnosisConfig:
   """
 
   resync_every: int = 1
+  torso_resync_every: int = 5
+  torso_onset_s: float = 1.0
+  torso_onset_step_s: float = 0.1
   detector_gain: float = 0.0
   bank_gain: float = 1.0
   lock_slack_rad: float = 0.005
@@ -151,8 +160,11 @@ class DiagnosisConfig:
   offsets: bool = False
 
   def __post_init__(self):
-    if not isinstance(self.resync_every, int) or self.resync_every < 1:
-      raise ValueError(f"resync_every must be a whole number >= 1, got {self.resync_every!r}")
+    for name in ("resync_every", "torso_resync_every"):
+      if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+        raise ValueError(f"{name} must be a whole number >= 1, got {getattr(self, name)!r}")
+    if not (self.torso_onset_s >= 0 and self.torso_onset_step_s > 0):
+      raise ValueError("torso_onset_s must be >= 0 and torso_onset_step_s > 0")
     if not isinstance(self.lock_refinements, int) or self.lock_refinements < 0:
       raise ValueError(f"lock_refinements must be a whole number >= 0, got {self.lock_refinements!r}")
     if not (self.drift >= 0 and self.margin >= 1 and self.window_s > 0 and self.weak_factor >= 0

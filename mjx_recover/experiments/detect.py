@@ -177,7 +177,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
-  tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain)
+  tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain, dcfg.torso_resync_every)
   step("tracked by the self-model")
   resid = {sensors: residuals.residuals(obs, tracked[sensors][0], ch) for sensors in observer.SENSOR_SETS}
   cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
@@ -200,7 +200,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
       if a >= log.fault_step - 1:
         jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
   scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
-                                         dcfg.lock_refinements)
+                                         dcfg.lock_refinements, dg.onset_steps(dcfg, dt))
   step("hypotheses scored")
   locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, *_), a in zip(jobs, angles)}
   still = {(i - len(intact_logs), s): spread[b] < dcfg.still_factor if s == "all" else None
@@ -244,7 +244,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
           "still_encoders": still_joints(still.get((t, sensors))),
       })
   settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
-              "resync_every": dcfg.resync_every, "drift": dcfg.drift, "margin": dcfg.margin,
+              "resync_every": dcfg.resync_every, "torso_resync_every": dcfg.torso_resync_every,
+              "torso_onset_s": dcfg.torso_onset_s, "torso_onset_step_s": dcfg.torso_onset_step_s, "drift": dcfg.drift, "margin": dcfg.margin,
               "persist_s": dcfg.persist_s, "persist_quantile": dcfg.persist_quantile,
               "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
               "lock_slack_rad": dcfg.lock_slack_rad,

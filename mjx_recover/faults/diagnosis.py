@@ -93,26 +93,69 @@ class Bank(NamedTuple):
     return fields
 
 
-def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, gain: float = 0.0) -> dict:
+def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, gain: float = 0.0,
+                 torso_every: int | None = None) -> dict:
   """The intact hypothesis (``bank``'s first) following every sequence, with each sensor set.
 
-  Both sets run in one program (whether the encoders re-synchronise is an input).
+  Both sets run in one program (whether the encoders re-synchronise, and how often, are
+  inputs): every sensor at the tracker's interval, the torso and touch sensors every
+  ``torso_every`` control steps (None: the tracker's too).
 
   Returns:
     {sensor set: (predictions (E, L, D), qpos (E, L, nq), qvel (E, L, nv))}.
   """
   m = tracker.robot.mj_model
   n = len(obs)
+  every = np.repeat([tracker.resync_every, torso_every or tracker.resync_every], n)
   both = tracker({k: np.repeat(v[:1], 2 * n, 0) for k, v in bank.fields.items()},
                  np.repeat(bank.encoder_mask[:1], 2 * n, 0), np.repeat(bank.touch_mask[:1], 2 * n, 0),
                  np.broadcast_to(m.qpos0, (2 * n, m.nq)), np.zeros((2 * n, m.nv)),
                  np.concatenate([ctrl, ctrl]), np.concatenate([obs, obs]),
-                 np.repeat([[True], [False]], n, 0) & np.ones(tracker.robot.num_joints, bool), gain)
+                 np.repeat([[True], [False]], n, 0) & np.ones(tracker.robot.num_joints, bool), gain, every)
   return {sensors: tuple(a[i * n:(i + 1) * n] for a in both) for i, sensors in enumerate(SENSOR_SETS)}
 
 
 def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
-               window: int, gain: float = 1.0, refinements: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               window: int, gain: float = 1.0, refinements: int = 1, torso_onsets: tuple = (0,)
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """:func:`_score_jobs`, a torso-only job from each of several starts.
+
+  Without encoders a hypothesis' joints are the self-model's own from the window's start
+  on, so a window that starts after the fault has struck starts each hypothesis from
+  joints the fault has already moved. So each job of the torso set is also scored from
+  ``torso_onsets`` control steps before its start (the fault's onset is unknown; the
+  alarm comes after it): each hypothesis scores its lowest, over those starts, summed
+  statistic minus the intact hypothesis' from the same start (a generalised likelihood
+  ratio against the intact robot over the onset); the intact hypothesis scores 0. A
+  locked hypothesis' angle is the one of its best start. Jobs with every sensor are
+  scored from their start only. Returns what :func:`_score_jobs` returns.
+  """
+  expanded = [(b, (i, s, t, c)) for b, (i, s, t0, c) in enumerate(jobs)
+              for t in (sorted({max(1, t0 - k) for k in torso_onsets}) if s == "torso" else [t0])]
+  if len(expanded) == len(jobs):
+    return _score_jobs(tracker, bank, obs, ctrl, jobs, tracked, window, gain, refinements)
+  scores, angles, spread = _score_jobs(tracker, bank, obs, ctrl, [job for _, job in expanded], tracked, window,
+                                       gain, refinements)
+  which = np.array([b for b, _ in expanded])
+  h = len(bank.names)
+  out = np.zeros((len(jobs), h)), np.zeros((len(jobs), angles.shape[1])), np.zeros((len(jobs), spread.shape[1]))
+  for b in range(len(jobs)):
+    rows = np.flatnonzero(which == b)
+    out[1][b], out[2][b] = angles[rows[0]], spread[rows[0]]
+    if len(rows) == 1:
+      out[0][b] = scores[rows[0]]
+      continue
+    ratio = scores[rows] - scores[rows, :1]  # (starts, H), against the intact hypothesis (the bank's first)
+    best = ratio.argmin(0)
+    out[0][b] = ratio[best, np.arange(h)]
+    for k, joint in enumerate(bank.locked_joint):
+      if joint:
+        out[1][b, joint - 1] = angles[rows[best[k]], joint - 1]
+  return out
+
+
+def _score_jobs(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
+                window: int, gain: float = 1.0, refinements: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Every hypothesis over ``window`` control steps of each job, in one batched program.
 
   Args:
@@ -240,3 +283,9 @@ def at_stop(robot: Robot, angles: np.ndarray, margin_rad: float = math.radians(1
 
 def window_steps(cfg: DiagnosisConfig, control_dt: float) -> int:
   return max(1, int(math.ceil(cfg.window_s / control_dt)))
+
+
+def onset_steps(cfg: DiagnosisConfig, control_dt: float) -> tuple[int, ...]:
+  """Control steps before a torso-only job's start from which it is also scored (0 first)."""
+  step = max(1, int(round(cfg.torso_onset_step_s / control_dt)))
+  return tuple(range(0, int(round(cfg.torso_onset_s / control_dt)) + 1, step))

@@ -1,8 +1,8 @@
 """The self-model as an observer: batched MJX following the plant through its sensors.
 
 The self-model (batched MJX) follows the plant (:mod:`mjx_recover.plant`) through its
-observations. Every ``resync_every`` control steps it is re-synchronised to the
-observed state: the torso pose from motion capture and the IMU, the torso's angular
+observations. Every ``resync_every`` control steps (a per-pair input) it is
+re-synchronised to the observed state: the torso pose from motion capture and the IMU, the torso's angular
 velocity from the gyro, and (with every sensor) the joint angles from the encoders.
 What is not observed (the torso's linear velocity, the joint velocities, and with the
 torso-only sensor set the joint angles) it carries over from its own prediction,
@@ -52,25 +52,24 @@ class _Index:
   touch_adr: tuple[int, ...]
   channels: Channels
   substeps: int
-  resync_every: int
   touch_threshold: float
-  interval: float  # s between re-synchronisations
+  control_dt: float  # s a control step
 
   @classmethod
-  def of(cls, robot: Robot, substeps: int, resync_every: int, touch_threshold: float) -> _Index:
+  def of(cls, robot: Robot, substeps: int, touch_threshold: float) -> _Index:
     m = robot.mj_model
     root = int(np.flatnonzero(m.jnt_qposadr == robot.root_qpos[0])[0])
-    interval = resync_every * substeps * float(m.opt.timestep)
     return cls(tuple(int(i) for i in robot.root_qpos), int(m.jnt_dofadr[root]),
                tuple(int(i) for i in robot.joint_qpos), tuple(int(i) for i in robot.joint_dof),
                tuple(int(i) for i in robot.actuator_ids), tuple(int(i) for i in robot.touch_adr),
-               Channels.of(robot), substeps, resync_every, touch_threshold, interval)
+               Channels.of(robot), substeps, touch_threshold, substeps * float(m.opt.timestep))
 
 
 def _track(model: mjx.Model, data0: mjx.Data, fields: dict, encoder_mask, touch_mask, qpos0, qvel0,
-           ctrl, obs, sync_joints, velocity_gain, idx: _Index) -> tuple[jax.Array, jax.Array, jax.Array]:
-  """One hypothesis following one observation sequence: predictions (L, D), and the
-  self-model's qpos (L, nq) and qvel (L, nv) after each control step."""
+           ctrl, obs, sync_joints, every, velocity_gain, idx: _Index) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """One hypothesis following one observation sequence, re-synchronised every ``every``
+  control steps: predictions (L, D), and the self-model's qpos (L, nq) and qvel (L, nv)
+  after each control step."""
   m = dmg.apply(model, fields)
   ch = idx.channels
   root, joints, act = np.array(idx.root_qpos), np.array(idx.joint_qpos), np.array(idx.actuators)
@@ -93,8 +92,8 @@ def _track(model: mjx.Model, data0: mjx.Data, fields: dict, encoder_mask, touch_
   def step(carry, x):
     d, k = carry
     u, o = x
-    gain = jnp.where(k > 0, velocity_gain / idx.interval, 0.0)
-    d = jax.lax.cond(k % idx.resync_every == 0, sync, lambda d, o, g: d, d, o, gain)
+    gain = jnp.where(k > 0, velocity_gain / (every * idx.control_dt), 0.0)
+    d = jax.lax.cond(k % every == 0, sync, lambda d, o, g: d, d, o, gain)
     d = d.replace(ctrl=d.ctrl.at[act].set(u))
     d, _ = jax.lax.scan(lambda d, _: (mjx.step(m, d), None), d, None, length=idx.substeps)
     touch = (d.sensordata[np.array(idx.touch_adr)] * touch_mask > idx.touch_threshold).astype(jnp.float32)
@@ -107,7 +106,7 @@ def _track(model: mjx.Model, data0: mjx.Data, fields: dict, encoder_mask, touch_
 
 
 def _track_c(base: mujoco.MjModel, fields: dict, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs,
-             sync_joints, velocity_gain: float, idx: _Index) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             sync_joints, every, velocity_gain: float, idx: _Index) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """:func:`_track` on C MuJoCo: the same re-synchronisation, motor targets and
   predictions, stepped by ``mujoco.mj_step`` on the hypothesis' model."""
   m = mb.scenario_model(base, fields)
@@ -123,8 +122,8 @@ def _track_c(base: mujoco.MjModel, fields: dict, encoder_mask, touch_mask, qpos0
   qpos, qvel = np.zeros((steps, m.nq)), np.zeros((steps, m.nv))
   for k in range(steps):
     o = obs[k]
-    if k % idx.resync_every == 0:
-      gain = velocity_gain / idx.interval if k > 0 else 0.0
+    if k % every == 0:
+      gain = velocity_gain / (every * idx.control_dt) if k > 0 else 0.0
       missed_xyz = o[ch.position] - d.qpos[root[:3]]
       missed_joints = np.where(sync_joints, o[ch.encoders] - d.qpos[joints], 0.0)
       d.qpos[root] = np.concatenate([o[ch.position], o[ch.quaternion] / np.linalg.norm(o[ch.quaternion])])
@@ -160,13 +159,13 @@ class Tracker:
 
   def __init__(self, robot: Robot, substeps: int, resync_every: int, touch_threshold: float,
                batch: int = BATCH, backend: str = "mjx"):
-    self.robot, self.batch, self.backend = robot, batch, backend
-    self.idx = _Index.of(robot, substeps, resync_every, touch_threshold)
+    self.robot, self.batch, self.backend, self.resync_every = robot, batch, backend, resync_every
+    self.idx = _Index.of(robot, substeps, touch_threshold)
     if backend == "mujoco":  # C MuJoCo, pair by pair: no program to build
       return
     self.model = mjx.put_model(robot.mj_model, device=jax.local_devices()[0])
     self.data0 = dmg.scenario(robot, dmg.INTACT).data0
-    batched = jax.vmap(functools.partial(_track, idx=self.idx), in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0, None))
+    batched = jax.vmap(functools.partial(_track, idx=self.idx), in_axes=(None, None, 0, 0, 0, 0, 0, 0, 0, 0, 0, None))
     self._batched = lambda *args: batched(self.model, self.data0, *args)
     self._identity = hashlib.sha256(programs.model_digest(robot.mj_model) + repr((self.idx, batch)).encode()
                                     + programs.environment_digest()).digest()
@@ -181,7 +180,7 @@ class Tracker:
     return _PROGRAMS[key]
 
   def __call__(self, fields: dict, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints,
-               gain: float = 0.0):
+               gain: float = 0.0, every=None):
     """Predictions (N, L, D), qpos (N, L, nq), qvel (N, L, nv) for N pairs; every
     argument has a leading N axis.
 
@@ -189,10 +188,13 @@ class Tracker:
     (N, L, nu) the motor targets sent; ``sync_joints`` (N, J) which joints the
     encoders re-synchronise (every joint with the "all" sensor set, none with "torso";
     a locked hypothesis keeps its locked joint at the lock angle); ``gain`` the
-    observer's velocity correction (:class:`DiagnosisConfig`), one for every pair.
+    observer's velocity correction (:class:`DiagnosisConfig`), one for every pair;
+    ``every`` (N,) each pair's control steps between re-synchronisations (None: the
+    tracker's ``resync_every`` for all).
     """
-    args = (fields, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints)
     n = len(sync_joints)
+    every = np.full(n, self.resync_every, np.int32) if every is None else np.asarray(every, np.int32)
+    args = (fields, encoder_mask, touch_mask, qpos0, qvel0, ctrl, obs, sync_joints, every)
     if self.backend == "mujoco":
       host = jax.tree.map(np.asarray, args)
       pairs = [_track_c(self.robot.mj_model, *jax.tree.map(lambda a: a[i], host), gain, self.idx) for i in range(n)]
@@ -200,9 +202,9 @@ class Tracker:
     outs = []
     for start in range(0, n, self.batch):  # one compiled shape: chunks, the last one padded
       idx = np.minimum(np.arange(start, start + self.batch), n - 1)
-      *floats, sync = jax.tree.map(lambda a: np.asarray(a)[idx], args)
+      *floats, sync, steps = jax.tree.map(lambda a: np.asarray(a)[idx], args)
       floats = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), floats)
-      call = (*floats, jnp.asarray(sync, bool), jnp.float32(gain))
+      call = (*floats, jnp.asarray(sync, bool), jnp.asarray(steps, jnp.int32), jnp.float32(gain))
       out = self._program(call)(*call)
       outs.append(jax.tree.map(lambda a: np.asarray(a)[:n - start], out))
     return tuple(np.concatenate(x) for x in zip(*outs))

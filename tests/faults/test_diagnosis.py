@@ -95,6 +95,41 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
   assert scores[1][0, 0] == scores[0][0, 0]  # the intact one is not run again
 
 
+def test_a_torso_only_job_is_scored_from_its_likeliest_onset(robot):
+  """A lost leg at 0.2 s, the torso-only window starting 0.3 s later: each hypothesis
+  scores its lowest, over the starts back to the fault, statistic less the intact one's
+  from the same start (the intact hypothesis 0); a locked hypothesis keeps the angle of
+  its best start. Checked against the bank run from each start on its own."""
+  episode = EpisodeConfig(seconds=1.4, samples=1)
+  controller = ctl.ControllerConfig()
+  genome = np.random.default_rng(2).uniform(-1, 1, controller.genome_size)
+  log = pl.run(robot, genome, controller, episode, dmg.Fault("lost", 5), 0.2, pl.NOISE_FREE,
+               np.random.default_rng(0))
+  tracker = observer.Tracker(robot, episode.control_substeps, resync_every=1,
+                             touch_threshold=controller.touch_threshold, backend="mujoco")
+  bank = dg.Bank.of(robot, [dmg.INTACT, dmg.parse("lost:5", robot), dmg.parse("lost:6", robot),
+                            dmg.Damage((dmg.Fault("locked", 5, 0.0),))])
+  obs, ctrl = log.obs[None], log.ctrl[None]
+  tracked = dg.track_intact(tracker, bank, obs, ctrl, torso_every=5)
+  use = residuals.components(robot, "torso")
+  n = len(residuals.components(robot, "all"))
+  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=use, reach=np.ones(n), persist_reach=np.ones(n),
+                              drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005, offset=np.zeros(n))
+  window, start, onsets = 25, log.fault_step + 15, (0, 5, 10, 15)
+  scores, angles, _ = dg.score_bank(tracker, bank, obs, ctrl, [(0, "torso", start, cal)], tracked, window,
+                                    torso_onsets=onsets)
+  each = [dg.score_bank(tracker, bank, obs, ctrl, [(0, "torso", start - k, cal)], tracked, window) for k in onsets]
+  ratio = np.stack([sc[0] - sc[0, 0] for sc, _, _ in each])  # (starts, H)
+  np.testing.assert_allclose(scores[0], ratio.min(0))
+  assert scores[0, 0] == 0.0
+  best = int(ratio[:, 3].argmin())
+  assert angles[0, 4] == each[best][1][0, 4]  # locked:5's angle, from its best start
+  # The onset matters: from the fault's own step the lost knee explains the torso better
+  # than the intact robot does, and best of the hypotheses.
+  assert ratio[-1, 1] < 0 and ratio[-1, 1] == ratio[-1].min(), ratio[-1]
+  assert scores[0].argmin() == 1, scores
+
+
 def test_cusum_accumulates_only_above_the_intact_mean():
   s = np.array([1.0, 1.0, 4.0, 4.0, 0.0, 0.0, 0.0])
   g = residuals.cusum(s, drift=1.0)
