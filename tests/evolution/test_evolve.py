@@ -99,13 +99,14 @@ def test_bad_config_is_refused(field, value, message):
 @pytest.mark.slow
 def test_recovery_through_mjx_warp(robot, tiny_cfg, intact_evaluator):
   """The GPU default path (MJX-Warp recovery, the GA inside the compiled chunk) on Warp's
-  CPU build: two amputations x 2 runs in one program.
+  CPU build: two amputations x 2 runs in one program (4 genomes x 2 generations: Warp's
+  CPU build steps slowly).
 
   The CLI tests run the C MuJoCo backend (the CPU default); this one keeps the recovery
   program an NVIDIA GPU runs under test. (MJX-JAX runs the same chunk, the session
   evaluator's; on XLA:CPU its recovery programs cost 100 s of compilation here.)
   """
-  cfg = tiny_cfg.replace(backend="mjx-warp")
+  cfg = tiny_cfg.replace(backend="mjx-warp", population=4, generations=2)
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
   # (1, 3): the shape test_fitness_is_the_simulated_distance compiled already (one program fewer)
