@@ -145,7 +145,7 @@ class DiagnosisConfig:
   resync_every: int = 1
   torso_resync_every: int = 5
   torso_onset_s: float = 1.0
-  torso_onset_step_s: float = 0.1
+  torso_onset_step_s: float = 0.2
   detector_gain: float = 0.0
   bank_gain: float = 1.0
   lock_slack_rad: float = 0.005
