@@ -245,7 +245,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
       })
   settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
               "resync_every": dcfg.resync_every, "torso_resync_every": dcfg.torso_resync_every,
-              "torso_onset_s": dcfg.torso_onset_s, "torso_onset_step_s": dcfg.torso_onset_step_s, "drift": dcfg.drift, "margin": dcfg.margin,
+              "torso_onset_s": dcfg.torso_onset_s, "torso_onset_step_s": dcfg.torso_onset_step_s,
+              "drift": dcfg.drift, "margin": dcfg.margin,
               "persist_s": dcfg.persist_s, "persist_quantile": dcfg.persist_quantile,
               "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
               "lock_slack_rad": dcfg.lock_slack_rad,

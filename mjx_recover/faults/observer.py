@@ -1,9 +1,10 @@
 """The self-model as an observer: batched MJX following the plant through its sensors.
 
 The self-model (batched MJX) follows the plant (:mod:`mjx_recover.plant`) through its
-observations. Every ``resync_every`` control steps (a per-pair input) it is
-re-synchronised to the observed state: the torso pose from motion capture and the IMU, the torso's angular
-velocity from the gyro, and (with every sensor) the joint angles from the encoders.
+observations. Every ``resync_every`` control steps (an input of each pair) it is
+re-synchronised to the observed state: the torso pose from motion capture and the IMU,
+the torso's angular velocity from the gyro, and (with every sensor) the joint angles from
+the encoders.
 What is not observed (the torso's linear velocity, the joint velocities, and with the
 torso-only sensor set the joint angles) it carries over from its own prediction,
 corrected as an observer can: each velocity gains ``gain`` x (observed - predicted
