@@ -137,21 +137,18 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
   scores, angles, spread = _score_jobs(tracker, bank, obs, ctrl, [job for _, job in expanded], tracked, window,
                                        gain, refinements)
   which = np.array([b for b, _ in expanded])
-  h = len(bank.names)
-  out = np.zeros((len(jobs), h)), np.zeros((len(jobs), angles.shape[1])), np.zeros((len(jobs), spread.shape[1]))
+  first = np.array([np.flatnonzero(which == b)[0] for b in range(len(jobs))])
+  out_scores, out_angles = scores[first], angles[first]  # a job of one start keeps its own
   for b in range(len(jobs)):
     rows = np.flatnonzero(which == b)
-    out[1][b], out[2][b] = angles[rows[0]], spread[rows[0]]
-    if len(rows) == 1:
-      out[0][b] = scores[rows[0]]
-      continue
-    ratio = scores[rows] - scores[rows, :1]  # (starts, H), against the intact hypothesis (the bank's first)
-    best = ratio.argmin(0)
-    out[0][b] = ratio[best, np.arange(h)]
-    for k, joint in enumerate(bank.locked_joint):
-      if joint:
-        out[1][b, joint - 1] = angles[rows[best[k]], joint - 1]
-  return out
+    if len(rows) > 1:
+      ratio = scores[rows] - scores[rows, :1]  # (starts, H), against the intact hypothesis (the bank's first)
+      best = ratio.argmin(0)
+      out_scores[b] = ratio[best, np.arange(len(bank.names))]
+      for k, joint in enumerate(bank.locked_joint):
+        if joint:
+          out_angles[b, joint - 1] = angles[rows[best[k]], joint - 1]
+  return out_scores, out_angles, spread[first]
 
 
 def _score_jobs(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
