@@ -33,6 +33,7 @@ def main():
   from mjx_recover.experiments import detect
   from mjx_recover.sim import damage as dmg
   from mjx_recover.sim.robot import load_robot
+  from mjx_recover.storage import report
   robot = load_robot()
   with np.load(args.intact / "intact.npz") as f:
     genome = f["genome"]
@@ -46,16 +47,15 @@ def main():
       t = time.perf_counter()
       res = detect.diagnose(robot, dataclasses.replace(cfg, faults=trials), genome, dmg.single_faults(robot),
                             levels=("noise",))
-      for sensors in ("all", "torso"):
+      for total in report.diagnosis_summary(res.rows):  # one per sensor set (one noise level)
+        sensors, n = total["sensors"], total["faults"]
         rows = [r for r in res.rows if r["sensors"] == sensors]
-        soon = [r for r in rows if r["detected"] and r["detection_delay_s"] <= 1.0]
-        lost = [r for r in rows if r["fault"].startswith("lost")]
+        lost = report.diagnosis_summary([r for r in rows if r["fault"].startswith("lost")])[0]
         wrong = [f"{r['fault']}->{r['diagnosis']}" for r in rows if r["detected"] and not r["diagnosed_correctly"]]
-        print(f"{setting} seed {seed} {sensors}: detected {sum(r['detected'] for r in rows)}/{len(rows)}, "
-              f"within 1 s {len(soon)} (amputations {sum(r in soon for r in lost)}/{len(lost)}), "
-              f"top-1 {sum(r['diagnosed_correctly'] for r in rows)}, top-3 {sum(r['in_top3'] for r in rows)}, "
-              f"false alarms {res.false_alarms[sensors]['alarms']}/{args.episodes}; wrong: {' '.join(wrong)}",
-              flush=True)
+        print(f"{setting} seed {seed} {sensors}: detected {total['detected']}/{n}, within 1 s {total['within_1s']} "
+              f"(amputations {lost['within_1s']}/{lost['faults']}), top-1 {round(total['top1'] * n)}, "
+              f"top-3 {round(total['top3'] * n)}, false alarms {res.false_alarms[sensors]['alarms']}/{args.episodes}; "
+              f"wrong: {' '.join(wrong)}", flush=True)
       print(f"  {time.perf_counter() - t:.0f} s", flush=True)
 
 
