@@ -67,7 +67,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
 def on_the_plant(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list
                  ) -> tuple[Optional[dict], float]:
   """The main job's detection: the residual detector and the hypothesis bank on the plant
-  for every single-fault damage of ``damages``, with the sensors' noise (the paper's
+  for every single-fault damage of ``damages``, with every sensor and its noise (the
+  torso-only set, six times the bank's work, is the detect experiment's; the paper's
   whole-episode detector runs beside it, in :mod:`mjx_recover.experiments.recovery`).
   Writes diagnosis.md and keeps the part in the checkpoints, which a resumed run reads
   instead of detecting again; returns the summary's part and its wall seconds (None, 0.0
@@ -85,8 +86,8 @@ def on_the_plant(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, dam
     return kept["part"], kept["seconds"]
   t = time.perf_counter()
   with ctx.progress(phase, 1) as bar:
-    res = diagnose(robot, cfg, intact.genome, single, levels=("noise",), check_stop=lambda: ctx.check_stop(phase, True),
-                   progress=bar)
+    res = diagnose(robot, cfg, intact.genome, single, levels=("noise",), sensor_sets=("all",),
+                   check_stop=lambda: ctx.check_stop(phase, True), progress=bar)
   summary = report.diagnosis_summary(res.rows)
   ctx.write_text("diagnosis.md", report.diagnosis_markdown(res.rows, summary, res.false_alarms, res.settings))
   part = {"settings": res.settings, "false_alarms": res.false_alarms, "summary": summary, "rows": res.rows}
@@ -107,7 +108,8 @@ class DiagnosisResult(NamedTuple):
 
 
 def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, detect_s: float = 1.0,
-             levels=("noise", "noise-free"), check_stop: Callable[[], None] = lambda: None,
+             levels=("noise", "noise-free"), sensor_sets: tuple = observer.SENSOR_SETS,
+             check_stop: Callable[[], None] = lambda: None,
              progress: Optional[Callable[[Step], None]] = None) -> DiagnosisResult:
   """Residual detection and hypothesis-bank diagnosis of ``faults`` on the plant.
 
@@ -119,10 +121,11 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   with the sensors it has, so the noise-free faults are judged against noise-free intact
   runs (a noisy calibration would hide their residuals under the noise's share). Every
   start is randomised (hinges and torso yaw, as the paper's detector's perturbed starts,
-  ``cfg.detection``). Each episode is tracked by the intact self-model with every sensor
-  and with the torso and touch sensors only; each fault detected within ``detect_s`` is
-  then diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
-  ``cfg.faults.diagnosis.window_s`` from the alarm. The self-model runs on
+  ``cfg.detection``). Each episode is tracked by the intact self-model with each of
+  ``sensor_sets`` (every sensor, "all"; the torso and touch sensors only, "torso"); each
+  fault detected within ``detect_s`` is then diagnosed by every hypothesis of
+  :func:`mjx_recover.faults.diagnosis.hypotheses` over ``cfg.faults.diagnosis.window_s``
+  from the alarm. The self-model runs on
   :func:`mjx_recover.sim.backends.self_model_backend`'s engine (C MuJoCo by default). ``check_stop()`` is
   called before each plant episode (it raises to stop); ``progress`` gets a :class:`Step`
   after each plant episode and after the tracking and the bank. Impure: C MuJoCo plant
@@ -177,9 +180,9 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
   obs = np.stack([x.obs for x in logs])
   ctrl = np.stack([x.ctrl for x in logs])
-  tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain, dcfg.torso_resync_every)
+  tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain, dcfg.torso_resync_every, sensor_sets)
   step("tracked by the self-model")
-  resid = {sensors: residuals.residuals(obs, tracked[sensors][0], ch) for sensors in observer.SENSOR_SETS}
+  resid = {sensors: residuals.residuals(obs, tracked[sensors][0], ch) for sensors in sensor_sets}
   cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
   for level in calibrated:
     for sensors, r in resid.items():
@@ -195,7 +198,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   # The bank, from each detected fault's alarm on.
   jobs = []  # (sequence, sensor set, window start, calibration), trials in order
   for t, (log, (_, level)) in enumerate(zip(fault_logs, trials)):
-    for sensors in observer.SENSOR_SETS:
+    for sensors in sensor_sets:
       a = alarms[judged[level], sensors][len(intact_logs) + t]
       if a >= log.fault_step - 1:
         jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
@@ -224,7 +227,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   for t, (fault, level) in enumerate(trials):
     truth = dg.hypothesis_name(dmg.Damage((fault,)))
     log = fault_logs[t]
-    for sensors in observer.SENSOR_SETS:
+    for sensors in sensor_sets:
       a = alarms[judged[level], sensors][len(intact_logs) + t]
       top = ranked.get((t, sensors), [])
       names = [name for name, _ in top]

@@ -94,25 +94,26 @@ class Bank(NamedTuple):
 
 
 def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, gain: float = 0.0,
-                 torso_every: int | None = None) -> dict:
+                 torso_every: int | None = None, sensor_sets: tuple = SENSOR_SETS) -> dict:
   """The intact hypothesis (``bank``'s first) following every sequence, with each sensor set.
 
-  Both sets run in one program (whether the encoders re-synchronise, and how often, are
-  inputs): every sensor at the tracker's interval, the torso and touch sensors every
-  ``torso_every`` control steps (None: the tracker's too).
+  The sets run in one program (whether the encoders re-synchronise, and how often, are
+  inputs): every sensor ("all") at the tracker's interval, the torso and touch sensors
+  ("torso") every ``torso_every`` control steps (None: the tracker's too).
 
   Returns:
-    {sensor set: (predictions (E, L, D), qpos (E, L, nq), qvel (E, L, nv))}.
+    {sensor set: (predictions (E, L, D), qpos (E, L, nq), qvel (E, L, nv))} for each of ``sensor_sets``.
   """
   m = tracker.robot.mj_model
-  n = len(obs)
-  every = np.repeat([tracker.resync_every, torso_every or tracker.resync_every], n)
-  both = tracker({k: np.repeat(v[:1], 2 * n, 0) for k, v in bank.fields.items()},
-                 np.repeat(bank.encoder_mask[:1], 2 * n, 0), np.repeat(bank.touch_mask[:1], 2 * n, 0),
-                 np.broadcast_to(m.qpos0, (2 * n, m.nq)), np.zeros((2 * n, m.nv)),
-                 np.concatenate([ctrl, ctrl]), np.concatenate([obs, obs]),
-                 np.repeat([[True], [False]], n, 0) & np.ones(tracker.robot.num_joints, bool), gain, every)
-  return {sensors: tuple(a[i * n:(i + 1) * n] for a in both) for i, sensors in enumerate(SENSOR_SETS)}
+  n, k = len(obs), len(sensor_sets)
+  every = np.repeat([tracker.resync_every if s == "all" else torso_every or tracker.resync_every
+                     for s in sensor_sets], n)
+  encoders = np.repeat([[s == "all"] for s in sensor_sets], n, 0) & np.ones(tracker.robot.num_joints, bool)
+  out = tracker({key: np.repeat(v[:1], k * n, 0) for key, v in bank.fields.items()},
+                np.repeat(bank.encoder_mask[:1], k * n, 0), np.repeat(bank.touch_mask[:1], k * n, 0),
+                np.broadcast_to(m.qpos0, (k * n, m.nq)), np.zeros((k * n, m.nv)),
+                np.concatenate([ctrl] * k), np.concatenate([obs] * k), encoders, gain, every)
+  return {sensors: tuple(a[i * n:(i + 1) * n] for a in out) for i, sensors in enumerate(sensor_sets)}
 
 
 def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,

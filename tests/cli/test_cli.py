@@ -65,12 +65,12 @@ def test_table2_is_computed_from_the_saved_controllers(intact_run, robot):
   det = summary["detection"]
   assert len(det["scenarios"]) == 8 and 0 <= det["false_alarm_rate"] <= 1
   assert det["threshold"] > 0
-  # Beside the paper's detector, the residual detector on the plant: with every sensor it
-  # finds each lost segment (a limb gone is a large, immediate residual), torso and touch
-  # alone find fewer; its rows are diagnosis.md's.
+  # Beside the paper's detector, the residual detector on the plant with every sensor (the
+  # torso-only set is the detect experiment's): it finds each lost segment (a limb gone is
+  # a large, immediate residual); its rows are diagnosis.md's.
   plant = {s["sensors"]: s for s in det["plant"]["summary"]}
-  assert plant["all"]["faults"] == 8 and plant["all"]["detected"] == 8
-  assert plant["torso"]["detected"] <= plant["all"]["detected"]
+  assert list(plant) == ["all"] and plant["all"]["faults"] == 8 and plant["all"]["detected"] == 8
+  assert {r["sensors"] for r in det["plant"]["rows"]} == {"all"}
   assert sorted({r["fault"] for r in det["plant"]["rows"]}) == sorted(f"lost:{j}" for j in range(1, 9))
   assert det["plant"]["false_alarms"]["all"]["episodes"] == 10
   assert "lost:5" in (intact_run / "diagnosis.md").read_text()
