@@ -7,12 +7,10 @@ import pytest
 from mjx_recover.storage import checkpoint as ck
 from mjx_recover.sim import damage as dmg
 from mjx_recover.config import Config
-from mjx_recover.experiments.intact import Intact
 from mjx_recover.evolution import evaluators
 from mjx_recover.evolution import ga
 from mjx_recover.evolution import evolve
 from mjx_recover.evolution import starts
-from mjx_recover.experiments import recovery
 from mjx_recover.evolution.evolve import Interrupted
 
 
@@ -94,39 +92,6 @@ def test_fitness_is_the_simulated_distance(evolved, intact_evaluator):
 def test_bad_config_is_refused(field, value, message):
   with pytest.raises(ValueError, match=message):
     Config(**{field: value})
-
-
-@pytest.mark.slow
-def test_recovery_through_mjx_warp(robot, tiny_cfg, intact_evaluator):
-  """The GPU default path (MJX-Warp recovery, the GA inside the compiled chunk) on Warp's
-  CPU build: two amputations x 2 runs in one program (4 genomes x 2 generations: Warp's
-  CPU build steps slowly).
-
-  The CLI tests run the C MuJoCo backend (the CPU default); this one keeps the recovery
-  program an NVIDIA GPU runs under test. (MJX-JAX runs the same chunk, the session
-  evaluator's; on XLA:CPU its recovery programs cost 100 s of compilation here.)
-  """
-  cfg = tiny_cfg.replace(backend="mjx-warp", population=4, generations=2)
-  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
-  genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
-  # (1, 3): the shape test_fitness_is_the_simulated_distance compiled already (one program fewer)
-  traj = jax.tree.map(lambda a: a[0, 0], intact_evaluator.simulate(sc, np.broadcast_to(genome, (1, 3, 32))))
-  intact = Intact(genome, traj.relative_xy, float(traj.displacement[0]), traj.touch)
-  damages = [dmg.parse("2", robot), dmg.parse("7", robot)]
-  rec = recovery.recover(robot, cfg, intact, damages)
-  assert rec.genomes.shape == (2, 2, 32) and rec.error.shape == (2, 2)
-  best = rec.evolve.history.best  # (generations, scenarios, runs), fitness = -error
-  assert np.all(np.diff(best, axis=0) >= 0)
-  # The reported error is the re-simulated recovered trajectory's distance to the baseline.
-  again = np.sum(np.linalg.norm(rec.recovered.relative_xy - intact.baseline_xy, axis=-1), axis=-1)
-  np.testing.assert_allclose(again, rec.error, rtol=1e-6)
-  # ... and close to the GA's own evaluation of that genome (another batch shape on
-  # XLA:CPU: last bits differ, and the chaotic gait can amplify them to a few per cent).
-  rel = np.abs(-best[-1] - rec.error) / rec.error
-  assert np.median(rel) < 1e-3 and rel.max() < 0.1, rel
-  rows = recovery.table2_rows(robot, rec, intact)
-  assert [r["joint"] for r in rows] == [2, 7]
-  assert rows[0]["mean_distance_x"] == pytest.approx(float(np.mean(rec.distance_x[0])))
 
 
 def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():

@@ -1,7 +1,8 @@
 """MJX's Warp implementation (``--backend mjx-warp``) against C MuJoCo.
 
 Warp's CPU backend (the full ``warp-lang`` wheel, in the test extra) runs the small
-checks on any machine; the 1,000-genome check needs a CUDA GPU and skips elsewhere.
+checks on any machine; the 1,000-genome check and the recovery program need a CUDA GPU
+and skip elsewhere.
 On a GPU: ``python -m pytest tests/sim/test_warp.py`` (benchmarks/RESULTS.md has its output).
 The tolerances are the JAX implementation's (tests/sim/test_robot.py, tests/sim/test_damage.py).
 """
@@ -14,6 +15,8 @@ from conftest import c_open_loop
 from mujoco import mjx
 
 from mjx_recover.sim import damage as dmg
+from mjx_recover.experiments import recovery
+from mjx_recover.experiments.intact import Intact
 from mjx_recover.evolution import evaluators as ev
 from mjx_recover.sim import mujoco_backend as mb
 from mjx_recover.sim import rollout as ro
@@ -110,3 +113,36 @@ def test_warp_random_genomes_stay_finite_and_above_the_floor(robot):
   traj = e.simulate(sc, g)
   assert traj.finite.all()
   assert traj.min_height.min() > -0.03  # the JAX check's bound (the lower legs are 4 cm thick)
+
+
+@pytest.mark.skipif(not _gpu(), reason="the MJX-Warp recovery program runs on a CUDA GPU (Warp's CPU build "
+                    "compiles and steps it for minutes; the CPU default is C MuJoCo)")
+def test_recovery_through_mjx_warp(robot, tiny_cfg, intact_evaluator):
+  """The GPU default path (MJX-Warp recovery, the GA inside the compiled chunk): two
+  amputations x 2 runs in one program, 4 genomes x 2 generations.
+
+  On a CPU the physics of this backend is held to C MuJoCo by the tests above (open loop,
+  amputations, the closed loop), and the compiled chunk by tests/evolution/test_evolve.py
+  on MJX-JAX; the program itself is tested where it runs (``benchmarks/gpu_warp.sh test``).
+  """
+  cfg = tiny_cfg.replace(backend="mjx-warp", population=4, generations=2)
+  sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
+  genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
+  # (1, 3): the shape test_fitness_is_the_simulated_distance compiled already (one program fewer)
+  traj = jax.tree.map(lambda a: a[0, 0], intact_evaluator.simulate(sc, np.broadcast_to(genome, (1, 3, 32))))
+  intact = Intact(genome, traj.relative_xy, float(traj.displacement[0]), traj.touch)
+  damages = [dmg.parse("2", robot), dmg.parse("7", robot)]
+  rec = recovery.recover(robot, cfg, intact, damages)
+  assert rec.genomes.shape == (2, 2, 32) and rec.error.shape == (2, 2)
+  best = rec.evolve.history.best  # (generations, scenarios, runs), fitness = -error
+  assert np.all(np.diff(best, axis=0) >= 0)
+  # The reported error is the re-simulated recovered trajectory's distance to the baseline.
+  again = np.sum(np.linalg.norm(rec.recovered.relative_xy - intact.baseline_xy, axis=-1), axis=-1)
+  np.testing.assert_allclose(again, rec.error, rtol=1e-6)
+  # ... and close to the GA's own evaluation of that genome (another batch shape on
+  # XLA:CPU: last bits differ, and the chaotic gait can amplify them to a few per cent).
+  rel = np.abs(-best[-1] - rec.error) / rec.error
+  assert np.median(rel) < 1e-3 and rel.max() < 0.1, rel
+  rows = recovery.table2_rows(robot, rec, intact)
+  assert [r["joint"] for r in rows] == [2, 7]
+  assert rows[0]["mean_distance_x"] == pytest.approx(float(np.mean(rec.distance_x[0])))
