@@ -205,7 +205,16 @@ class Evaluator(_Programs):
         d0 = mjx.forward(m, sc.data0) if forward else sc.data0
         return jax.vmap(lambda genome: run(m, d0, genome, touch_mask=sc.touch_mask))(x)
 
-      traj = jax.vmap(one_scenario)(scenarios, flat)
+      batched = jax.vmap(one_scenario)
+      if self.mesh is not None:
+        # Each device steps its own share of the batch with its own solver loops: under
+        # the compiler's partitioning a batched while loop runs until every world of the
+        # whole batch has converged, which costs a collective across the devices at each
+        # solver iteration of each physics step.
+        spec = jax.sharding.PartitionSpec
+        batched = jax.shard_map(batched, mesh=self.mesh, in_specs=(spec(), spec(None, "batch")),
+                                out_specs=spec(None, "batch"), check_vma=False)
+      traj = batched(scenarios, flat)
     return jax.tree.map(lambda a: a[:, :n].reshape((s,) + batch + a.shape[2:]), traj)
 
   def _warp_rollouts(self, run, scenarios: dmg.Scenario, flat: jax.Array) -> ro.Trajectory:
