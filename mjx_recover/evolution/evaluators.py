@@ -127,9 +127,9 @@ class Evaluator(_Programs):
   A generation (ask, every rollout, tell) of every scenario and run is one program; a
   chunk of generations is that program under ``lax.scan``. With several devices the
   rollout batch is sharded over them (a 1-D ``Mesh``, axis "batch"; padded to a
-  multiple of the device count), each device stepping its share (``jax.shard_map``). The physics agrees with one device to float
-  rounding; it is not bit-identical (XLA:CPU compiles per batch shape, and the gait
-  is chaotic: see tests/cli/test_devices.py).
+  multiple of the device count), each device stepping its share (``jax.shard_map``).
+  The physics agrees with one device to float rounding; it is not bit-identical (XLA:CPU
+  compiles per batch shape, and the gait is chaotic: see tests/cli/test_devices.py).
 
   Attributes:
     robot, cfg: what it was built from.
