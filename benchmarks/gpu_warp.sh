@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ga gaw mep mew mews rep reprec gaup closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ga gaw mep mew mews rep reprec gaup gawup upper2 closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -111,6 +111,13 @@ for stage in $stages; do
          # 512 offspring a run a generation, mew's width)
          OUT=$out RECOVERY=ga TAG=_ga_wall METHODS_S=${GAW_S:-450} \
            METHODS_FLAGS="--population 1024 --generations 59" bash benchmarks/gpu_warp.sh methods ;;
+    gawup) # gaw with --upright (table2_ga_ga_wall_upright)
+           OUT=$out RECOVERY=ga TAG=_ga_wall_upright METHODS_S=${GAW_S:-450} \
+             METHODS_FLAGS="--population 1024 --generations 59 --upright" bash benchmarks/gpu_warp.sh methods ;;
+    upper2) # a second upper-bound search beside `upper` (UPPER2_FLAGS, into upper${UPPER2_TAG}; e.g.
+            # UPPER2_TAG=_ga1024 UPPER2_FLAGS="--population 1024 --generations 101 --recovery-runs 2")
+            OUT=$out UPPER_TAG=${UPPER2_TAG:-_2} UPPER_FLAGS=${UPPER2_FLAGS:-} UPPER_S=${UPPER2_S:-900} \
+              bash benchmarks/gpu_warp.sh upper ;;
     ga) # the reproduction row: Table 2 by the paper's GA and fitness (table2_ga; its wall time is
         # the budget that mew matches)
         OUT=$out RECOVERY=ga TAG= METHODS_S=${GA_S:-500} bash benchmarks/gpu_warp.sh methods ;;
