@@ -40,6 +40,7 @@ def execute(name: str, parameters: str, folder) -> tuple:
   return nb, "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
 
 
+@pytest.mark.slow
 def test_the_results_folder_notebook_opens_a_folder_made_by_the_command_line(pipeline_run, tmp_path):
   _, text = execute(FOLDER_NOTEBOOK, f"FOLDER = {str(pipeline_run)!r}\nDAMAGE = 'lost:5'", tmp_path)
   row = next(r for r in json.loads((pipeline_run / "summary.json").read_text())["table2"] if r["damage"] == "lost:5")
