@@ -194,8 +194,6 @@ class Evaluator(_Programs):
     if self.mesh is not None:
       pad = -n % self.mesh.size
       flat = jnp.concatenate([flat, jnp.broadcast_to(flat[:, :1], (s, pad, g))], axis=1)
-      flat = jax.lax.with_sharding_constraint(
-          flat, jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(None, "batch")))
 
     if self.impl == "warp":
       traj = self._warp_rollouts(run, scenarios, flat)
