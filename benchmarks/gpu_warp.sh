@@ -118,17 +118,17 @@ for stage in $stages; do
             # UPPER2_TAG=_ga1024 UPPER2_FLAGS="--population 1024 --generations 101 --recovery-runs 2")
             OUT=$out UPPER_TAG=${UPPER2_TAG:-_2} UPPER_FLAGS=${UPPER2_FLAGS:-} UPPER_S=${UPPER2_S:-900} \
               bash benchmarks/gpu_warp.sh upper ;;
-    repeat) # MJX-Warp's run-to-run spread: a short Table 2 twice from one seed, then how many
-            # runs' recovered errors and distances differ (REPEAT_FLAGS, default 30 generations)
+    repeat) # MJX-Warp's run-to-run spread: a short Table 2 by the paper's GA twice from one seed
+            # (the methods stage, into table2_ga_repeat1 and 2; REPEAT_FLAGS, default 30
+            # generations), then how many runs' recovered errors and distances differ
             for k in 1 2; do
-              timeout ${REPEAT_S:-250} python3 -m mjx_recover.run --experiment table2 --backend mjx-warp \
-                --intact .whl/intact --out "$out/repeat$k" ${REPEAT_FLAGS:---generations 30 --recovery-runs 2} \
-                2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tail -3
-              rm -rf "$out/repeat$k/checkpoints"
+              OUT=$out RECOVERY=ga TAG=_repeat$k METHODS_S=${REPEAT_S:-250} \
+                METHODS_FLAGS="${REPEAT_FLAGS:---generations 30 --recovery-runs 2}" bash benchmarks/gpu_warp.sh methods
             done
             python3 -c "import numpy as np, sys; a, b = (np.load(sys.argv[k] + '/recovery.npz') for k in (1, 2)); \
 print('runs whose recovered error differs:', int((a['error'] != b['error']).sum()), 'of', a['error'].size, \
-'; largest distance difference (m):', float(np.abs(a['distance_x'] - b['distance_x']).max()))" "$out/repeat1" "$out/repeat2" ;;
+'; largest distance difference (m):', float(np.abs(a['distance_x'] - b['distance_x']).max()))" \
+              "$out/table2_ga_repeat1" "$out/table2_ga_repeat2" ;;
     ga) # the reproduction row: Table 2 by the paper's GA and fitness (table2_ga; its wall time is
         # the budget that mew matches)
         OUT=$out RECOVERY=ga TAG= METHODS_S=${GA_S:-500} bash benchmarks/gpu_warp.sh methods ;;
