@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ga gaw mep mew mews rep reprec gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec gaup gawup upper2 repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -129,6 +129,17 @@ for stage in $stages; do
 print('runs whose recovered error differs:', int((a['error'] != b['error']).sum()), 'of', a['error'].size, \
 '; largest distance difference (m):', float(np.abs(a['distance_x'] - b['distance_x']).max()))" \
               "$out/table2_ga_repeat1" "$out/table2_ga_repeat2" ;;
+    ab) # the GA's time, the code in .whl/old (a `git archive` of mjx_recover and xml) against
+        # this tree's, in one call: AB_FLAGS (default a 30-generation Table 2 by the paper's GA)
+        for side in old new; do
+          root=$PWD; [ $side = old ] && root=$PWD/.whl/old
+          (cd "$root" && PYTHONPATH=/tmp/site:$warp_dir:$root timeout ${AB_S:-300} python3 -m mjx_recover.run \
+             --experiment table2 --backend mjx-warp --intact "$OLDPWD/.whl/intact" --out "$out/ab_$side" \
+             ${AB_FLAGS:---generations 30} 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/ab_$side.txt" | tail -6)
+          rm -rf "$out/ab_$side/checkpoints"
+        done
+        python3 -c "import json, sys; [print(s, {k: json.load(open(sys.argv[1] + '/ab_' + s + '/summary.json'))['recovery'][k] \
+for k in ('compile_s', 'run_s', 'env_steps_per_s')}) for s in ('old', 'new')]" "$out" ;;
     ga) # the reproduction row: Table 2 by the paper's GA and fitness (table2_ga; its wall time is
         # the budget that mew matches)
         OUT=$out RECOVERY=ga TAG= METHODS_S=${GA_S:-500} bash benchmarks/gpu_warp.sh methods ;;

@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
   flag(budget, "--runs", "independent intact-gait runs (the best is kept)", type=int)
   flag(budget, "--recovery-runs", "independent recovery runs per damage (the paper: 5)", type=int)
   flag(budget, "--episode-seconds", "simulated seconds per episode", type=float, metavar="S")
-  flag(budget, "--chunk", "generations per compiled chunk (progress and checkpoint granularity)", type=int)
+  flag(budget, "--chunk", "generations per chunk (progress and checkpoint granularity)", type=int)
   flag(budget, "--starts", "score every genome from N start poses, the model's own and N-1 perturbed ones, by "
                            f"its mean (the closed loops: {CLOSED_LOOP_STARTS}, resampled, with lock noise "
                            f"{CLOSED_LOOP_LOCK_NOISE_DEG})", type=int, metavar="N")

@@ -66,7 +66,7 @@ class Config:
   bias: bool = False
   oscillator_hz: float = 0.0
   touch_encoding: str = "binary"
-  chunk: int = 10  # generations per compiled chunk (progress and checkpoint granularity)
+  chunk: int = 10  # generations per chunk (progress and checkpoint granularity)
   # "random" (the paper), "intact" (seeded with the intact genome) or "repertoire" (seeded with
   # the repertoire's best elites for each damage: mjx_recover.repertoire)
   recovery_init: str = "random"

@@ -1,9 +1,10 @@
-"""The two evaluators: one generation of every scenario and run as one program.
+"""The two evaluators: the rollouts of a generation of every scenario and run.
 
-:class:`Evaluator` simulates the rollouts in batched MJX, with the GA inside the same
-compiled chunk; :class:`PoolEvaluator` runs them in C MuJoCo over a process pool and
-keeps the GA's jitted functions. Both offer ``prepare``, ``start``, ``advance`` and
-``simulate``, which is all :func:`mjx_recover.evolve.evolve` needs.
+:class:`Evaluator` simulates them in batched MJX, one compiled program for every batch of
+a job; :class:`PoolEvaluator` runs them in C MuJoCo over a process pool. Both run the GA
+on the host between rollouts, as the same small jitted programs, and offer ``prepare``,
+``start``, ``advance`` and ``simulate``, which is all :func:`mjx_recover.evolve.evolve`
+needs.
 """
 
 from __future__ import annotations
@@ -51,9 +52,12 @@ def mean_over_starts(starts: int, f: jax.Array) -> jax.Array:
 
 
 class _Programs:
-  """What both evaluators share: the robot, settings, compile bookkeeping."""
+  """What both evaluators share: the robot and settings, compile bookkeeping, and the GA's
+  loop on the host (a generation: ask, the rollouts, tell), whose steps are small jitted
+  programs; only the rollouts differ (:meth:`_trajectories`)."""
 
   backend = ""
+  xp = np  # the array module the rollouts take their genomes in
 
   def __init__(self, robot: Robot, cfg: Config, kind: str):
     if kind not in fit.KINDS:
@@ -64,6 +68,14 @@ class _Programs:
     self.layout = ro.Layout.of(robot)
     self._executables = {}
     self.compile_s = 0.0  # total seconds spent compiling, over this evaluator's life
+
+  def _jit_ga(self):
+    """The GA's programs and the fitness of trajectories (replicated over a mesh)."""
+    gcfg, out = self.cfg.ga, {} if self.replicated is None else {"out_shardings": self.replicated}
+    self._initial = jax.jit(lambda keys, seed: initial_populations(keys, gcfg, seed), **out)
+    self._ask = jax.jit(lambda states, params: ask_all(states, params, gcfg), **out)
+    self._tell = jax.jit(tell_all, **out)
+    self._score = jax.jit(functools.partial(score, self.kind, upright=self.cfg.upright), **out)
 
   def compiled(self, fn, *args, **static):
     """The ahead-of-time compiled executable of jitted ``fn`` for these argument shapes.
@@ -111,6 +123,67 @@ class _Programs:
 
     return jax.tree.map(put, tree)
 
+  def _trajectories(self, scenarios: dmg.Scenario, genomes, forward: bool = False) -> ro.Trajectory:
+    """Trajectories, touch recorded, of genomes (S, ..., G) on scenarios (S leading)."""
+    raise NotImplementedError
+
+  def prepare_rollouts(self, scenarios: dmg.Scenario, per_scenario: int, forward: bool = False):
+    """Readies the rollouts of ``per_scenario`` genomes on each of ``scenarios`` (a
+    generation's batch); later batches are scored in pieces of that size."""
+
+  def _fitness(self, scenarios: dmg.Scenario, baseline, genomes, restart: Optional[dmg.Restart] = None
+               ) -> jax.Array:
+    """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses
+    (those of ``restart``, S x starts of them, when given: forward-computed first)."""
+    genomes, baseline = over_starts(self.cfg.starts, self.xp.asarray(genomes), baseline, self.xp)
+    if restart is not None:
+      scenarios = dmg.restarted(scenarios, restart)
+    traj = self._trajectories(scenarios, genomes, forward=restart is not None)
+    return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
+
+  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
+              restarts=None):
+    """Compiles the programs :meth:`start` and :meth:`advance` will run."""
+    pop, k_next = jax.eval_shape(self._initial, keys, seed_genome)
+    states = self._abstract(ga.GAState(pop, jax.ShapeDtypeStruct(pop.shape[:-1], jnp.float32), k_next))
+    offspring, reduced = jax.eval_shape(self._ask, states, params)
+    offspring, reduced = self._abstract((offspring, reduced))
+    if initial:
+      self.compiled(self._initial, keys, seed_genome)
+    self.compiled(self._ask, states, params)
+    self.compiled(self._tell, reduced, offspring, self._abstract(jax.ShapeDtypeStruct(offspring.shape[:-1], jnp.float32)))
+    self.prepare_rollouts(scenarios, int(np.prod(offspring.shape[1:-1])), forward=restarts is not None)
+
+  def _abstract(self, tree):
+    """ShapeDtypeStructs of ``tree`` laid out as the programs' replicated inputs."""
+    if self.replicated is None:
+      return tree
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.replicated), tree)
+
+  def start(self, keys, scenarios, baseline, seed_genome) -> tuple[ga.GAState, jax.Array]:
+    """Random initial populations (S, R, P, G), evaluated; optional seed in slot 0."""
+    pop, k_next = self.compiled(self._initial, keys, seed_genome)(keys, seed_genome)
+    f = ga.sanitize(self._fitness(scenarios, baseline, pop))
+    return ga.GAState(population=pop, fitness=f, key=k_next), f
+
+  def advance(self, states, scenarios, baseline, params, length: int, restarts=None) -> tuple[ga.GAState, Stats]:
+    """``length`` generations; ``restarts``: each one's :class:`Restart` (leading axis
+    ``length``), from which survivors and offspring are scored together (None: offspring only)."""
+    history = []
+    for i in range(length):
+      offspring, states = self.compiled(self._ask, states, params)(states, params)
+      if restarts is None:
+        f = jnp.asarray(self._fitness(scenarios, baseline, offspring), jnp.float32)
+      else:
+        both = self.xp.concatenate([self.xp.asarray(states.population), self.xp.asarray(offspring)], axis=-2)
+        start = jax.tree.map(lambda a: a[i], restarts)
+        states, _, f = tell_rescored(states, offspring,
+                                     jnp.asarray(self._fitness(scenarios, baseline, both, start), jnp.float32))
+      states, stats = self.compiled(self._tell, states, offspring, f)(states, offspring, f)
+      history.append(stats)  # read after the chunk: the device runs ahead of the host
+    history = [jax.tree.map(np.asarray, stats) for stats in history]
+    return states, Stats(*(np.stack(x) for x in zip(*history)))
+
   def close(self):
     pass
 
@@ -122,22 +195,27 @@ class _Programs:
 
 
 class Evaluator(_Programs):
-  """The compiled MJX programs of one (robot, controller, episode, fitness) combination.
+  """The MJX rollouts of one (robot, controller, episode, fitness) combination.
 
-  A generation (ask, every rollout, tell) of every scenario and run is one program; a
-  chunk of generations is that program under ``lax.scan``. With several devices the
-  rollout batch is sharded over them (a 1-D ``Mesh``, axis "batch"; padded to a
-  multiple of the device count), each device stepping its share (``jax.shard_map``).
-  The physics agrees with one device to float rounding; it is not bit-identical (XLA:CPU
-  compiles per batch shape, and the gait is chaotic: see tests/cli/test_devices.py).
+  Every rollout of a generation (every scenario and run) is one call of one compiled
+  program; the initial population, each generation's offspring and the final
+  trajectories all call that same program, in pieces of a generation's size (see
+  :meth:`prepare_rollouts`), so a job compiles one program with physics. The GA's steps
+  run between as small programs. With several devices the rollout batch is sharded over
+  them (a 1-D ``Mesh``, axis "batch"; padded to a multiple of the device count), each
+  device stepping its share (``jax.shard_map``). The physics agrees with one device to
+  float rounding; it is not bit-identical (XLA:CPU compiles per batch shape, and the gait
+  is chaotic: see tests/cli/test_devices.py).
 
   Attributes:
     robot, cfg: what it was built from.
     kind: "distance_x" or "recovery".
     mesh: the device mesh, or None on one device.
+    block: genomes a scenario per rollout call (None: each call its own size).
   """
 
   backend = "mjx"
+  xp = jnp
 
   def __init__(self, robot: Robot, cfg: Config, kind: str, devices=None, impl: str = "jax"):
     super().__init__(robot, cfg, kind)
@@ -153,17 +231,17 @@ class Evaluator(_Programs):
     # This process's device: MJX's default, jax.devices()[0], is another process's under
     # jax.distributed.
     self.model = ro.put_model(robot.mj_model, impl, device=jax.local_devices()[0])
-    # Between programs the GA state is replicated; only the rollouts inside are sharded.
+    self._jit_ga()
+    # Between programs every array is replicated; only the rollouts inside are sharded.
     out = {} if self.mesh is None else {"out_shardings": self.replicated}
-    self._evolve = jax.jit(self._evolve_chunk, static_argnames=("length",), donate_argnums=(0,), **out)
-    self._init = jax.jit(self._init_states, **out)
     simulate = functools.partial(self._rollouts, record_touch=True)
-    self._simulate = jax.jit(simulate, **out)
+    self._simulate = jax.jit(simulate, static_argnames=("forward",), **out)
+    self._split = jax.jit(_split, static_argnames=("parts", "size"), **out)
+    self._join = jax.jit(_join, static_argnames=("n", "shape"), **out)
     # What a stored program (mjx_recover.programs) is traced from: name, function, donated args.
-    self._stored = {self._evolve: ("evolve_chunk", self._evolve_chunk, (0,)),
-                    self._init: ("init_states", self._init_states, ()),
-                    self._simulate: ("simulate", simulate, ())}
+    self._stored = {self._simulate: ("simulate", simulate, ())}
     self._identity = None
+    self.block = None
 
   def _compile(self, fn, args, static):
     """From the program store when it is on and the program runs on one device."""
@@ -236,70 +314,51 @@ class Evaluator(_Programs):
     traj = jax.vmap(one)(*worlds, flat.reshape(s * n, -1))
     return jax.tree.map(lambda a: a.reshape((s, n) + a.shape[1:]), traj)
 
-  def _fitness(self, scenarios: dmg.Scenario, baseline: Optional[jax.Array], genomes: jax.Array,
-               restart: Optional[dmg.Restart] = None) -> jax.Array:
-    """Fitness (S, ...) of genomes (S, ..., G), the mean over each scenario's start poses
-    (those of ``restart``, S x starts of them, when given)."""
-    genomes, baseline = over_starts(self.cfg.starts, genomes, baseline)
-    if restart is not None:
-      scenarios = dmg.restarted(scenarios, restart)
-    traj = self._rollouts(scenarios, genomes, forward=restart is not None)
-    f = score(self.kind, traj, baseline, self.cfg.upright)
-    return mean_over_starts(self.cfg.starts, f)
+  def prepare_rollouts(self, scenarios: dmg.Scenario, per_scenario: int, forward: bool = False):
+    """Fixes :attr:`block` at ``per_scenario`` and compiles the rollout program for it."""
+    self.block = per_scenario
+    s = jax.tree.leaves(scenarios)[0].shape[0]
+    genomes = self._abstract(jax.ShapeDtypeStruct((s, per_scenario, self.cfg.ga.genome_size), jnp.float32))
+    self.compiled(self._simulate, self.place(scenarios), genomes, forward=forward)
 
-  def _init_states(self, keys: jax.Array, scenarios: dmg.Scenario, baseline: Optional[jax.Array],
-                   seed_genome: Optional[jax.Array]) -> tuple[ga.GAState, jax.Array]:
-    """Random initial populations (S, R, P, G), evaluated; optional seed in slot 0."""
-    pop, k_next = initial_populations(keys, self.cfg.ga, seed_genome)
-    f = ga.sanitize(self._fitness(scenarios, baseline, pop))
-    return ga.GAState(population=pop, fitness=f, key=k_next), f
-
-  def _evolve_chunk(self, states: ga.GAState, scenarios: dmg.Scenario, baseline, params: ga.GAParams,
-                    restarts: Optional[dmg.Restart], length: int) -> tuple[ga.GAState, Stats]:
-    """``length`` generations; ``restarts``: each one's :class:`Restart` (leading axis
-    ``length``), from which survivors and offspring are scored together (None: offspring only)."""
-    def generation(states, q):
-      offspring, states = ask_all(states, params, self.cfg.ga)
-      if q is None:
-        return tell_all(states, offspring, self._fitness(scenarios, baseline, offspring))
-      both = jnp.concatenate([states.population, offspring], axis=-2)
-      return tell_all(*tell_rescored(states, offspring, self._fitness(scenarios, baseline, both, q)))
-
-    return jax.lax.scan(generation, states, restarts, length=length)
-
-  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
-              restarts=None):
-    """Compiles the programs :meth:`start` and :meth:`advance` will run."""
-    abstract = jax.eval_shape(self._init, keys, scenarios, baseline, seed_genome)[0]
-    if self.mesh is not None:
-      abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.replicated),
-                              abstract)
-    if initial:
-      self.compiled(self._init, keys, scenarios, baseline, seed_genome)
-    self.compiled(self._evolve, abstract, scenarios, baseline, params, restarts, length=length)
-
-  def start(self, keys, scenarios, baseline, seed_genome) -> tuple[ga.GAState, jax.Array]:
-    return self.compiled(self._init, keys, scenarios, baseline, seed_genome)(
-        keys, scenarios, baseline, seed_genome)
-
-  def advance(self, states, scenarios, baseline, params, length: int, restarts=None) -> tuple[ga.GAState, Stats]:
-    exe = self.compiled(self._evolve, states, scenarios, baseline, params, restarts, length=length)
-    states, stats = exe(states, scenarios, baseline, params, restarts)
-    return states, jax.tree.map(np.asarray, stats)
+  def _trajectories(self, scenarios: dmg.Scenario, genomes, forward: bool = False) -> ro.Trajectory:
+    """The rollout program over genomes (S, ..., G) in pieces of :attr:`block` a scenario
+    (the last one padded), joined; arrays on the device."""
+    scenarios, genomes = self.place((scenarios, jnp.asarray(genomes, jnp.float32)))
+    shape = genomes.shape[1:-1]
+    n = int(np.prod(shape))
+    size = self.block or n
+    pieces = self.compiled(self._split, genomes, parts=-(-n // size), size=size)(genomes)
+    run = self.compiled(self._simulate, scenarios, pieces[0], forward=forward)
+    parts = [run(scenarios, x) for x in pieces]
+    return self.compiled(self._join, parts, n=n, shape=shape)(parts)
 
   def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
     """Trajectories with touch recorded, as numpy arrays; genomes (S, ..., G)."""
-    scenarios, genomes = self.place((scenarios, jnp.asarray(genomes, jnp.float32)))
-    traj = self.compiled(self._simulate, scenarios, genomes)(scenarios, genomes)
-    return jax.tree.map(np.asarray, traj)
+    return jax.tree.map(np.asarray, self._trajectories(scenarios, genomes))
+
+
+def _split(genomes: jax.Array, parts: int, size: int) -> tuple[jax.Array, ...]:
+  """Genomes (S, ..., G) as ``parts`` pieces (S, size, G), the last padded with copies of
+  each scenario's first genome."""
+  s, g = genomes.shape[0], genomes.shape[-1]
+  flat = genomes.reshape(s, -1, g)
+  flat = jnp.concatenate([flat, jnp.broadcast_to(flat[:, :1], (s, parts * size - flat.shape[1], g))], axis=1)
+  return tuple(flat[:, i * size:(i + 1) * size] for i in range(parts))
+
+
+def _join(parts: list, n: int, shape: tuple) -> ro.Trajectory:
+  """The trajectories of :func:`_split`'s pieces as those of its genomes (S, *shape)."""
+  traj = jax.tree.map(lambda *a: jnp.concatenate(a, axis=1)[:, :n], *parts)
+  return jax.tree.map(lambda a: a.reshape(a.shape[:1] + shape + a.shape[2:]), traj)
 
 
 class PoolEvaluator(_Programs):
-  """The same experiment with C MuJoCo rollouts over a process pool; the GA stays in JAX.
+  """The same experiment with C MuJoCo rollouts over a process pool.
 
   Initial populations, offspring and selection are the same jitted functions as the
   MJX evaluator's (same keys, same genomes); only the rollouts run in C MuJoCo
-  (:class:`mujoco_backend.Pool`), one generation at a time.
+  (:class:`mujoco_backend.Pool`).
   """
 
   backend = "mujoco"
@@ -308,50 +367,18 @@ class PoolEvaluator(_Programs):
     super().__init__(robot, cfg, kind)
     from mjx_recover.sim import mujoco_backend as mb
     self.pool = mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes)
-    gcfg = cfg.ga
-    self._initial = jax.jit(lambda keys, seed: initial_populations(keys, gcfg, seed))
-    self._ask = jax.jit(lambda states, params: ask_all(states, params, gcfg))
-    self._tell = jax.jit(tell_all)
-    self._score = jax.jit(functools.partial(score, kind, upright=cfg.upright))
+    self._jit_ga()
+
+  def _trajectories(self, scenarios, genomes, forward: bool = False) -> ro.Trajectory:
+    return self.pool.rollouts(scenarios, np.asarray(genomes), record_touch=True)
 
   def _fitness(self, scenarios, baseline, genomes, restart=None) -> jax.Array:
     genomes, baseline = over_starts(self.cfg.starts, np.asarray(genomes), baseline, np)
     traj = self.pool.rollouts(scenarios if restart is None else dmg.restarted(scenarios, restart), genomes)
     return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
 
-  def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
-              restarts=None):
-    """Compiles the GA's programs (the rollouts need none)."""
-    pop, k_next = jax.eval_shape(self._initial, keys, seed_genome)
-    states = ga.GAState(pop, jax.ShapeDtypeStruct(pop.shape[:-1], jnp.float32), k_next)
-    offspring, reduced = jax.eval_shape(self._ask, states, params)
-    if initial:
-      self.compiled(self._initial, keys, seed_genome)
-    self.compiled(self._ask, states, params)
-    self.compiled(self._tell, reduced, offspring, jax.ShapeDtypeStruct(offspring.shape[:-1], jnp.float32))
-
-  def start(self, keys, scenarios, baseline, seed_genome) -> tuple[ga.GAState, jax.Array]:
-    pop, k_next = self.compiled(self._initial, keys, seed_genome)(keys, seed_genome)
-    f = ga.sanitize(self._fitness(scenarios, baseline, pop))
-    return ga.GAState(population=pop, fitness=f, key=k_next), f
-
-  def advance(self, states, scenarios, baseline, params, length: int, restarts=None) -> tuple[ga.GAState, Stats]:
-    history = []
-    for i in range(length):
-      offspring, states = self.compiled(self._ask, states, params)(states, params)
-      if restarts is None:
-        f = jnp.asarray(self._fitness(scenarios, baseline, offspring), jnp.float32)
-      else:
-        both = np.concatenate([np.asarray(states.population), np.asarray(offspring)], axis=-2)
-        start = jax.tree.map(lambda a: a[i], restarts)
-        states, _, f = tell_rescored(states, offspring,
-                                     jnp.asarray(self._fitness(scenarios, baseline, both, start), jnp.float32))
-      states, stats = self.compiled(self._tell, states, offspring, f)(states, offspring, f)
-      history.append(jax.tree.map(np.asarray, stats))
-    return states, Stats(*(np.stack(x) for x in zip(*history)))
-
   def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
-    traj = self.pool.rollouts(scenarios, np.asarray(genomes, np.float32), record_touch=True)
+    traj = self._trajectories(scenarios, np.asarray(genomes, np.float32))
     return traj._replace(xy=traj.xy.astype(np.float32), start_xy=traj.start_xy.astype(np.float32),
                          min_height=traj.min_height.astype(np.float32), up=traj.up.astype(np.float32))
 

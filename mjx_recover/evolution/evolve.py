@@ -2,9 +2,10 @@
 
 Every experiment evolves a stack of independent GA runs. Its arrays have leading axes
 ``(S, R)``: S damage scenarios (1 for the intact gait) and R independent runs, each with
-its own PRNG stream. One generation of all of them is one jitted function of an
-evaluator (:mod:`mjx_recover.evaluators`); :func:`evolve` only runs chunks of
-generations, reports progress through a callback and saves checkpoints.
+its own PRNG stream. One generation of all of them is one call of an evaluator's
+rollout program between the GA's small programs (:mod:`mjx_recover.evaluators`);
+:func:`evolve` runs chunks of generations, reports progress through a callback after each
+and saves checkpoints at their ends.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def evolution_rollouts(cfg: Config, scenarios: int, runs: int) -> int:
 
 
 def chunk_length(generations: int, chunk: int) -> int:
-  """The largest divisor of ``generations`` not above ``chunk``: one compiled chunk shape."""
+  """The largest divisor of ``generations`` not above ``chunk``: every chunk the same length."""
   return max(d for d in range(1, min(chunk, generations) + 1) if generations % d == 0)
 
 

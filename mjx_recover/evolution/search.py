@@ -186,8 +186,8 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
   (:func:`cmaes_params`, ``cfg.cmaes_generations``) and ``cfg.cmaes_restarts``; host-side
   driver with :func:`evolve`'s progress, checkpoints and stop.
 
-  On MJX a chunk of generations is one program (``lax.scan`` of ask, rollouts, tell); on
-  the C MuJoCo pool the rollouts of each generation run between two small programs.
+  Each generation's rollouts run between two small programs (ask, tell), on either
+  evaluator.
 
   Args:
     means: (S, R, G) each run's (and each try's) initial mean (None: uniform in the
@@ -227,29 +227,18 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
     states = tell_all(states, x, f)
     return states, Stats(best=states.best_fitness, mean=mean, diverged=jnp.sum(~finite, -1).astype(jnp.int32))
 
-  if ev.backend == "mujoco":  # host rollouts between two programs
-    ask_j, told_j = jax.jit(ask_all), jax.jit(told)
+  out = {} if ev.replicated is None else {"out_shardings": ev.replicated}
+  ask_j, told_j = jax.jit(ask_all, **out), jax.jit(told, **out)
 
-    def advance(states, n):
-      stats = []
-      for _ in range(n):
-        x, states = ask_j(states)
-        states, st = told_j(states, x, jnp.asarray(ev._fitness(sc, base, x), jnp.float32))
-        stats.append(jax.tree.map(np.asarray, st))
-      return states, Stats(*(np.stack([getattr(t, k) for t in stats]) for k in Stats._fields))
-  else:
-    def chunk(states, sc, base, length):
-      def generation(st, _):
-        x, st = ask_all(st)
-        return told(st, x, ev._fitness(sc, base, x))
-      return jax.lax.scan(generation, states, None, length=length)
-
-    out = {} if ev.replicated is None else {"out_shardings": ev.replicated}
-    chunk_j = jax.jit(chunk, static_argnames=("length",), **out)  # no donation: kept may share the arrays
-
-    def advance(states, n):
-      states, st = ev.compiled(chunk_j, states, sc, base, length=n)(states, sc, base)
-      return states, jax.tree.map(np.asarray, st)
+  def advance(states, n):
+    """``n`` generations: ask, the evaluator's rollouts, tell."""
+    stats = []
+    for _ in range(n):
+      x, states = ask_j(states)
+      states, st = told_j(states, x, jnp.asarray(ev._fitness(sc, base, x), jnp.float32))
+      stats.append(st)  # read after the chunk: the device runs ahead of the host
+    stats = [jax.tree.map(np.asarray, st) for st in stats]
+    return states, Stats(*(np.stack([getattr(t, k) for t in stats]) for k in Stats._fields))
 
   restored = None
   if checkpoints is not None:
@@ -271,6 +260,7 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
     done, env_steps = restored.generation, restored.env_steps
     history = [Stats(*(np.asarray(getattr(restored, k))[:done] for k in ("best", "mean_fitness", "diverged")))]
   compile_before = ev.compile_s
+  ev.prepare_rollouts(sc, r * p.lam)  # every generation's batch: one rollout program
 
   def save():
     checkpoints.save(_snapshot(done, states, kept, history, env_steps, base, generations))

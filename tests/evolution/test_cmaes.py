@@ -44,8 +44,7 @@ def test_cmaes_samples_stay_in_the_genome_range():
 
 class _Bowl:
   """An evaluator whose rollout is a quadratic bowl with its top at 0.3 in every gene:
-  :func:`search.evolve_cmaes`'s driver without physics, on the host (the C MuJoCo
-  pool's path) or in one compiled chunk (MJX's)."""
+  :func:`search.evolve_cmaes`'s driver without physics."""
 
   replicated, kind, physics_steps = None, "distance_x", 1
 
@@ -55,12 +54,11 @@ class _Bowl:
   def place(self, tree):
     return tree
 
-  def _fitness(self, scenarios, baseline, x):
-    xp = np if self.backend == "mujoco" else jnp
-    return -xp.sum((xp.asarray(x) - 0.3) ** 2, axis=-1)
+  def prepare_rollouts(self, scenarios, per_scenario):
+    pass
 
-  def compiled(self, fn, *args, **static):
-    return fn.lower(*args, **static).compile()
+  def _fitness(self, scenarios, baseline, x):
+    return -np.sum((np.asarray(x) - 0.3) ** 2, axis=-1)
 
 
 def _bowl_cmaes(backend, tmp_path=None, stop_after=None, means=None, **changes):
@@ -100,14 +98,6 @@ def test_cmaes_recovery_stopped_and_resumed_equals_one_uninterrupted(tmp_path):
   np.testing.assert_array_equal(resumed.history.best, whole.history.best)
   np.testing.assert_array_equal(np.asarray(resumed.states.population), np.asarray(whole.states.population))
   assert resumed.env_steps == whole.env_steps
-
-
-def test_cmaes_recovery_in_one_compiled_chunk_follows_the_host_loop():
-  """MJX's path (ask, rollouts and tell of a chunk in one program) and the C pool's (host
-  rollouts between programs) sample and update alike: the same best fitness to float
-  rounding, from the same keys."""
-  host, chunked = _bowl_cmaes("mujoco"), _bowl_cmaes("mjx")
-  np.testing.assert_allclose(chunked.history.best, host.history.best, rtol=1e-4)
 
 
 def test_cmaes_recovery_starts_at_the_seeded_means():

@@ -31,17 +31,21 @@ def evolved(robot, tiny_cfg, intact_evaluator, compile_counter):
 
 
 @pytest.mark.slow
-def test_generations_run_as_one_compiled_chunk(evolved, tiny_cfg, intact_evaluator):
+def test_one_program_simulates_every_batch_of_the_job(evolved, tiny_cfg, intact_evaluator):
   sc, res, again, (compiled_first, compiled_again) = evolved
-  # 4 generations in chunks of 2, two experiments: the chunk ran four times but exists
-  # once (the first experiment compiled it unless an earlier test of this session had);
-  # the initial evaluation is the only other program with physics.
+  # 4 generations in chunks of 2, two experiments: the initial population (two pieces of a
+  # generation's size), every generation's offspring and the final trajectories all call
+  # one rollout program, compiled by the first experiment unless an earlier test of this
+  # session had; the second compiles nothing.
   assert evolve.chunk_length(tiny_cfg.generations, tiny_cfg.chunk) == 2
   assert res.history.best.shape == (4, 1, 3)
-  assert compiled_first.count("jit(_evolve_chunk)") <= 1, compiled_first
+  assert compiled_first.count("jit(_rollouts)") <= 1, compiled_first
   assert compiled_again == [], compiled_again
+  traj = intact_evaluator.simulate(sc, np.asarray(res.states.population)[:, :, 0])  # (1, 3) best genomes
+  assert traj.xy.shape[:2] == (1, 3)
   programs = [key[0] for key in intact_evaluator._executables]
-  assert programs.count(intact_evaluator._evolve) == 1 and programs.count(intact_evaluator._init) == 1
+  assert programs.count(intact_evaluator._simulate) == 1, programs
+  assert intact_evaluator.block == 3 * (tiny_cfg.population - tiny_cfg.population // 2)
 
 
 @pytest.mark.slow

@@ -118,11 +118,11 @@ def test_warp_random_genomes_stay_finite_and_above_the_floor(robot):
 @pytest.mark.skipif(not _gpu(), reason="the MJX-Warp recovery program runs on a CUDA GPU (Warp's CPU build "
                     "compiles and steps it for minutes; the CPU default is C MuJoCo)")
 def test_recovery_through_mjx_warp(robot, tiny_cfg, intact_evaluator):
-  """The GPU default path (MJX-Warp recovery, the GA inside the compiled chunk): two
-  amputations x 2 runs in one program, 4 genomes x 2 generations.
+  """The GPU default path (MJX-Warp recovery): two amputations x 2 runs in one rollout
+  program, 4 genomes x 2 generations.
 
   On a CPU the physics of this backend is held to C MuJoCo by the tests above (open loop,
-  amputations, the closed loop), and the compiled chunk by tests/evolution/test_evolve.py
+  amputations, the closed loop), and the evolution loop by tests/evolution/test_evolve.py
   on MJX-JAX; the program itself is tested where it runs (``benchmarks/gpu_warp.sh test``).
   """
   cfg = tiny_cfg.replace(backend="mjx-warp", population=4, generations=2)
