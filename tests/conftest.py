@@ -94,9 +94,16 @@ def pipeline_run(tmp_path_factory):
   return out
 
 
+# The session evaluator's rollouts of one scenario run in pieces of a generation of 3 runs
+# x 4 offspring (tests/evolution evolves 3 runs): one program for every test that uses it.
+SESSION_BLOCK = 3 * (TINY["population"] - TINY["population"] // 2)
+
+
 @pytest.fixture(scope="session")
 def intact_evaluator(robot, tiny_cfg):
-  return evaluators.Evaluator(robot, tiny_cfg, "distance_x")
+  ev = evaluators.Evaluator(robot, tiny_cfg, "distance_x")
+  ev.block = SESSION_BLOCK
+  return ev
 
 
 class CompileCounter:

@@ -41,11 +41,11 @@ def test_one_program_simulates_every_batch_of_the_job(evolved, tiny_cfg, intact_
   assert res.history.best.shape == (4, 1, 3)
   assert compiled_first.count("jit(_rollouts)") <= 1, compiled_first
   assert compiled_again == [], compiled_again
-  traj = intact_evaluator.simulate(sc, np.asarray(res.states.population)[:, :, 0])  # (1, 3) best genomes
+  traj = intact_evaluator.simulate(sc, np.asarray(res.states.population)[:, :, 0])  # a genome of each run
   assert traj.xy.shape[:2] == (1, 3)
   programs = [key[0] for key in intact_evaluator._executables]
   assert programs.count(intact_evaluator._simulate) == 1, programs
-  assert intact_evaluator.block == 3 * (tiny_cfg.population - tiny_cfg.population // 2)
+  assert intact_evaluator.block == 3 * (tiny_cfg.population - tiny_cfg.population // 2)  # a generation's
 
 
 @pytest.mark.slow

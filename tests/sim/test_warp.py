@@ -79,7 +79,7 @@ def test_three_backends_hold_together_in_closed_loop(robot, tiny_cfg, intact_eva
   """One physics: the same 2 scenarios x 3 genomes through MJX-Warp, MJX-JAX and C MuJoCo
   over 1 s of closed loop, each rollout on its own damaged body (a Warp world given another
   scenario's model is 0.1 m off; the MJCF's old 4-iteration solve put Warp 0.4 m off C).
-  MJX-JAX is the session's evaluator, one scenario a call: the (1, 3) program that
+  MJX-JAX is the session's evaluator, one scenario a call: the (1, 12) program that
   tests/evolution and tests/storage simulate, so no program is compiled for it here."""
   damages = [dmg.INTACT, dmg.parse("lost:6", robot)]
   sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
@@ -128,7 +128,7 @@ def test_recovery_through_mjx_warp(robot, tiny_cfg, intact_evaluator):
   cfg = tiny_cfg.replace(backend="mjx-warp", population=4, generations=2)
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   genome = np.asarray(jax.random.uniform(jax.random.key(5), (32,), minval=-1, maxval=1))
-  # (1, 3): the shape test_fitness_is_the_simulated_distance compiled already (one program fewer)
+  # On the session evaluator's rollout program (one scenario, 12 genomes: tests/evolution), one program fewer
   traj = jax.tree.map(lambda a: a[0, 0], intact_evaluator.simulate(sc, np.broadcast_to(genome, (1, 3, 32))))
   intact = Intact(genome, traj.relative_xy, float(traj.displacement[0]), traj.touch)
   damages = [dmg.parse("2", robot), dmg.parse("7", robot)]

@@ -14,9 +14,10 @@ from mjx_recover.sim.robot import load_robot
 def simulate(robot, cfg):
   ev = evaluators.Evaluator(robot, cfg, "distance_x")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
-  # (1, 3): the shape the session's evaluator simulates (tests/evolution), so that the
-  # stored program's compilation may come from the persistent cache
-  x = np.random.default_rng(3).uniform(-1, 1, (1, 3, 32)).astype(np.float32)
+  # (1, 12): the shape of the session evaluator's rollout program (one scenario, a
+  # generation of 3 runs x 4 offspring: tests/evolution), so that the stored program's
+  # compilation may come from the persistent cache
+  x = np.random.default_rng(3).uniform(-1, 1, (1, 12, 32)).astype(np.float32)
   return ev.simulate(sc, x)
 
 
