@@ -123,8 +123,10 @@ class _Programs:
 
     return jax.tree.map(put, tree)
 
-  def _trajectories(self, scenarios: dmg.Scenario, genomes, forward: bool = False) -> ro.Trajectory:
-    """Trajectories, touch recorded, of genomes (S, ..., G) on scenarios (S leading)."""
+  def _trajectories(self, scenarios: dmg.Scenario, genomes, forward: bool = False, touch: bool = True
+                    ) -> ro.Trajectory:
+    """Trajectories of genomes (S, ..., G) on scenarios (S leading); ``forward``: the
+    start states are forward-computed first; ``touch``: the touch states are wanted."""
     raise NotImplementedError
 
   def prepare_rollouts(self, scenarios: dmg.Scenario, per_scenario: int, forward: bool = False):
@@ -138,7 +140,7 @@ class _Programs:
     genomes, baseline = over_starts(self.cfg.starts, self.xp.asarray(genomes), baseline, self.xp)
     if restart is not None:
       scenarios = dmg.restarted(scenarios, restart)
-    traj = self._trajectories(scenarios, genomes, forward=restart is not None)
+    traj = self._trajectories(scenarios, genomes, forward=restart is not None, touch=False)
     return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
 
   def prepare(self, keys, scenarios, baseline, seed_genome, params, length: int, initial: bool = True,
@@ -321,9 +323,11 @@ class Evaluator(_Programs):
     genomes = self._abstract(jax.ShapeDtypeStruct((s, per_scenario, self.cfg.ga.genome_size), jnp.float32))
     self.compiled(self._simulate, self.place(scenarios), genomes, forward=forward)
 
-  def _trajectories(self, scenarios: dmg.Scenario, genomes, forward: bool = False) -> ro.Trajectory:
+  def _trajectories(self, scenarios: dmg.Scenario, genomes, forward: bool = False, touch: bool = True
+                    ) -> ro.Trajectory:
     """The rollout program over genomes (S, ..., G) in pieces of :attr:`block` a scenario
-    (the last one padded), joined; arrays on the device."""
+    (the last one padded), joined; arrays on the device. Touch is always recorded: one
+    program for every batch."""
     scenarios, genomes = self.place((scenarios, jnp.asarray(genomes, jnp.float32)))
     shape = genomes.shape[1:-1]
     n = int(np.prod(shape))
@@ -369,13 +373,9 @@ class PoolEvaluator(_Programs):
     self.pool = mb.Pool(robot.xml_path, cfg.controller, cfg.episode, processes)
     self._jit_ga()
 
-  def _trajectories(self, scenarios, genomes, forward: bool = False) -> ro.Trajectory:
-    return self.pool.rollouts(scenarios, np.asarray(genomes), record_touch=True)
-
-  def _fitness(self, scenarios, baseline, genomes, restart=None) -> jax.Array:
-    genomes, baseline = over_starts(self.cfg.starts, np.asarray(genomes), baseline, np)
-    traj = self.pool.rollouts(scenarios if restart is None else dmg.restarted(scenarios, restart), genomes)
-    return mean_over_starts(self.cfg.starts, self._score(traj, baseline))
+  def _trajectories(self, scenarios, genomes, forward: bool = False, touch: bool = True) -> ro.Trajectory:
+    """C MuJoCo forward-computes every start state, restarted or not."""
+    return self.pool.rollouts(scenarios, np.asarray(genomes), record_touch=touch)
 
   def simulate(self, scenarios: dmg.Scenario, genomes) -> ro.Trajectory:
     traj = self._trajectories(scenarios, np.asarray(genomes, np.float32))
