@@ -1,4 +1,4 @@
-"""Evolution of the intact gait as one batched program: reproducible, improving, compiled once."""
+"""Evolution of the intact gait on MJX: reproducible, improving, one rollout program compiled once."""
 
 import jax
 import numpy as np
@@ -11,21 +11,25 @@ from mjx_recover.evolution import evaluators
 from mjx_recover.evolution import ga
 from mjx_recover.evolution import evolve
 from mjx_recover.evolution import starts
+from mjx_recover.storage import programs
 from mjx_recover.evolution.evolve import Interrupted
 
 
 @pytest.fixture(scope="module")
 def evolved(robot, tiny_cfg, intact_evaluator, compile_counter):
-  """Three independent runs of the tiny configuration, with the compilations recorded."""
+  """Three independent runs of the tiny configuration, with the programs built recorded
+  (compiled, or loaded from JAX's persistent cache: both are counted).
+
+  The program store is off here, so the session's rollout program is compiled directly
+  and lands in the persistent cache, where tests/storage/test_programs.py's direct
+  compilation of the same program finds it."""
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
-  jax.config.update("jax_enable_compilation_cache", False)  # count real compilations
-  try:
+  with pytest.MonkeyPatch.context() as m:
+    m.setattr(programs, "folder", lambda: None)
     first = len(compile_counter.names)
     res = evolve.evolve(intact_evaluator, sc, ga.run_keys(0, 1, 3, stream=0))
     second = len(compile_counter.names)
     again = evolve.evolve(intact_evaluator, sc, ga.run_keys(0, 1, 3, stream=0))
-  finally:
-    jax.config.update("jax_enable_compilation_cache", True)
   names = compile_counter.names
   return sc, res, again, (names[first:second], names[second:])
 

@@ -15,8 +15,8 @@ def simulate(robot, cfg):
   ev = evaluators.Evaluator(robot, cfg, "distance_x")
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   # (1, 12): the shape of the session evaluator's rollout program (one scenario, a
-  # generation of 3 runs x 4 offspring: tests/evolution), so that the stored program's
-  # compilation may come from the persistent cache
+  # generation of 3 runs x 4 offspring), which tests/evolution/test_evolve.py compiles
+  # directly: this test's direct compilation may come from the persistent cache
   x = np.random.default_rng(3).uniform(-1, 1, (1, 12, 32)).astype(np.float32)
   return ev.simulate(sc, x)
 
