@@ -69,13 +69,18 @@ class _Programs:
     self._executables = {}
     self.compile_s = 0.0  # total seconds spent compiling, over this evaluator's life
 
+  def jit(self, fn, **options):
+    """``jax.jit(fn, **options)`` with its outputs replicated over the mesh: between
+    programs every array is replicated; only the rollouts inside are sharded."""
+    return jax.jit(fn, **options, **({} if self.replicated is None else {"out_shardings": self.replicated}))
+
   def _jit_ga(self):
-    """The GA's programs and the fitness of trajectories (replicated over a mesh)."""
-    gcfg, out = self.cfg.ga, {} if self.replicated is None else {"out_shardings": self.replicated}
-    self._initial = jax.jit(lambda keys, seed: initial_populations(keys, gcfg, seed), **out)
-    self._ask = jax.jit(lambda states, params: ask_all(states, params, gcfg), **out)
-    self._tell = jax.jit(tell_all, **out)
-    self._score = jax.jit(functools.partial(score, self.kind, upright=self.cfg.upright), **out)
+    """The GA's programs and the fitness of trajectories."""
+    gcfg = self.cfg.ga
+    self._initial = self.jit(lambda keys, seed: initial_populations(keys, gcfg, seed))
+    self._ask = self.jit(lambda states, params: ask_all(states, params, gcfg))
+    self._tell = self.jit(tell_all)
+    self._score = self.jit(functools.partial(score, self.kind, upright=self.cfg.upright))
 
   def compiled(self, fn, *args, **static):
     """The ahead-of-time compiled executable of jitted ``fn`` for these argument shapes.
@@ -234,12 +239,10 @@ class Evaluator(_Programs):
     # jax.distributed.
     self.model = ro.put_model(robot.mj_model, impl, device=jax.local_devices()[0])
     self._jit_ga()
-    # Between programs every array is replicated; only the rollouts inside are sharded.
-    out = {} if self.mesh is None else {"out_shardings": self.replicated}
     simulate = functools.partial(self._rollouts, record_touch=True)
-    self._simulate = jax.jit(simulate, static_argnames=("forward",), **out)
-    self._split = jax.jit(_split, static_argnames=("parts", "size"), **out)
-    self._join = jax.jit(_join, static_argnames=("n", "shape"), **out)
+    self._simulate = self.jit(simulate, static_argnames=("forward",))
+    self._split = self.jit(_split, static_argnames=("parts", "size"))
+    self._join = self.jit(_join, static_argnames=("n", "shape"))
     # What a stored program (mjx_recover.programs) is traced from: name, function, donated args.
     self._stored = {self._simulate: ("simulate", simulate, ())}
     self._identity = None

@@ -227,8 +227,7 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
     states = tell_all(states, x, f)
     return states, Stats(best=states.best_fitness, mean=mean, diverged=jnp.sum(~finite, -1).astype(jnp.int32))
 
-  out = {} if ev.replicated is None else {"out_shardings": ev.replicated}
-  ask_j, told_j = jax.jit(ask_all, **out), jax.jit(told, **out)
+  ask_j, told_j = ev.jit(ask_all), ev.jit(told)
 
   def advance(states, n):
     """``n`` generations: ask, the evaluator's rollouts, tell."""

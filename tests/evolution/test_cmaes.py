@@ -51,6 +51,8 @@ class _Bowl:
   def __init__(self, cfg, backend):
     self.cfg, self.backend, self.compile_s = cfg, backend, 0.0
 
+  jit = staticmethod(jax.jit)
+
   def place(self, tree):
     return tree
 
