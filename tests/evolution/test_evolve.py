@@ -47,9 +47,10 @@ def test_one_program_simulates_every_batch_of_the_job(evolved, tiny_cfg, intact_
   assert compiled_again == [], compiled_again
   traj = intact_evaluator.simulate(sc, np.asarray(res.states.population)[:, :, 0])  # a genome of each run
   assert traj.xy.shape[:2] == (1, 3)
-  programs = [key[0] for key in intact_evaluator._executables]
-  assert programs.count(intact_evaluator._simulate) == 1, programs
-  assert intact_evaluator.block == 3 * (tiny_cfg.population - tiny_cfg.population // 2)  # a generation's
+  executables = [key[0] for key in intact_evaluator._executables]
+  assert executables.count(intact_evaluator._simulate) == 1, executables
+  # a generation's batch (conftest presets the session evaluator to the same size)
+  assert intact_evaluator.block == 3 * (tiny_cfg.population - tiny_cfg.population // 2)
 
 
 @pytest.mark.slow
