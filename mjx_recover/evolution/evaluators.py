@@ -69,18 +69,21 @@ class _Programs:
     self._executables = {}
     self.compile_s = 0.0  # total seconds spent compiling, over this evaluator's life
 
-  def jit(self, fn, **options):
+  def jit(self, fn, small: bool = False, **options):
     """``jax.jit(fn, **options)`` with its outputs replicated over the mesh: between
-    programs every array is replicated; only the rollouts inside are sharded."""
+    programs every array is replicated; only the rollouts inside are sharded. ``small``:
+    one of the programs around the rollouts (:func:`ga.small_program_options`)."""
+    if small:
+      options["compiler_options"] = ga.small_program_options()
     return jax.jit(fn, **options, **({} if self.replicated is None else {"out_shardings": self.replicated}))
 
   def _jit_ga(self):
     """The GA's programs and the fitness of trajectories."""
     gcfg = self.cfg.ga
-    self._initial = self.jit(lambda keys, seed: initial_populations(keys, gcfg, seed))
-    self._ask = self.jit(lambda states, params: ask_all(states, params, gcfg))
-    self._tell = self.jit(tell_all)
-    self._score = self.jit(functools.partial(score, self.kind, upright=self.cfg.upright))
+    self._initial = self.jit(lambda keys, seed: initial_populations(keys, gcfg, seed), small=True)
+    self._ask = self.jit(lambda states, params: ask_all(states, params, gcfg), small=True)
+    self._tell = self.jit(tell_all, small=True)
+    self._score = self.jit(functools.partial(score, self.kind, upright=self.cfg.upright), small=True)
 
   def compiled(self, fn, *args, **static):
     """The ahead-of-time compiled executable of jitted ``fn`` for these argument shapes.

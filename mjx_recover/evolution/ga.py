@@ -28,6 +28,7 @@ batched with ``jax.vmap``; every call site gets its own PRNG key.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Optional
 
 import jax
@@ -35,6 +36,31 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_recover.config.parts import GAConfig, GAParams
+
+
+def small_program_options() -> dict:
+  """XLA compiler options for the small programs around the rollouts (the GA's and
+  CMA-ES's operators, MAP-Elites' archive, fitness): on the CPU, LLVM's most expensive
+  optimisation level, which costs seconds on their PRNG code and buys nothing at their
+  size, is one lower (benchmarks/RESULTS.md, "Speed"). The results are the same bits
+  (tests/evolution/test_ga.py)."""
+  return {"xla_backend_optimization_level": 2} if jax.default_backend() == "cpu" else {}
+
+
+def small_jit(fn, **options):
+  """``jax.jit(fn, **options)`` for one of those small programs
+  (:func:`small_program_options`), made at its first call: the backend is asked then, not
+  when a module decorates ``fn`` (a process joins ``jax.distributed`` before that)."""
+  jitted = None
+
+  @functools.wraps(fn)
+  def call(*args, **kwargs):
+    nonlocal jitted
+    if jitted is None:
+      jitted = jax.jit(fn, compiler_options=small_program_options(), **options)
+    return jitted(*args, **kwargs)
+
+  return call
 
 
 class GAState(NamedTuple):

@@ -68,7 +68,7 @@ def cell_index(descriptors: jax.Array, bins: int) -> jax.Array:
                                mode="clip")
 
 
-@jax.jit
+@ga.small_jit
 def _insert(archive: Archive, genomes, fitness, descriptors, cells) -> Archive:
   n, c = fitness.shape[0], archive.fitness.shape[0]
   fitness = jnp.where(jnp.isfinite(fitness), fitness, -jnp.inf)
@@ -91,7 +91,7 @@ def insert(archive: Archive, genomes, fitness, descriptors, bins: int) -> Archiv
                  descriptors, cell_index(descriptors, bins))
 
 
-@functools.partial(jax.jit, static_argnames=("n", "gcfg"))
+@functools.partial(ga.small_jit, static_argnames=("n", "gcfg"))
 def offspring(key: jax.Array, archive: Archive, n: int, params: ga.GAParams, gcfg: ga.GAConfig) -> jax.Array:
   """(n, G) mutants of elites drawn uniformly from the filled cells (the GA's mutation)."""
   k_pick, k_mut = jax.random.split(key)

@@ -250,9 +250,10 @@ def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Sc
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:
-  """Stacks scenarios along a new leading axis (device arrays), on the host: ``jnp.stack``
-  would compile one small program per field and scenario count."""
-  return jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *scenarios)
+  """Stacks scenarios along a new leading axis (device arrays), on the host: ``jnp.stack``,
+  and ``jnp.asarray`` of a host array too, would compile one small program per field and
+  scenario count."""
+  return jax.tree.map(lambda *xs: jax.device_put(np.stack([np.asarray(x) for x in xs])), *scenarios)
 
 
 class Restart(NamedTuple):

@@ -51,7 +51,7 @@ class _Bowl:
   def __init__(self, cfg, backend):
     self.cfg, self.backend, self.compile_s = cfg, backend, 0.0
 
-  jit = staticmethod(jax.jit)
+  jit = staticmethod(lambda fn, small=False, **options: jax.jit(fn, **options))
 
   def place(self, tree):
     return tree
