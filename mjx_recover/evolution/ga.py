@@ -40,11 +40,11 @@ from mjx_recover.config.parts import GAConfig, GAParams
 
 def small_program_options() -> dict:
   """XLA compiler options for the small programs around the rollouts (the GA's and
-  CMA-ES's operators, MAP-Elites' archive, fitness): on the CPU, LLVM's most expensive
-  optimisation level, which costs seconds on their PRNG code and buys nothing at their
-  size, is one lower (benchmarks/RESULTS.md, "Speed"). The results are the same bits
-  (tests/evolution/test_ga.py)."""
-  return {"xla_backend_optimization_level": 2} if jax.default_backend() == "cpu" else {}
+  CMA-ES's operators, MAP-Elites' archive, fitness): on the CPU, LLVM's optimisation of
+  their PRNG code costs seconds a program and buys milliseconds a generation, against
+  rollouts that take seconds, so it is off there (benchmarks/RESULTS.md, "Speed"). The
+  results are the same bits (tests/evolution/test_ga.py)."""
+  return {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else {}
 
 
 def small_jit(fn, **options):

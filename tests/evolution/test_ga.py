@@ -142,7 +142,7 @@ def test_loop_under_scan_compiles_once_and_optimises(compile_counter):
 
 def test_small_programs_compile_cheaper_to_the_same_bits():
   """The GA's ask and tell and the paper's trajectory error (the sum of 100 distances),
-  compiled with :func:`ga.small_program_options` (LLVM one level lower on the CPU), give
+  compiled with :func:`ga.small_program_options` (no LLVM optimisation on the CPU), give
   the bits of the default compilation."""
   cfg, params = ga.GAConfig(population=8, genome_size=G), ga.GAParams()
   state = ga.GAState(jax.random.uniform(jax.random.key(7), (8, G), minval=-1, maxval=1),
@@ -155,6 +155,6 @@ def test_small_programs_compile_cheaper_to_the_same_bits():
     state = ga.tell(state, offspring, -error)
     return state.population, state.fitness, jax.random.key_data(state.key)
 
-  assert ga.small_program_options() == {"xla_backend_optimization_level": 2}  # this suite runs on the CPU
+  assert ga.small_program_options() == {"xla_backend_optimization_level": 0}  # this suite runs on the CPU
   for a, b in zip(jax.jit(generation)(state), ga.small_jit(generation)(state)):
     np.testing.assert_array_equal(a, b)
