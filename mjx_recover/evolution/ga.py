@@ -193,8 +193,10 @@ def initial_populations(keys: jax.Array, gcfg: GAConfig, seed_genome: Optional[j
   return pop, k_next
 
 
+@functools.partial(small_jit, static_argnames=("seed", "scenarios", "runs", "stream"))
 def run_keys(seed: int, scenarios: int, runs: int, stream: int) -> jax.Array:
-  """(S, R) independent keys: run r of scenario s of stream ``stream`` (0 intact, 1 recovery)."""
+  """(S, R) independent keys: run r of scenario s of stream ``stream`` (0 intact, 1 recovery).
+  One small program (op by op, each fold-in would compile one of its own)."""
   base = jax.random.fold_in(jax.random.key(seed), stream)
   return jax.vmap(lambda s: jax.vmap(lambda r: jax.random.fold_in(jax.random.fold_in(base, s), r))(
       jnp.arange(runs)))(jnp.arange(scenarios))
