@@ -43,7 +43,8 @@ def small_program_options() -> dict:
   CMA-ES's operators, MAP-Elites' archive, fitness): on the CPU, LLVM's optimisation of
   their PRNG code costs seconds a program and buys milliseconds a generation, against
   rollouts that take seconds, so it is off there (benchmarks/RESULTS.md, "Speed"). The
-  results are the same bits (tests/evolution/test_ga.py)."""
+  GA's results are the same bits (tests/evolution/test_ga.py checks a generation; --quick
+  gave identical results folders); CMA-ES's and MAP-Elites' were not compared."""
   return {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else {}
 
 
