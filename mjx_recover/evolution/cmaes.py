@@ -18,8 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_recover.evolution.ga import small_jit
-
 
 class CMAParams(NamedTuple):
   """The static settings of one CMA-ES: dimension, offspring, ranges and rates."""
@@ -138,9 +136,9 @@ def search(fitness: Callable[[jax.Array], jax.Array], keys: jax.Array, p: CMAPar
   """
   vmap2 = lambda fn: jax.vmap(jax.vmap(fn))  # noqa: E731
   if states is None:
-    states = small_jit(vmap2(lambda k: init(k, p)))(keys)
-  ask_all = small_jit(vmap2(lambda s: ask(s, p)))
-  tell_all = small_jit(vmap2(lambda s, x, f: tell(s, x, f, p)))
+    states = jax.jit(vmap2(lambda k: init(k, p)))(keys)
+  ask_all = jax.jit(vmap2(lambda s: ask(s, p)))
+  tell_all = jax.jit(vmap2(lambda s, x, f: tell(s, x, f, p)))
   history = []
   for g in range(generations):
     x, states = ask_all(states)

@@ -39,12 +39,12 @@ from mjx_recover.config.parts import GAConfig, GAParams
 
 
 def small_program_options() -> dict:
-  """XLA compiler options for the small programs around the rollouts (the GA's and
-  CMA-ES's operators, MAP-Elites' archive, fitness): on the CPU, LLVM's optimisation of
-  their PRNG code costs seconds a program and buys milliseconds a generation, against
-  rollouts that take seconds, so it is off there (benchmarks/RESULTS.md, "Speed"). The
-  GA's results are the same bits (tests/evolution/test_ga.py checks a generation; --quick
-  gave identical results folders); CMA-ES's and MAP-Elites' were not compared."""
+  """XLA compiler options for the small programs around the rollouts (the GA's operators,
+  MAP-Elites' archive, fitness): on the CPU, LLVM's optimisation of their PRNG code costs
+  seconds a program and buys milliseconds a generation, against rollouts that take
+  seconds, so it is off there (benchmarks/RESULTS.md, "Speed"). Their results are the same
+  bits (tests/evolution/test_ga.py, test_repertoire.py). CMA-ES is not one of them: its
+  covariance update rounds otherwise without the optimisation."""
   return {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else {}
 
 

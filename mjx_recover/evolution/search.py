@@ -213,7 +213,7 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
   ask_all = vmap2(lambda st: cmaes.ask(st, p))
   tell_all = vmap2(lambda st, x, f: cmaes.tell(st, x, f, p))
   m = None if means is None else ev.place(jnp.asarray(means, jnp.float32))
-  fresh = ga.small_jit(vmap2(lambda k, mean: cmaes.init(k, p, mean)))  # mean None: uniform
+  fresh = jax.jit(vmap2(lambda k, mean: cmaes.init(k, p, mean)))  # mean None: uniform
 
   def start(t: int) -> cmaes.CMAState:
     """Every run's try ``t`` (0: the run's own key; later tries fold in their number)."""
@@ -227,7 +227,9 @@ def evolve_cmaes(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, me
     states = tell_all(states, x, f)
     return states, Stats(best=states.best_fitness, mean=mean, diverged=jnp.sum(~finite, -1).astype(jnp.int32))
 
-  ask_j, told_j = ev.jit(ask_all, small=True), ev.jit(told, small=True)
+  # CMA-ES keeps XLA's default compilation: without LLVM's optimisation its float
+  # arithmetic (the covariance update) rounds otherwise, and its runs would change.
+  ask_j, told_j = ev.jit(ask_all), ev.jit(told)
 
   def advance(states, n):
     """``n`` generations: ask, the evaluator's rollouts, tell."""

@@ -2,12 +2,14 @@
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import TINY_ARGS
 
 from mjx_recover import cli
+from mjx_recover.evolution import ga
 from mjx_recover.evolution import repertoire as rp
 
 
@@ -31,6 +33,22 @@ def test_archive_keeps_the_best_genome_per_cell():
   assert better.fitness[0] == 3.0
   assert int(np.isfinite(better.fitness).sum()) == 3
   np.testing.assert_allclose(better.descriptors[int(rp.cell_index(jnp.array([0.1, 0.9]), 5))], [0.1, 0.9])
+
+
+def test_the_archive_programs_compile_cheaper_to_the_same_bits():
+  """MAP-Elites' insertion and mutation, compiled as small programs (ga.small_jit: no LLVM
+  optimisation on the CPU), give the bits of the default compilation."""
+  genomes = jax.random.uniform(jax.random.key(2), (50, 32), minval=-1, maxval=1)
+  fitness, desc = jax.random.normal(jax.random.key(3), (50,)), jax.random.uniform(jax.random.key(4), (50, 2))
+  args = (rp.empty(64, 32, 2), genomes, fitness, desc, rp.cell_index(desc, 8))
+  small, default = rp._insert(*args), jax.jit(rp._insert.__wrapped__)(*args)
+  for a, b in zip(small, default):
+    np.testing.assert_array_equal(a, b)
+  params, gcfg = ga.GAParams(), ga.GAConfig(population=8, genome_size=32)
+  mutants = rp.offspring(jax.random.key(5), small, n=20, params=params, gcfg=gcfg)
+  again = jax.jit(rp.offspring.__wrapped__, static_argnames=("n", "gcfg"))(jax.random.key(5), small, n=20,
+                                                                          params=params, gcfg=gcfg)
+  np.testing.assert_array_equal(mutants, again)
 
 
 def test_duty_factors_of_a_hand_made_touch_sequence():
