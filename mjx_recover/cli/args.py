@@ -17,7 +17,8 @@ from mjx_recover.storage import results as rs
 # Every flag that defines a run -> where it lands in the RunSpec ("config." + a Config
 # path, or a RunSpec field). --resume compares exactly these with the stored run.
 FLAGS = {
-    "experiment": "experiment", "intact": "intact", "damage": "damage", "scenarios": "scenarios",
+    "experiment": "experiment", "intact": "intact", "damage": "damage", "joints": "joints",
+    "scenarios": "scenarios",
     "repertoire": "repertoire", "checkpoint_every": "checkpoint_every", "video": "video",
     "xml": "config.xml", "seed": "config.seed", "population": "config.population",
     "generations": "config.generations", "runs": "config.runs", "recovery_runs": "config.recovery_runs",
@@ -83,6 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
        metavar="DIR")
   flag(exp, "--damage", "for recover, upper-bound and closed-loop: e.g. 5, knee_front_left, limp:3,weak:2:0.5, "
                         "locked:4:20")
+  flag(exp, "--joints", "for pipeline and table2: recover the amputations of these joints only, paper numbers "
+                        "or names (e.g. 1,5; default all 8)")
   flag(exp, "--recovery", "the search of each damaged body (recovery and upper bound): the paper's GA, "
                           "CMA-ES with the GA's evaluations per run, or MAP-Elites for distance on the damaged "
                           "body (not the paper's fitness) with the --repertoire-* settings", choices=RECOVERY_METHODS)
@@ -208,6 +211,8 @@ def check(spec: RunSpec, flags: dict) -> None:
   name, cfg = spec.experiment, spec.config
   if spec.damage and name not in ("recover", "upper-bound", "closed-loop"):
     raise ValueError("--damage goes with --experiment recover, upper-bound or closed-loop")
+  if spec.joints and name not in ("pipeline", "table2"):
+    raise ValueError("--joints goes with --experiment pipeline or table2 (recover takes one --damage)")
   if spec.scenarios and name in CLOSED_LOOPS:
     raise ValueError("--scenarios goes with --experiment detect; closed-loop takes --damage, "
                      "closed-loop-table the 8 amputations")

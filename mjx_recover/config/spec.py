@@ -19,6 +19,8 @@ class RunSpec:
     config: every setting.
     intact: an earlier results folder whose intact gait is reused (None: evolve one).
     damage: the damage text of ``recover``, ``upper-bound`` and ``closed-loop``.
+    joints: the joints whose amputations ``pipeline`` and ``table2`` recover, comma
+      separated paper numbers or names (None: all 8).
     scenarios: the single faults of ``detect`` (None: every joint lost, limp, locked).
     repertoire: an earlier repertoire folder, for ``recovery_init="repertoire"``.
     checkpoint_every: generations between checkpoints (None: the default).
@@ -29,6 +31,7 @@ class RunSpec:
   config: Config = dataclasses.field(default_factory=Config)
   intact: str | None = None
   damage: str | None = None
+  joints: str | None = None
   scenarios: str | None = None
   repertoire: str | None = None
   checkpoint_every: int | None = None

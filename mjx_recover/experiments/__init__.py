@@ -46,7 +46,7 @@ class Experiment(NamedTuple):
 def _recovery_plan(spec: RunSpec, robot: Robot) -> Plan:
   if spec.experiment == "recover" and not spec.damage:
     raise ValueError("--experiment recover needs --damage (e.g. --damage 5)")
-  damages = [dmg.parse(spec.damage, robot)] if spec.experiment == "recover" else dmg.amputations(robot)
+  damages = [dmg.parse(spec.damage, robot)] if spec.experiment == "recover" else dmg.amputations(robot, spec.joints)
   for d in damages:
     dmg.scenario(robot, d)  # refuses an out-of-range locked angle before any work
   det = spec.config.detection

@@ -112,7 +112,7 @@ def _joint_number(key: str, robot: Robot) -> int:
     if key in (str(j.number), j.name, j.body):
       return j.number
   known = ", ".join(f"{j.number}={j.name} ({j.body})" for j in robot.spec.joints)
-  raise DamageError(f"unknown joint {key!r} in damage; known joints: {known}")
+  raise DamageError(f"unknown joint {key!r}; known joints: {known}")
 
 
 def lost_joints(robot: Robot, joint: int) -> list[int]:
@@ -328,9 +328,16 @@ def _sites_below(robot: Robot, body: str) -> set[str]:
 # The scenario sets the experiments use, and the columns that name a scenario in a table.
 
 
-def amputations(robot: Robot) -> list:
-  """The paper's eight scenarios: joint k broken, the body below it lost."""
-  return [Damage((Fault("lost", j.number),)) for j in robot.spec.joints]
+def amputations(robot: Robot, joints: str | None = None) -> list:
+  """The paper's eight scenarios: joint k broken, the body below it lost; with ``joints``
+  (``"1,5"``, ``"hip_front_left,5"``) those joints' only, in the paper's order."""
+  numbers = [j.number for j in robot.spec.joints]
+  if joints is not None:
+    chosen = [_joint_number(key.strip(), robot) for key in joints.split(",")]
+    if len(set(chosen)) != len(chosen):
+      raise DamageError(f"--joints names a joint twice: {joints!r}")
+    numbers = sorted(chosen)
+  return [Damage((Fault("lost", n),)) for n in numbers]
 
 
 def joint_of(robot: Robot, damage: Damage):
