@@ -287,7 +287,11 @@ class Evaluator(_Programs):
       def one_scenario(sc: dmg.Scenario, x: jax.Array) -> ro.Trajectory:
         m = dmg.apply(self.model, sc.fields)
         d0 = mjx.forward(m, sc.data0) if forward else sc.data0
-        return jax.vmap(lambda genome: run(m, d0, genome, touch_mask=sc.touch_mask))(x)
+        # Each genome gets its own copy of the start state, so the rollout's loops start with
+        # every carry batched: JAX then batches each loop body once, not once more after
+        # finding the carry batched by the first pass (the same results, a shorter trace).
+        d0 = jax.tree.map(lambda a: jnp.broadcast_to(a, (x.shape[0],) + a.shape), d0)
+        return jax.vmap(lambda genome, d: run(m, d, genome, touch_mask=sc.touch_mask))(x, d0)
 
       batched = jax.vmap(one_scenario)
       if self.mesh is not None:
