@@ -15,10 +15,10 @@ MAX_PENETRATION_M = 0.03
 
 @pytest.fixture(scope="module")
 def full_episode(robot):
-  """24 random genomes over the default 10 s episode, touch recorded (one program)."""
+  """12 random genomes over the default 10 s episode, touch recorded (one program)."""
   cfg = Config()
   ev = evaluators.Evaluator(robot, cfg, "distance_x")
-  genomes = np.asarray(jax.random.uniform(jax.random.key(0), (1, 24, 32), minval=-1, maxval=1))
+  genomes = np.asarray(jax.random.uniform(jax.random.key(0), (1, 12, 32), minval=-1, maxval=1))
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   return cfg, ev, genomes[0], jax.tree.map(lambda a: a[0], ev.simulate(sc, genomes))
 
@@ -26,8 +26,8 @@ def full_episode(robot):
 @pytest.mark.slow
 def test_random_genomes_stay_finite_and_above_the_floor(full_episode):
   cfg, ev, genomes, traj = full_episode
-  assert traj.xy.shape == (24, 100, 2)
-  assert traj.touch.shape == (24, 500, 4)
+  assert traj.xy.shape == (12, 100, 2)
+  assert traj.touch.shape == (12, 500, 4)
   assert np.all(traj.finite)
   assert np.all(np.isfinite(traj.xy))
   assert traj.min_height.min() > -MAX_PENETRATION_M

@@ -41,9 +41,13 @@ def wait_for(path, proc, timeout=300):
     time.sleep(0.02)
 
 
-def resume(out):
-  return subprocess.run([sys.executable, "-m", "mjx_recover.run", "--resume", str(out)],
-                        capture_output=True, text=True, timeout=600)
+def resume(out, capfd):
+  """``--resume out`` in this process (the worker's imports and C MuJoCo pool serve it);
+  its exit code and printed text."""
+  capfd.readouterr()
+  code = cli.main(["--resume", str(out)])
+  printed = capfd.readouterr()
+  return types.SimpleNamespace(returncode=code, stdout=printed.out, stderr=printed.err)
 
 
 def assert_same_results(a, b):
@@ -64,7 +68,7 @@ def assert_same_results(a, b):
 
 
 @pytest.mark.slow
-def test_sigterm_then_sigkill_then_resume_is_bit_identical(pipeline_run, tmp_path):
+def test_sigterm_then_sigkill_then_resume_is_bit_identical(pipeline_run, tmp_path, capfd):
   """SIGTERM in the intact gait checkpoints and says how to resume; the resumed run,
   SIGKILLed mid-recovery, resumes again; the results are the uninterrupted run's bit for bit."""
   out = tmp_path / "stopped"
@@ -82,7 +86,7 @@ def test_sigterm_then_sigkill_then_resume_is_bit_identical(pipeline_run, tmp_pat
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   assert not (out / "table2.md").exists()  # it really was killed before the end
-  done = resume(out)
+  done = resume(out, capfd)
   assert done.returncode == 0, done.stderr[-2000:]
   assert "resumed from the checkpoint of generation 2" in done.stdout
   # The detection on the plant had finished: the resumed run reads it, and its results
@@ -260,7 +264,7 @@ def test_a_population_evolved_under_other_physics_is_not_resumed(tmp_path, robot
 
 
 @pytest.mark.slow
-def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path):
+def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path, capfd):
   """The newest steps damaged every way (arrays; metadata and commit marker, the newest two);
   the resumed run saves them again. Each way on its own: the test above."""
   cases = {"arrays_metadata_commit": {"intact": {4: "arrays"}, "recovery": {2: "metadata", 4: "commit"}}}
@@ -272,7 +276,7 @@ def test_resume_past_corrupt_checkpoints_is_bit_identical(pipeline_run, tmp_path
     for phase, steps in damage.items():
       for step, how in steps.items():
         corrupt(out / ck.FOLDER / phase / str(step), how)
-    done = resume(out)
+    done = resume(out, capfd)
     assert done.returncode == 0, done.stderr[-2000:]
     warnings = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 2 and all("checkpoint unreadable" in w for w in warnings), done.stderr[-2000:]
