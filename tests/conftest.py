@@ -43,11 +43,14 @@ PIPELINE_ARGS = [*TINY_ARGS, "--intact-episodes", "10"]
 
 # The long test files, longest first; the rest follow in pytest's order. With
 # --dist loadfile and --no-loadscope-reorder (pyproject.toml) the workers take files in
-# this order: meant so that the two end together, and that the two files that start
-# processes of their own (the devices and the kill/resume tests) run one after the other.
+# this order: meant so that the two end together, that the two files that start
+# processes of their own (the devices and the kill/resume tests) run one after the other,
+# and that in the fast loop (-m "not slow") one worker runs test_other_robot.py, which
+# makes its own main job, while the other makes the session's pipeline run that
+# test_diagnosis.py and test_checkpoint.py both wait for.
 LONG_FILES = ("cli/test_devices.py", "evolution/test_evolve.py", "cli/test_notebooks.py",
-              "faults/test_diagnosis.py", "storage/test_checkpoint.py", "cli/test_install.py",
-              "storage/test_programs.py", "sim/test_rollout.py", "sim/test_warp.py", "cli/test_other_robot.py")
+              "faults/test_diagnosis.py", "cli/test_other_robot.py", "storage/test_checkpoint.py",
+              "cli/test_install.py", "storage/test_programs.py", "sim/test_rollout.py", "sim/test_warp.py")
 
 
 def pytest_collection_modifyitems(config, items):

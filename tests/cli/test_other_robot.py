@@ -20,7 +20,8 @@ PLANT = ["--intact-episodes", "4", "--fault-time", "0.5", "--diagnosis-window", 
 
 @pytest.fixture(scope="module")
 def other(tmp_path_factory):
-  """The second robot's MJCF and the main job on it (intact gait, detection, Table 2)."""
+  """The second robot's MJCF and the main job on it (intact gait, detection, Table 2 of a
+  hip and a knee: ``--joints``)."""
   tmp = tmp_path_factory.mktemp("other_robot")
   text = DEFAULT_XML.read_text()
   assert text.count('range="-70 70"') == 4 and text.count('pos="0 0 -0.14" size="0.035"') == 4
@@ -31,7 +32,7 @@ def other(tmp_path_factory):
   xml.write_text(text)
   xml.with_suffix(".json").write_bytes(DEFAULT_XML.with_suffix(".json").read_bytes())
   main = tmp / "main"
-  assert cli.main(["--xml", str(xml), "--out", str(main), *SMALL, *PLANT]) == 0
+  assert cli.main(["--xml", str(xml), "--out", str(main), *SMALL, *PLANT, "--joints", "knee_front_left,1"]) == 0
   return xml, main
 
 
@@ -44,7 +45,9 @@ def test_the_main_job_runs_on_another_robot(other):
   s = summary(main)
   robot = load_robot(xml)
   assert s["intact"]["robot"] == robot.fingerprint() != load_robot().fingerprint()
-  assert len(s["table2"]) == 8 and all(np.isfinite(r["mean_distance_x"]) for r in s["table2"])
+  assert [r["damage"] for r in s["table2"]] == ["lost:1", "lost:5"]
+  assert all(np.isfinite(r["mean_distance_x"]) for r in s["table2"])
+  assert s["detection"]["plant"]["summary"][0]["faults"] == 2  # the plant breaks the same two
 
 
 @pytest.mark.parametrize("experiment,flags", [
