@@ -335,7 +335,7 @@ def amputations(robot: Robot, joints: str | None = None) -> list:
   if joints is not None:
     chosen = [_joint_number(key.strip(), robot) for key in joints.split(",")]
     if len(set(chosen)) != len(chosen):
-      raise DamageError(f"--joints names a joint twice: {joints!r}")
+      raise DamageError(f"the joints {joints!r} name one joint twice")
     numbers = sorted(chosen)
   return [Damage((Fault("lost", n),)) for n in numbers]
 

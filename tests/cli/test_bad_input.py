@@ -60,7 +60,7 @@ CASES = {
                                   "--lock-refinements must be a whole number >= 0"),
     "unknown joint number": (lambda t: ["--experiment", "recover", "--damage", "9"], "9"),
     "unknown joint of Table 2": (lambda t: ["--joints", "1,9"], "unknown joint '9'"),
-    "a joint of Table 2 twice": (lambda t: ["--joints", "5,knee_front_left"], "names a joint twice"),
+    "a joint of Table 2 twice": (lambda t: ["--joints", "5,knee_front_left"], "name one joint twice"),
     "Table 2's joints for one damage": (lambda t: ["--experiment", "recover", "--damage", "5", "--joints", "5"],
                                         "--joints goes with --experiment pipeline or table2"),
     "population 0": (lambda t: ["--population", "0"], "population must be at least 2"),

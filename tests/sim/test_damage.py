@@ -28,7 +28,7 @@ def test_parse_names_numbers_and_kinds(robot):
 def test_table2_of_chosen_joints_keeps_the_papers_order(robot):
   assert dmg.amputations(robot) == [dmg.parse(str(j), robot) for j in range(1, 9)]
   assert dmg.amputations(robot, "knee_front_left, 1") == [dmg.parse("1", robot), dmg.parse("5", robot)]
-  with pytest.raises(dmg.DamageError, match="names a joint twice"):
+  with pytest.raises(dmg.DamageError, match="name one joint twice"):
     dmg.amputations(robot, "5,lower_front_left")
 
 
