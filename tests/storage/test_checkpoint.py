@@ -41,13 +41,17 @@ def wait_for(path, proc, timeout=300):
     time.sleep(0.02)
 
 
-def resume(out, capfd):
-  """``--resume out`` in this process (the worker's imports and C MuJoCo pool serve it);
-  its exit code and printed text."""
+def run_here(capfd, *args):
+  """The command line in this process (the worker's imports and C MuJoCo pool serve it):
+  its exit status and what it printed."""
   capfd.readouterr()
-  code = cli.main(["--resume", str(out)])
+  code = cli.main([str(a) for a in args])
   printed = capfd.readouterr()
   return types.SimpleNamespace(returncode=code, stdout=printed.out, stderr=printed.err)
+
+
+def resume(out, capfd):
+  return run_here(capfd, "--resume", out)
 
 
 def assert_same_results(a, b):
@@ -139,9 +143,7 @@ def test_ctrl_c_while_the_pool_starts_is_one_stop_without_worker_tracebacks(tmp_
 
 def test_resume_refuses_conflicting_flags_and_empty_folders(pipeline_run, tmp_path, capfd):
   def run(*args):
-    """The command line in this process: its exit status and what it wrote to stderr."""
-    code = cli.main(list(args))
-    return types.SimpleNamespace(returncode=code, stderr=capfd.readouterr().err)
+    return run_here(capfd, *args)
 
   before = {p: p.read_bytes() for p in pipeline_run.rglob("*") if p.is_file()}
   bad = run("--resume", str(pipeline_run), "--population", "10")
