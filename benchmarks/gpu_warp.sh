@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep gaup gawup upper2 repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -102,6 +102,11 @@ for stage in $stages; do
              # with --upright (table2_ga_repertoire_1024x59_upright)
              OUT=$out REPREC_TAG=_1024x59_upright REPREC_FLAGS="--population 1024 --generations 59 --upright" \
                bash benchmarks/gpu_warp.sh reprec ;;
+    mewrep) # mew seeded by the repertoire of rep (its elites fill each damaged body's first batch),
+            # into table2_map-elites_repertoire_ga_wall
+            OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall METHODS_S=${MEW_S:-450} \
+              METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire --repertoire $out/rep" \
+              bash benchmarks/gpu_warp.sh methods ;;
     mep) # Table 2 by MAP-Elites for distance at the paper's evaluations a run (128 x 59 = 7,552)
          OUT=$out RECOVERY=map-elites TAG=_paper_evals METHODS_S=${MEP_S:-300} \
            METHODS_FLAGS="--repertoire-batch 128 --repertoire-iterations 58" bash benchmarks/gpu_warp.sh methods ;;

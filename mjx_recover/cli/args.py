@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
   flag(exp, "--cmaes-restart-generations", "generations of each CMA-ES try", type=int, metavar="G")
   flag(exp, "--recovery-init", "recovery starts from a random population (the paper), one seeded with the "
                                "intact genome, or the repertoire's best elites for each damage (needs --repertoire); with "
-                               "--recovery cmaes, each run's initial mean",
+                               "--recovery cmaes, each run's initial mean; with --recovery map-elites, its first batch",
        choices=RECOVERY_INITS)
   flag(exp, "--repertoire", "an earlier repertoire folder (its repertoire.npz), for --recovery-init repertoire",
        metavar="DIR")

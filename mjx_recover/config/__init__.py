@@ -142,9 +142,6 @@ class Config:
     if self.recovery_method == "map-elites" and self.resample_starts:
       raise ValueError("recovery_method map-elites scores each genome once, from fixed starts: resample_starts "
                        "is the GA's")
-    if self.recovery_method == "map-elites" and self.recovery_init != "random":
-      raise ValueError("recovery_method map-elites starts its archives from random genomes: recovery_init is "
-                       "the GA's and CMA-ES's")
     if self.cmaes_restarts < 0 or self.cmaes_restart_generations < 1:
       raise ValueError("cmaes_restarts must be 0 or more and cmaes_restart_generations at least 1")
     if self.cmaes_restarts and (self.cmaes_restarts + 1) * self.cmaes_restart_generations >= self.cmaes_generations:

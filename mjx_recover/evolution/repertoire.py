@@ -140,7 +140,8 @@ def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_st
 
 
 def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Scenario, keys: jax.Array,
-               starts: int = 1, progress=None, check_stop=None, checkpoints=None) -> RepertoireResult:
+               starts: int = 1, progress=None, check_stop=None, checkpoints=None,
+               seeds: np.ndarray | None = None) -> RepertoireResult:
   """MAP-Elites on each of S bodies, R independent archives each (``keys`` (S, R)), every
   archive's batch of every iteration in one call of ``evaluator.simulate``.
 
@@ -149,7 +150,10 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
   them; descriptors: each foot's mean duty factor (a lost foot's is 0, so its dimension
   holds one bin). ``progress(done, total, coverage, best)`` gets the mean coverage and
   the best performance over all archives; stop and checkpoints as :func:`build` (a
-  checkpoint of one archive holds unbatched arrays, as :func:`build` always has)."""
+  checkpoint of one archive holds unbatched arrays, as :func:`build` always has).
+  ``seeds`` (G,) or (S, K, G), K <= ``rcfg.batch``: genomes that take the first slots of
+  the first iteration's batch of every archive of that body (the rest stay random), so
+  the archives start from them within the same evaluations."""
   dims = robot.num_feet
   gcfg, params = cfg.ga, cfg.ga_params
   s, r = keys.shape
@@ -202,7 +206,8 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
         raise Interrupted(it, total, unit="iteration") from None
     pair = split(keys)
     keys, k = pair[:, 0], pair[:, 1]
-    genomes = uniform(k) if it == 0 else children(k, archive)
+    genomes = (_seeded(uniform(k), seeds, s, r) if seeds is not None else uniform(k)) if it == 0 \
+        else children(k, archive)
     traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), starts, axis=0))
     distance = per_start(np.where(traj.finite, traj.displacement[..., 0], -np.inf))
     archive = insert_all(archive, genomes, distance, per_start(duty_factors(traj.touch)))
@@ -216,6 +221,16 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
   history = lambda h: np.stack(h, axis=-1).reshape(s, r, total)  # noqa: E731
   return RepertoireResult(jax.tree.map(shape, archive), history(coverage), history(best),
                           rcfg.batch * (rcfg.iterations + 1), time.perf_counter() - t, done)
+
+
+def _seeded(genomes: jax.Array, seeds: np.ndarray, s: int, r: int) -> jax.Array:
+  """(S * R, batch, G) ``genomes`` with each body's ``seeds`` ((G,) or (S, K, G)) in the
+  first K slots of every one of its R archives (archive-major: body, then run)."""
+  seeds = np.asarray(seeds, np.float32)
+  seeds = np.broadcast_to(seeds, (s, 1, seeds.size)) if seeds.ndim == 1 else seeds
+  if seeds.shape[0] != s or seeds.shape[1] > genomes.shape[1]:
+    raise ValueError(f"seeds {seeds.shape} do not fit {s} bodies' batches of {genomes.shape[1]}")
+  return genomes.at[:, :seeds.shape[1]].set(jnp.asarray(np.repeat(seeds, r, axis=0), genomes.dtype))
 
 
 class RepertoireRecovery(NamedTuple):

@@ -79,12 +79,12 @@ def search_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
   (S, R, G) and the search's result. The paper's GA (:func:`evolve`), CMA-ES
   (:func:`evolve_cmaes`, each run's mean at the seed: the intact genome, or the
   ``r % K``-th of a damage's K repertoire elites for run r), both on ``ev``'s fitness; or
-  MAP-Elites for distance (:func:`map_elites_damaged`; no seed, no baseline, which the
-  config ensures). ``restarts`` are the GA's resampled start poses (None otherwise)."""
+  MAP-Elites for distance (:func:`map_elites_damaged`, the seed in its first batch; no
+  baseline). ``restarts`` are the GA's resampled start poses (None otherwise)."""
   method = ev.cfg.recovery_method
   if method == "map-elites":
     return map_elites_damaged(ev, scenarios, keys, progress=progress, checkpoints=checkpoints,
-                              should_stop=should_stop)
+                              should_stop=should_stop, seeds=seed_genome)
   if method == "ga":
     res = evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
                  checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
@@ -100,14 +100,15 @@ def search_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
 
 
 def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=None, checkpoints=None,
-                       should_stop=None) -> tuple[np.ndarray, EvolveResult]:
+                       should_stop=None, seeds=None) -> tuple[np.ndarray, EvolveResult]:
   """MAP-Elites for distance along +X on each damaged body (``ev.cfg.repertoire``'s
   settings), one archive per run (``keys`` (S, R)), each genome scored by its mean over
   the ``cfg.starts`` start poses of ``scenarios`` (S x starts, damage-major); every
   archive's batch of an iteration in one simulation. Returns each archive's best elite (S, R, G) and the search as an
   :class:`EvolveResult` without GA states: history ``best`` the best distance after each
   iteration, ``mean`` the share of the cells filled. ``progress`` gets
-  :class:`Progress` (fitness "archive"); stop and checkpoints as the GA's."""
+  :class:`Progress` (fitness "archive"); stop and checkpoints as the GA's. ``seeds``
+  (G,) or (S, K, G) take the first slots of the first batch (:func:`repertoire.build_many`)."""
   cfg = ev.cfg
   per_iteration = cfg.repertoire.batch * int(np.prod(keys.shape)) * cfg.starts * ev.physics_steps
   t0, restored = time.perf_counter(), []
@@ -123,7 +124,7 @@ def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=No
       raise Interrupted(0, 0, during="MAP-Elites on the damaged bodies")
 
   built = rp.build_many(ev.robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
-                        check_stop=check_stop, checkpoints=checkpoints)
+                        check_stop=check_stop, checkpoints=checkpoints, seeds=seeds)
   fitness = built.archive.fitness  # (S, R, C)
   genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
   history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),

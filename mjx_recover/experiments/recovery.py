@@ -86,7 +86,8 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
       simulated (detection does); simulated here otherwise.
     checkpoints, should_stop: passed to :func:`evolve`.
     seeds: (S, K, G) genomes placed in the first K slots of every run's initial population
-      of each damage (``recovery_init="repertoire"``: its best elites for that body).
+      (MAP-Elites: first batch) of each damage (``recovery_init="repertoire"``: its best
+      elites for that body).
   """
   if cfg.recovery_init == "repertoire" and seeds is None:
     raise ValueError("--recovery-init repertoire needs a repertoire (--repertoire DIR)")
@@ -201,10 +202,12 @@ def label(damages: list, experiment: str) -> str:
 
 def repertoire_seeds(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, folder: str, damages: list,
                      ev) -> np.ndarray:
-  """(S, P // 2, G): for each damage, the repertoire's best elites on that body."""
+  """(S, K, G): for each damage, the repertoire's best elites on that body by the paper's
+  fitness, as many as the GA keeps (P // 2) or MAP-Elites scores in its first batch."""
   archive, _ = rp.load(pathlib.Path(folder) / "repertoire.npz")
   ranked = rp.recover(robot, intact, archive, damages, ev).ranked
-  k = min(cfg.population // 2, ranked.shape[1])
+  slots = cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
+  k = min(slots, ranked.shape[1])
   ctx.say(f"recovery seeded with the repertoire's best {k} elites for each damage ({folder})")
   return rp.seeds(archive, ranked, k)
 

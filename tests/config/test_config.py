@@ -93,7 +93,7 @@ def test_cmaes_recovery_scores_what_the_ga_scores_and_refuses_resampled_starts()
 def test_map_elites_scores_its_archives_builds_from_one_start():
   """MAP-Elites on a damaged body scores the repertoire's batch each iteration, the
   random one included (1,024 x 101 by default, 13.7x the GA's 7,550); it scores from fixed
-  starts into random archives, so resampled starts and a seeded start are refused, and it
+  starts, so resampled starts are refused, and it
   goes only with experiments that search a damaged body."""
   from mjx_recover.evolution import search
   from mjx_recover.experiments import plan
@@ -103,8 +103,6 @@ def test_map_elites_scores_its_archives_builds_from_one_start():
   assert "1024 genomes x 101 iterations (103,424 evaluations per run)" in search.search_text(cfg)
   with pytest.raises(ValueError, match="from fixed starts"):
     Config(recovery_method="map-elites", starts=2, resample_starts=True)
-  with pytest.raises(ValueError, match="starts its archives from random genomes"):
-    Config(recovery_method="map-elites", recovery_init="intact")
   with pytest.raises(ValueError, match="goes with the experiments that search a damaged body"):
     plan(RunSpec(experiment="closed-loop-table", config=cfg), None)
   with pytest.raises(ValueError, match="resample_starts is the GA's"):

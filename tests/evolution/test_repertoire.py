@@ -1,6 +1,7 @@
 """The behaviour repertoire: grid archive, duty factors, and recovery from it through the CLI."""
 
 import json
+import types
 
 import jax
 import jax.numpy as jnp
@@ -57,10 +58,41 @@ def test_duty_factors_of_a_hand_made_touch_sequence():
   assert rp.cell_index(rp.duty_factors(touch), 5) == np.ravel_multi_index((3, 1, 0, 4), (5,) * 4)
 
 
-def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path):
+class ByFirstWeight:
+  """An evaluator whose rollout goes genome[0] m along +X and touches with foot k while
+  weight k + 1 is positive: the archive's elites can be told from the genomes alone."""
+
+  def simulate(self, scenarios, genomes):
+    g = np.asarray(genomes)
+    touch = np.repeat((g[..., 1:5] > 0)[..., None, :], 4, axis=-2)  # (N, batch, 4 steps, 4 feet)
+    return types.SimpleNamespace(finite=np.ones(g.shape[:-1], bool), touch=touch,
+                                 displacement=np.stack([g[..., 0], 0 * g[..., 0], 0 * g[..., 0]], -1))
+
+
+def test_seeds_take_the_first_batch_of_each_bodys_archives(robot, tiny_cfg):
+  """MAP-Elites seeded (``seeds``, the repertoire's elites on a damaged body): each body's
+  archives start from its own seeds, within the same batch, the rest random."""
+  from mjx_recover.config.parts import RepertoireConfig
+  rcfg = RepertoireConfig(bins=2, batch=4, iterations=1)
+  keys = ga.run_keys(0, 2, 2, stream=2)  # 2 bodies x 2 runs
+  seeds = np.zeros((2, 1, 32), np.float32)
+  seeds[:, 0, 0] = 5.0, 7.0  # farther than any random genome (weights within [-1, 1])
+  built = rp.build_many(robot, tiny_cfg, rcfg, ByFirstWeight(), np.arange(2), keys, seeds=seeds)
+  np.testing.assert_array_equal(built.best[..., 0], [[5.0, 5.0], [7.0, 7.0]])  # (S, R) after the first batch
+  assert np.all(built.best[..., 1] >= built.best[..., 0])
+  unseeded = rp.build_many(robot, tiny_cfg, rcfg, ByFirstWeight(), np.arange(2), keys)
+  assert unseeded.best[..., 0].max() <= 1.0
+  one = rp.build_many(robot, tiny_cfg, rcfg, ByFirstWeight(), np.arange(2), keys, seeds=seeds[0, 0])  # (G,)
+  np.testing.assert_array_equal(one.best[..., 0], 5.0)
+  with pytest.raises(ValueError, match="do not fit"):
+    rp.build_many(robot, tiny_cfg, rcfg, ByFirstWeight(), np.arange(2), keys, seeds=np.zeros((2, 5, 32)))
+
+
+def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path, capsys):
   """Build a tiny repertoire on the intact gait's folder, recover from it, then refine
   with the GA seeded by the best elites: the refined recovery is never worse than the
-  elite it started from (the GA keeps its best half)."""
+  elite it started from (the GA keeps its best half); so is MAP-Elites seeded with them
+  (its first batch holds the elite, its archive keeps the farthest)."""
   rep = tmp_path / "rep"
   assert cli.main(["--experiment", "repertoire", "--intact", str(pipeline_run), "--out", str(rep), *TINY_ARGS,
                    "--repertoire-batch", "16", "--repertoire-iterations", "1", "--processes", "1"]) == 0
@@ -78,6 +110,14 @@ def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path):
   (row,) = json.loads((refined / "summary.json").read_text())["table2"]
   elite = next(r for r in part["rows"] if r["damage"] == "lost:5")
   assert row["mean_trajectory_error"] <= elite["error"] + 1e-3
+  capsys.readouterr()
+  archive = tmp_path / "archive"
+  assert cli.main(["--experiment", "recover", "--damage", "5", "--intact", str(pipeline_run), "--out", str(archive),
+                   *TINY_ARGS, "--recovery", "map-elites", "--repertoire-batch", "16", "--repertoire-iterations", "1",
+                   "--recovery-init", "repertoire", "--repertoire", str(rep), "--processes", "1"]) == 0
+  assert f"recovery seeded with the repertoire's best {min(16, part['filled'])} elites" in capsys.readouterr().out
+  (row,) = json.loads((archive / "summary.json").read_text())["table2"]
+  assert min(row["run_distances_x"]) >= elite["distance_x"] - 1e-4
 
 
 def test_repertoire_flags_are_checked(tmp_path, capsys):
