@@ -118,6 +118,8 @@ def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path, capsys):
   assert f"recovery seeded with the repertoire's best {min(16, part['filled'])} elites" in capsys.readouterr().out
   (row,) = json.loads((archive / "summary.json").read_text())["table2"]
   assert min(row["run_distances_x"]) >= elite["distance_x"] - 1e-4
+  assert f"evaluations per run), seeded with the best elites of the repertoire in {rep}:" in \
+      (archive / "table2.md").read_text()
 
 
 def test_repertoire_flags_are_checked(tmp_path, capsys):
