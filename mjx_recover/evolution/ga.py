@@ -187,11 +187,18 @@ def initial_populations(keys: jax.Array, gcfg: GAConfig, seed_genome: Optional[j
   """
   k_pop, k_next = jnp.moveaxis(jax.vmap(jax.vmap(jax.random.split))(keys), 2, 0)
   pop = jax.vmap(jax.vmap(lambda k: init_population(k, gcfg)))(k_pop)
-  if seed_genome is not None and seed_genome.ndim == 1:
-    pop = pop.at[:, :, 0].set(seed_genome)
-  elif seed_genome is not None:
-    pop = pop.at[:, :, :seed_genome.shape[1]].set(seed_genome[:, None].astype(pop.dtype))
-  return pop, k_next
+  return (pop if seed_genome is None else place_seeds(pop, seed_genome)), k_next
+
+
+def place_seeds(genomes: jax.Array, seeds) -> jax.Array:
+  """(S, R, N, G) ``genomes`` with ``seeds`` in the first slots of every run: (G,) in
+  slot 0, (S, K, G) in the first K slots of every run of scenario s."""
+  seeds = jnp.asarray(seeds, genomes.dtype)
+  if seeds.ndim == 1:
+    return genomes.at[:, :, 0].set(seeds)
+  if seeds.shape[0] != genomes.shape[0] or seeds.shape[1] > genomes.shape[2]:
+    raise ValueError(f"seeds {seeds.shape} do not fit {genomes.shape[0]} scenarios' sets of {genomes.shape[2]}")
+  return genomes.at[:, :, :seeds.shape[1]].set(seeds[:, None])
 
 
 @functools.partial(small_jit, static_argnames=("seed", "scenarios", "runs", "stream"))

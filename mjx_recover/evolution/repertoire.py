@@ -206,8 +206,9 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
         raise Interrupted(it, total, unit="iteration") from None
     pair = split(keys)
     keys, k = pair[:, 0], pair[:, 1]
-    genomes = (_seeded(uniform(k), seeds, s, r) if seeds is not None else uniform(k)) if it == 0 \
-        else children(k, archive)
+    genomes = children(k, archive) if it else uniform(k)
+    if it == 0 and seeds is not None:  # each body's seeds lead the first batch of its R archives
+      genomes = ga.place_seeds(genomes.reshape(s, r, *genomes.shape[1:]), seeds).reshape(genomes.shape)
     traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), starts, axis=0))
     distance = per_start(np.where(traj.finite, traj.displacement[..., 0], -np.inf))
     archive = insert_all(archive, genomes, distance, per_start(duty_factors(traj.touch)))
@@ -221,16 +222,6 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
   history = lambda h: np.stack(h, axis=-1).reshape(s, r, total)  # noqa: E731
   return RepertoireResult(jax.tree.map(shape, archive), history(coverage), history(best),
                           rcfg.batch * (rcfg.iterations + 1), time.perf_counter() - t, done)
-
-
-def _seeded(genomes: jax.Array, seeds: np.ndarray, s: int, r: int) -> jax.Array:
-  """(S * R, batch, G) ``genomes`` with each body's ``seeds`` ((G,) or (S, K, G)) in the
-  first K slots of every one of its R archives (archive-major: body, then run)."""
-  seeds = np.asarray(seeds, np.float32)
-  seeds = np.broadcast_to(seeds, (s, 1, seeds.size)) if seeds.ndim == 1 else seeds
-  if seeds.shape[0] != s or seeds.shape[1] > genomes.shape[1]:
-    raise ValueError(f"seeds {seeds.shape} do not fit {s} bodies' batches of {genomes.shape[1]}")
-  return genomes.at[:, :seeds.shape[1]].set(jnp.asarray(np.repeat(seeds, r, axis=0), genomes.dtype))
 
 
 class RepertoireRecovery(NamedTuple):
