@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -106,6 +106,10 @@ for stage in $stages; do
             # into table2_map-elites_repertoire_ga_wall
             OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall METHODS_S=${MEW_S:-450} \
               METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire --repertoire $out/rep" \
+              bash benchmarks/gpu_warp.sh methods ;;
+    meprep) # mep seeded by the repertoire of rep, into table2_map-elites_repertoire_paper_evals
+            OUT=$out RECOVERY=map-elites TAG=_repertoire_paper_evals METHODS_S=${MEP_S:-300} \
+              METHODS_FLAGS="--repertoire-batch 128 --repertoire-iterations 58 --recovery-init repertoire --repertoire $out/rep" \
               bash benchmarks/gpu_warp.sh methods ;;
     mep) # Table 2 by MAP-Elites for distance at the paper's evaluations a run (128 x 59 = 7,552)
          OUT=$out RECOVERY=map-elites TAG=_paper_evals METHODS_S=${MEP_S:-300} \
