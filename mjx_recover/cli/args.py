@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(exp, "--cmaes-restart-generations", "generations of each CMA-ES try", type=int, metavar="G")
   flag(exp, "--recovery-init", "recovery starts from a random population (the paper), one seeded with the "
                                "intact genome, or the repertoire's best elites for each damage (needs --repertoire); with "
-                               "--recovery cmaes, each run's initial mean; with --recovery map-elites, its first batch",
+                               "--recovery cmaes, each run's initial mean; with --recovery map-elites, its first batch "
+                               "(pipeline, table2, recover; the closed loops take intact)",
        choices=RECOVERY_INITS)
   flag(exp, "--repertoire", "an earlier repertoire folder (its repertoire.npz), for --recovery-init repertoire",
        metavar="DIR")
@@ -231,6 +232,10 @@ def check(spec: RunSpec, flags: dict) -> None:
                      f"that evolve; --experiment {name} evolves nothing")
   if (cfg.recovery_init == "repertoire") != bool(spec.repertoire):
     raise ValueError("--recovery-init repertoire and --repertoire DIR go together")
+  seeded_by = ("pipeline", "table2", "recover") + (CLOSED_LOOPS if cfg.recovery_init == "intact" else ())
+  if cfg.recovery_init != "random" and name not in seeded_by:
+    raise ValueError(f"--recovery-init {cfg.recovery_init} goes with {', '.join(seeded_by)}; "
+                     f"--experiment {name} does not take it")
   if spec.intact and name == "intact":
     raise ValueError("--intact loads a gait for recovery; --experiment intact evolves one")
   if spec.checkpoint_every is not None and spec.checkpoint_every < 1:

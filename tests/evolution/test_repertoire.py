@@ -127,6 +127,11 @@ def test_repertoire_flags_are_checked(tmp_path, capsys):
   assert "--repertoire DIR" in capsys.readouterr().err
   assert cli.main(["--repertoire-bins", "4", "--out", str(tmp_path / "b")]) == 2
   assert "go with --experiment repertoire" in capsys.readouterr().err
+  assert cli.main(["--experiment", "upper-bound", "--recovery-init", "intact", "--out", str(tmp_path / "u")]) == 2
+  assert "--experiment upper-bound does not take it" in capsys.readouterr().err
+  assert cli.main(["--experiment", "closed-loop", "--damage", "lost:5", "--recovery-init", "repertoire",
+                   "--repertoire", str(tmp_path), "--out", str(tmp_path / "l")]) == 2
+  assert "goes with pipeline, table2, recover;" in capsys.readouterr().err
   assert cli.main(["--experiment", "recover", "--damage", "5", "--recovery-init", "repertoire",
                    "--repertoire", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
   assert "no readable repertoire" in capsys.readouterr().err
