@@ -59,7 +59,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
   return {"fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms,
                               "thresholds": {k: (c.threshold * c.reach[c.use]).tolist()
                                              for k, c in res.calibration.items()},
-                              "persistence_thresholds": {k: (c.threshold * c.persist_reach[c.use]).tolist()
+                              "persistence_thresholds": {k: (c.threshold * c.persist_reach[c.persist_use]).tolist()
                                                          for k, c in res.calibration.items()},
                               "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
 

@@ -8,8 +8,11 @@ Detection watches two statistics of each component's square: a one-sided CUSUM,
 ``g = max(0, g + z^2 - 1 - drift)``, which catches a large change at once, and the 40th
 percentile of the last 0.6 s, which catches a steady moderate one (a limp hip) that the
 CUSUM's level, set by the intact robot's short bursts, lets through for over a second.
-An alarm is raised when one of them passes ``margin`` x its own largest value over intact
-calibration episodes.
+The touch sensors are watched by the CUSUM alone: their residual is a disagreement (0 or
++-1), whose running percentile is 0 on every intact calibration episode but jumps to its
+full value when a foot's contact differs for most of a window, so it has no level to
+calibrate. An alarm is raised when one of them passes ``margin`` x its own largest value
+over intact calibration episodes.
 """
 
 
@@ -60,6 +63,11 @@ def components(robot: Robot, sensors: str) -> np.ndarray:
   return np.arange(n) if sensors == "all" else np.arange(j, n)
 
 
+def continuous(robot: Robot, use: np.ndarray) -> np.ndarray:
+  """The components of ``use`` that are not touch sensors (the last ``num_feet``)."""
+  return use[use < robot.num_joints + 9]
+
+
 def statistic(r: np.ndarray, scale: np.ndarray, use: np.ndarray, log_scale: np.ndarray | None = None
               ) -> np.ndarray:
   """Per-step statistic (..., L): the mean squared normalised residual of ``use``
@@ -93,6 +101,8 @@ class Calibration(NamedTuple):
   threshold: float  # alarm level of the detectors (in units of each component's reach)
   use: np.ndarray  # the residual components of this sensor set
   reach: np.ndarray  # (components,) each one's largest CUSUM over the calibration episodes
+  # the components of ``use`` the persistence statistic watches (not the binary touch sensors)
+  persist_use: np.ndarray
   # (components,) each one's largest persistence statistic there (ones: none, persist_steps 0)
   persist_reach: np.ndarray
   drift: float  # the CUSUM's drift
@@ -109,17 +119,18 @@ class Calibration(NamedTuple):
 def detector(r: np.ndarray, cal: Calibration) -> np.ndarray:
   """(..., L) the largest of the per-component detectors, each divided by its reach (its
   largest value on intact calibration episodes): a CUSUM of the squared normalised
-  residuals and, unless off, their running quantile (:func:`persistence`).
+  residuals and, unless off, their running quantile (:func:`persistence`, on
+  ``cal.persist_use``).
 
   One pair per sensor component rather than one of their mean: a single broken joint
   moves a few components a lot, which a mean over all of them would dilute.
   """
   r = r - cal.offset
-  g = component_cusums(r, cal.scale, cal.use, cal.drift) / cal.reach[cal.use][:, None]
-  if cal.persist_steps:
-    p = persistence(r, cal.scale, cal.use, cal.persist_steps, cal.persist_quantile)
-    g = np.maximum(g, p / cal.persist_reach[cal.use][:, None])
-  return np.max(g, axis=-2)
+  g = np.max(component_cusums(r, cal.scale, cal.use, cal.drift) / cal.reach[cal.use][:, None], axis=-2)
+  if cal.persist_steps and cal.persist_use.size:
+    p = persistence(r, cal.scale, cal.persist_use, cal.persist_steps, cal.persist_quantile)
+    g = np.maximum(g, np.max(p / cal.persist_reach[cal.persist_use][:, None], axis=-2))
+  return g
 
 
 def component_cusums(r: np.ndarray, scale: np.ndarray, use: np.ndarray, drift: float) -> np.ndarray:
@@ -151,13 +162,15 @@ def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisCo
   r_intact, flat = r_intact - offset, flat - offset
   scale = np.maximum(np.sqrt(np.mean(flat * flat, 0)), SCALE_FLOOR)
   use = components(robot, sensors)
+  persist_use = continuous(robot, use)
   steps = int(round(cfg.persist_s / control_dt))
   reach, persist_reach = np.ones_like(scale), np.ones_like(scale)
   reach[use] = np.maximum(component_cusums(r_intact, scale, use, cfg.drift).max(axis=(0, 2)), SCALE_FLOOR)
   if steps:
-    p = persistence(r_intact, scale, use, steps, cfg.persist_quantile)
-    persist_reach[use] = np.maximum(p.max(axis=(0, 2)), SCALE_FLOOR)
-  return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach, persist_reach=persist_reach,
+    p = persistence(r_intact, scale, persist_use, steps, cfg.persist_quantile)
+    persist_reach[persist_use] = np.maximum(p.max(axis=(0, 2)), SCALE_FLOOR)
+  return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach, persist_use=persist_use,
+                     persist_reach=persist_reach,
                      drift=cfg.drift, persist_steps=steps, persist_quantile=cfg.persist_quantile,
                      lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad), offset=offset)
 

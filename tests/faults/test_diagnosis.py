@@ -80,7 +80,7 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
   n = len(residuals.components(robot, "all"))  # residual components
   ones = np.ones(n)
   cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=residuals.components(robot, "all"), reach=ones,
-                       persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005,
+                       persist_use=residuals.components(robot, "all"), persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005,
                        offset=np.zeros(n))
   jobs = [(0, "all", log.fault_step + 1, cal)]
   off, scores = {}, {}
@@ -113,7 +113,8 @@ def test_a_torso_only_job_is_scored_from_its_likeliest_onset(robot):
   tracked = dg.track_intact(tracker, bank, obs, ctrl, torso_every=5)
   use = residuals.components(robot, "torso")
   n = len(residuals.components(robot, "all"))
-  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=use, reach=np.ones(n), persist_reach=np.ones(n),
+  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=use, reach=np.ones(n), persist_use=use,
+                              persist_reach=np.ones(n),
                               drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005, offset=np.zeros(n))
   window, start, onsets = 25, log.fault_step + 15, (0, 5, 10, 15)
   scores, angles, _ = dg.score_bank(tracker, bank, obs, ctrl, [(0, "torso", start, cal)], tracked, window,
@@ -170,6 +171,34 @@ def test_a_steady_excess_alarms_where_a_larger_burst_does_not(robot):
   assert found[0.0] == -1 or found[0.0] > fault + 50  # the CUSUM alone: not within 1 s
   # the quantile: once 60 % of its 0.6 s (30 steps) window is raised, and within it
   assert fault + 18 <= found[0.6] <= fault + 30, found
+
+
+def test_touch_sensors_are_left_to_the_cusum(robot):
+  """A touch residual is a disagreement, 0 or 1. Intact episodes that disagree on half of
+  one 0.6 s stretch keep its running 40th percentile at 0, so a hold-out episode that
+  disagrees on two thirds of one would pass any multiple of that level: the touch
+  components are watched by the CUSUM only, which has seen such stretches. A foot that
+  never touches again (a lost leg) is still found, by the CUSUM."""
+  rng = np.random.default_rng(1)
+  steps, dt = 120, 0.02
+  touch = robot.num_joints + 9  # the first foot's touch component
+  r = rng.normal(size=(42, steps, 21))
+  r[..., touch:] = 0.0
+  for e in range(41):  # 30 calibration, 10 hold-out: one stretch a half; episode 40: two thirds
+    t = rng.integers(0, steps - 30)
+    r[e, t:t + 30:2, touch] = 1.0
+    if e == 40:
+      r[e, t + 1:t + 30:6, touch] = 1.0
+  r[41, 60:, touch] = 1.0  # the foot stops touching for good at step 60
+  cal = residuals.calibrate(r[:30], robot, "all", DiagnosisConfig(), 0.002, dt)
+  assert touch not in cal.persist_use and touch in cal.use and len(cal.persist_use) == 17
+  alarm = residuals.first_alarm(residuals.detector(r, cal), cal.threshold)
+  assert np.all(alarm[30:41] == -1), alarm
+  rise = 1.0 / cal.scale[touch] ** 2 - 1.0 - cal.drift  # the CUSUM's climb a step of disagreement
+  assert alarm[41] == 60 + int(np.floor(cal.threshold * cal.reach[touch] / rise)), alarm[41]
+  # What the persistence statistic on that component would have said of episode 40:
+  p = residuals.persistence(r[:41], cal.scale, np.array([touch]), cal.persist_steps, cal.persist_quantile)
+  assert p[:30].max() == 0.0 and p[40].max() > 0.0
 
 
 def test_a_still_encoder_decides_between_the_kinds_of_fault(robot):
@@ -242,7 +271,8 @@ def test_detect_through_the_cli_diagnoses_amputations_with_few_false_alarms(pipe
   assert len(levels["all"]) == 21 and len(levels["torso"]) == 13 and min(levels["all"]) > 0
   assert levels["all, noise-free"] != levels["all"]
   persistent = result["persistence_thresholds"]
-  assert len(persistent["all"]) == 21 and len(persistent["torso"]) == 13 and min(persistent["all"]) > 0
+  # The persistence statistic leaves the 4 binary touch sensors to the CUSUM.
+  assert len(persistent["all"]) == 17 and len(persistent["torso"]) == 9 and min(persistent["all"]) > 0
   rows = {(r["fault"], r["noise"], r["sensors"]): r for r in result["rows"]}
   assert len(rows) == 8  # 2 faults x (noise, noise-free) x (all, torso)
   for fault in ("lost:1", "lost:5"):
