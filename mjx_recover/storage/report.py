@@ -146,7 +146,8 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
            f"control steps ({settings.get('torso_resync_every', settings['resync_every'])} while detecting "
            f"with the torso only); alarm at {settings['margin']:g} x each component's calibration maximum of its "
            f"CUSUM" + (f" or of its {100 * settings['persist_quantile']:g}th percentile over "
-                        f"{settings['persist_s']:g} s" if settings["persist_s"] else "") + ").", "",
+                        f"{settings['persist_s']:g} s (not the touch sensors)" if settings["persist_s"] else "")
+           + ").", "",
            "False alarms on intact episodes: " + "; ".join(
                f"{s}: {v['alarms']} of {v['episodes']} ({100 * v['rate']:.1f} %)" for s, v in false_alarms.items()),
            "", "| noise | sensors | detected | within 1 s | worst delay (s) | mean delay (s) | top-1 | top-3 |",
