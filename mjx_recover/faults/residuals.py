@@ -30,6 +30,7 @@ from mjx_recover.faults.observer import SENSOR_SETS
 
 
 SCALE_FLOOR = 1e-4  # residual spreads below this are taken as this (noise-free calibration)
+TORSO_COMPONENTS = 9  # position, orientation (a rotation vector) and gyro, 3 each
 
 
 def _quat_error(q_obs: np.ndarray, q_pred: np.ndarray) -> np.ndarray:
@@ -59,13 +60,13 @@ def components(robot: Robot, sensors: str) -> np.ndarray:
   if sensors not in SENSOR_SETS:
     raise ValueError(f"sensor set must be one of {SENSOR_SETS}, got {sensors!r}")
   j = robot.num_joints
-  n = j + 9 + robot.num_feet
+  n = j + TORSO_COMPONENTS + robot.num_feet
   return np.arange(n) if sensors == "all" else np.arange(j, n)
 
 
 def continuous(robot: Robot, use: np.ndarray) -> np.ndarray:
   """The components of ``use`` that are not touch sensors (the last ``num_feet``)."""
-  return use[use < robot.num_joints + 9]
+  return use[use < robot.num_joints + TORSO_COMPONENTS]
 
 
 def statistic(r: np.ndarray, scale: np.ndarray, use: np.ndarray, log_scale: np.ndarray | None = None

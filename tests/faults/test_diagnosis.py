@@ -79,9 +79,10 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
   tracked = dg.track_intact(tracker, bank, obs[:, :window + 1], ctrl[:, :window])
   n = len(residuals.components(robot, "all"))  # residual components
   ones = np.ones(n)
-  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=residuals.components(robot, "all"), reach=ones,
-                       persist_use=residuals.components(robot, "all"), persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005,
-                       offset=np.zeros(n))
+  every = residuals.components(robot, "all")
+  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=every, reach=ones, persist_use=every,
+                              persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005,
+                              offset=np.zeros(n))
   jobs = [(0, "all", log.fault_step + 1, cal)]
   off, scores = {}, {}
   for refinements in (0, 1):
