@@ -201,15 +201,18 @@ def label(damages: list, experiment: str) -> str:
 
 
 def repertoire_seeds(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, folder: str, damages: list,
-                     ev) -> np.ndarray:
+                     ev) -> tuple[np.ndarray, int]:
   """(S, K, G): for each damage, the repertoire's best elites on that body by the paper's
-  fitness, as many as the GA keeps (P // 2) or MAP-Elites scores in its first batch."""
+  fitness, as many as the GA keeps (P // 2) or MAP-Elites scores in its first batch; and
+  how many elites were tried on each damaged body to rank them (rollouts outside the
+  search's own evaluations)."""
   archive, _ = rp.load(pathlib.Path(folder) / "repertoire.npz")
   ranked = rp.recover(robot, intact, archive, damages, ev).ranked
   slots = cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
   k = min(slots, ranked.shape[1])
-  ctx.say(f"recovery seeded with the repertoire's best {k} elites for each damage ({folder})")
-  return rp.seeds(archive, ranked, k)
+  ctx.say(f"recovery seeded with the repertoire's best {k} elites for each damage ({folder}; "
+          f"{ranked.shape[1]} elites tried on each damaged body)")
+  return rp.seeds(archive, ranked, k), int(ranked.shape[1])
 
 
 def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list, name: str,
@@ -220,7 +223,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   plant, plant_s = on_the_plant(ctx, robot, cfg, intact, damages) if name == LABEL else (None, 0.0)
   ctx.check_stop("the paper's detector")
   with make_evaluator(robot, cfg, "recovery", search_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
-    seeds = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else None
+    seeds, tried = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else (None, 0)
     before = detect(robot, cfg, intact, damages, evaluator=ev)
     detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,
                  "false_alarm_rate": before.calibration.false_alarm_rate,
@@ -241,7 +244,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
     detection["plant"] = plant
   rows = table2_rows(robot, rec, intact)
   seeded = {"intact": ", seeded with the intact genome",
-            "repertoire": f", seeded with the best elites of the repertoire in {repertoire}"}.get(cfg.recovery_init, "")
+            "repertoire": f", seeded with the best elites of the repertoire in {repertoire} (all {tried} tried once "
+                          "on each damaged body first)"}.get(cfg.recovery_init, "")
   ctx.table("table2.md", report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs, cfg.upright,
                                                    search_text(cfg) + seeded))
   ctx.write_text("table2.csv", report.table2_csv(rows))
@@ -259,7 +263,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
       "table2": rows,
       "detection": detection,
       "recovery": {"runs": cfg.recovery_runs, "method": cfg.recovery_method, "init": cfg.recovery_init,
-                   "upright": cfg.upright,
+                   "upright": cfg.upright, "seed_rollouts_per_damage": tried,
                    "file": "recovery.npz", "resumed_from": ev_res.resumed_from,
                    "compile_s": compile_s, "run_s": ev_res.run_s, "env_steps": ev_res.env_steps,
                    "env_steps_per_s": ev_res.env_steps / ev_res.run_s, "plant_detection_s": plant_s},

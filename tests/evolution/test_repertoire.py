@@ -107,7 +107,9 @@ def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path, capsys):
   assert cli.main(["--experiment", "recover", "--damage", "5", "--intact", str(pipeline_run), "--out", str(refined),
                    *TINY_ARGS, "--generations", "2", "--recovery-init", "repertoire", "--repertoire", str(rep),
                    "--processes", "1"]) == 0
-  (row,) = json.loads((refined / "summary.json").read_text())["table2"]
+  refined_summary = json.loads((refined / "summary.json").read_text())
+  (row,) = refined_summary["table2"]
+  assert refined_summary["recovery"]["seed_rollouts_per_damage"] == part["filled"]
   elite = next(r for r in part["rows"] if r["damage"] == "lost:5")
   assert row["mean_trajectory_error"] <= elite["error"] + 1e-3
   capsys.readouterr()
@@ -118,8 +120,8 @@ def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path, capsys):
   assert f"recovery seeded with the repertoire's best {min(16, part['filled'])} elites" in capsys.readouterr().out
   (row,) = json.loads((archive / "summary.json").read_text())["table2"]
   assert min(row["run_distances_x"]) >= elite["distance_x"] - 1e-4
-  assert f"evaluations per run), seeded with the best elites of the repertoire in {rep}:" in \
-      (archive / "table2.md").read_text()
+  assert (f"evaluations per run), seeded with the best elites of the repertoire in {rep} (all {part['filled']} "
+          "tried once on each damaged body first):") in (archive / "table2.md").read_text()
 
 
 def test_repertoire_flags_are_checked(tmp_path, capsys):
