@@ -209,10 +209,11 @@ def repertoire_seeds(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact,
   archive, _ = rp.load(pathlib.Path(folder) / "repertoire.npz")
   ranked = rp.recover(robot, intact, archive, damages, ev).ranked
   slots = cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
-  k = min(slots, ranked.shape[1])
+  tried = int(ranked.shape[1])
+  k = min(slots, tried)
   ctx.say(f"recovery seeded with the repertoire's best {k} elites for each damage ({folder}; "
-          f"{ranked.shape[1]} elites tried on each damaged body)")
-  return rp.seeds(archive, ranked, k), int(ranked.shape[1])
+          f"{tried} elites tried on each damaged body)")
+  return rp.seeds(archive, ranked, k), tried
 
 
 def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list, name: str,
