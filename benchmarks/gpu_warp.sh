@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -110,6 +110,20 @@ for stage in $stages; do
             OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall METHODS_S=${MEW_S:-450} \
               METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire --repertoire $out/rep" \
               bash benchmarks/gpu_warp.sh methods ;;
+    mewrepiso) # mewrep with Iso+LineDD children, once per ISO="ISO/LINE ..." (default 0.02/0.2), into
+               # table2_map-elites_repertoire_ga_wall_iso${ISO/LINE}
+               for sig in ${ISO:-0.02/0.2}; do
+                 OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall_iso${sig/\//_} METHODS_S=${MEW_S:-450} \
+                   METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire \
+--repertoire $out/rep --repertoire-variation iso-line --iso-sigma ${sig%/*} --line-sigma ${sig#*/}" \
+                   bash benchmarks/gpu_warp.sh methods
+               done ;;
+    upperrep) # the upper bound by MAP-Elites seeded with the repertoire of rep (its elites that go
+              # farthest on each body), 512 x 148 = 75,776 evaluations a run (10x the paper's), 2 runs;
+              # UPPERREP_FLAGS after (e.g. "--repertoire-variation iso-line"), into upper_rep
+              OUT=$out UPPER_TAG=_rep UPPER_S=${UPPERREP_S:-600} UPPER_FLAGS="--recovery map-elites --repertoire-batch 512 \
+--repertoire-iterations 147 --recovery-init repertoire --repertoire $out/rep ${UPPERREP_FLAGS:-}" \
+                bash benchmarks/gpu_warp.sh upper ;;
     meprep) # mep seeded by the repertoire of rep, into table2_map-elites_repertoire_paper_evals
             OUT=$out RECOVERY=map-elites TAG=_repertoire_paper_evals METHODS_S=${MEP_S:-300} \
               METHODS_FLAGS="--repertoire-batch 128 --repertoire-iterations 58 --recovery-init repertoire --repertoire $out/rep" \

@@ -20,6 +20,7 @@ os.makedirs(_CACHE, exist_ok=True)
 os.environ.setdefault("MJX_RECOVER_CACHE_DIR", _CACHE)
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["MJX_RECOVER_CACHE_DIR"])
@@ -34,6 +35,20 @@ mujoco_backend.keep_pools()  # one C MuJoCo pool per test worker, as one per CLI
 
 # 2 s episodes (100 control steps, one per sample), 8 genomes, 4 generations in chunks of 2.
 TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2)
+
+
+def c_distance(robot, damage: str, genome) -> float:
+  """Distance along +X of ``genome`` (tiny episodes) on the damaged body, re-simulated in C MuJoCo."""
+  from mjx_recover.sim import damage as dmg
+  from mjx_recover.sim.rollout import Layout
+  cfg = Config(**TINY)
+  sc = dmg.scenario(robot, dmg.parse(damage, robot))
+  m = mujoco_backend.scenario_model(robot.mj_model, sc.fields)
+  traj = mujoco_backend.rollout(m, genome, layout=Layout.of(robot), controller=cfg.controller,
+                                episode=cfg.episode, touch_mask=sc.touch_mask, qpos=np.asarray(sc.data0.qpos))
+  return float(traj.displacement[0])
+
+
 TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2",
              "--recovery-runs", "2", "--checkpoint-every", "2"]
 # The main job (intact gait, detection, Table 2): its detection on the plant calibrates on

@@ -8,6 +8,7 @@ import dataclasses
 import pathlib
 
 from mjx_recover.config import CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_STARTS, RECOVERY_INITS, RECOVERY_METHODS, Config
+from mjx_recover.config.parts import VARIATIONS
 from mjx_recover.config.spec import RunSpec
 from mjx_recover.experiments import CLOSED_LOOPS, EXPERIMENTS
 from mjx_recover.sim.backends import BACKENDS
@@ -37,11 +38,14 @@ FLAGS = {
     "noise_touch": "config.faults.noise.touch_flip", "plant_mismatch": "config.faults.mismatch",
     "repertoire_bins": "config.repertoire.bins",
     "repertoire_batch": "config.repertoire.batch", "repertoire_iterations": "config.repertoire.iterations",
+    "repertoire_variation": "config.repertoire.variation", "iso_sigma": "config.repertoire.iso_sigma",
+    "line_sigma": "config.repertoire.line_sigma",
 }
 DETECT_FLAGS = ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "lock_refinements",
                 "noise_encoder", "noise_position", "noise_orientation", "noise_gyro", "noise_touch",
                 "plant_mismatch", "residual_offsets")
-REPERTOIRE_FLAGS = ("repertoire_bins", "repertoire_batch", "repertoire_iterations")
+REPERTOIRE_FLAGS = ("repertoire_bins", "repertoire_batch", "repertoire_iterations", "repertoire_variation",
+                    "iso_sigma", "line_sigma")
 
 
 def _default(path: str):
@@ -96,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(exp, "--recovery-init", "recovery starts from a random population (the paper), one seeded with the "
                                "intact genome, or the repertoire's best elites for each damage (needs --repertoire); with "
                                "--recovery cmaes, each run's initial mean; with --recovery map-elites, its first batch "
-                               "(pipeline, table2, recover; the closed loops take intact)",
+                               "(pipeline, table2, recover; upper-bound takes repertoire, ranked by distance; the "
+                               "closed loops take intact)",
        choices=RECOVERY_INITS)
   flag(exp, "--repertoire", "an earlier repertoire folder (its repertoire.npz), for --recovery-init repertoire",
        metavar="DIR")
@@ -168,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
   flag(rep, "--repertoire-bins", "cells per duty factor", type=int, metavar="N")
   flag(rep, "--repertoire-batch", "genomes per iteration", type=int, metavar="N")
   flag(rep, "--repertoire-iterations", "iterations after the random one", type=int, metavar="N")
+  flag(rep, "--repertoire-variation", "how a child is made: the GA's mutation of one elite, or Iso+LineDD of two "
+                                      "(Vassiliades and Mouret 2018)", choices=VARIATIONS)
+  flag(rep, "--iso-sigma", "Iso+LineDD's isotropic spread, in genome units", type=float, metavar="S")
+  flag(rep, "--line-sigma", "Iso+LineDD's spread along the line between the two elites", type=float, metavar="S")
 
   out = p.add_argument_group("output")
   flag(out, "--overwrite", "allow --out to hold earlier results", action="store_true")
@@ -224,15 +233,18 @@ def check(spec: RunSpec, flags: dict) -> None:
   if name in ("pipeline", "table2") and spec.scenarios:
     raise ValueError("--scenarios goes with --experiment detect; Table 2 detects its own damages")
   if name != "repertoire" and cfg.recovery_method != "map-elites" and any(f in flags for f in REPERTOIRE_FLAGS):
-    raise ValueError("--repertoire-bins, --repertoire-batch and --repertoire-iterations go with "
-                     "--experiment repertoire or --recovery map-elites")
+    raise ValueError("--repertoire-bins, --repertoire-batch, --repertoire-iterations, --repertoire-variation, "
+                     "--iso-sigma and --line-sigma go with --experiment repertoire or --recovery map-elites")
+  if cfg.repertoire.variation != "iso-line" and any(f in flags for f in ("iso_sigma", "line_sigma")):
+    raise ValueError("--iso-sigma and --line-sigma go with --repertoire-variation iso-line")
   if name in ("detect", "repertoire") and (cfg.starts != 1 or "start_noise" in flags or cfg.resample_starts
                                            or cfg.lock_noise_deg):
     raise ValueError(f"--starts, --start-noise, --resample-starts and --lock-noise go with the experiments "
                      f"that evolve; --experiment {name} evolves nothing")
   if (cfg.recovery_init == "repertoire") != bool(spec.repertoire):
     raise ValueError("--recovery-init repertoire and --repertoire DIR go together")
-  seeded_by = ("pipeline", "table2", "recover") + (CLOSED_LOOPS if cfg.recovery_init == "intact" else ())
+  seeded_by = ("pipeline", "table2", "recover") + (("upper-bound",) if cfg.recovery_init == "repertoire" else
+                                                   CLOSED_LOOPS)
   if cfg.recovery_init != "random" and name not in seeded_by:
     raise ValueError(f"--recovery-init {cfg.recovery_init} goes with {', '.join(seeded_by)}; "
                      f"--experiment {name} does not take it")

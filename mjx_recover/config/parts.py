@@ -47,6 +47,10 @@ class GAConfig:
     return self.population - self.survivors
 
 
+# How MAP-Elites makes a child (RepertoireConfig.variation).
+VARIATIONS = ("mutation", "iso-line")
+
+
 @dataclasses.dataclass(frozen=True)
 class RepertoireConfig:
   """MAP-Elites settings.
@@ -55,17 +59,30 @@ class RepertoireConfig:
     bins: cells per descriptor dimension (duty factor in [0, 1] cut into equal bins).
     batch: genomes simulated per iteration (the first iteration's are random).
     iterations: iterations after the random one.
+    variation: how a child is made from the archive: "mutation", the GA's mutation of one
+      elite; or "iso-line", Iso+LineDD (Vassiliades and Mouret 2018, QDax's
+      ``isoline_variation``) of two elites x, y: ``x + iso_sigma N(0, I) + line_sigma N(0, 1) (y - x)``.
+    iso_sigma, line_sigma: Iso+LineDD's spreads, in genome units (the genome range is 2 wide).
   """
 
   bins: int = 5
   batch: int = 1024
   iterations: int = 100
+  variation: str = "mutation"
+  iso_sigma: float = 0.02
+  line_sigma: float = 0.2
 
   def __post_init__(self):
     for name in ("bins", "batch", "iterations"):
       value = getattr(self, name)
       if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise ValueError(f"repertoire {name} must be a positive integer, got {value!r}")
+    if self.variation not in VARIATIONS:
+      raise ValueError(f"variation must be one of {VARIATIONS}, got {self.variation!r}")
+    for name in ("iso_sigma", "line_sigma"):
+      value = getattr(self, name)
+      if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < math.inf:
+        raise ValueError(f"{name} must be a finite number at least 0, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)

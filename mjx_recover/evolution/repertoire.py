@@ -2,8 +2,8 @@
 
 MAP-Elites over a grid of each foot's **duty factor** (the fraction of control steps the
 foot is down; one dimension per foot of the robot's description), performance = distance
-along +X on the intact body. Each iteration mutates elites drawn uniformly from the filled
-cells and simulates the whole batch in one call of the experiment's evaluator (batched
+along +X on the intact body. Each iteration varies elites drawn uniformly from the filled
+cells (the GA's mutation, or Iso+LineDD: ``RepertoireConfig.variation``) and simulates the whole batch in one call of the experiment's evaluator (batched
 MJX, or the C MuJoCo pool). Recovery from the repertoire simulates every elite on the
 damaged body in one batched rollout and keeps the one with the best paper recovery
 fitness (smallest summed 100-point distance to the intact baseline); the GA can refine
@@ -91,13 +91,23 @@ def insert(archive: Archive, genomes, fitness, descriptors, bins: int) -> Archiv
                  descriptors, cell_index(descriptors, bins))
 
 
-@functools.partial(ga.small_jit, static_argnames=("n", "gcfg"))
-def offspring(key: jax.Array, archive: Archive, n: int, params: ga.GAParams, gcfg: ga.GAConfig) -> jax.Array:
-  """(n, G) mutants of elites drawn uniformly from the filled cells (the GA's mutation)."""
+@functools.partial(ga.small_jit, static_argnames=("n", "gcfg", "rcfg"))
+def offspring(key: jax.Array, archive: Archive, n: int, params: ga.GAParams, gcfg: ga.GAConfig,
+              rcfg: RepertoireConfig = RepertoireConfig()) -> jax.Array:
+  """(n, G) children of elites drawn uniformly from the filled cells, by ``rcfg.variation``:
+  the GA's mutation of one elite, or Iso+LineDD of two (clipped to the genome range as the
+  GA's mutation is, when ``gcfg.clip``)."""
   k_pick, k_mut = jax.random.split(key)
   p = archive.filled / jnp.maximum(archive.filled.sum(), 1)
-  parents = archive.genomes[jax.random.choice(k_pick, archive.fitness.shape[0], (n,), p=p)]
-  return jax.vmap(lambda k, g: ga.mutate(k, g, params, gcfg))(jax.random.split(k_mut, n), parents)
+  cells = archive.fitness.shape[0]
+  parents = archive.genomes[jax.random.choice(k_pick, cells, (n,), p=p)]
+  if rcfg.variation == "mutation":
+    return jax.vmap(lambda k, g: ga.mutate(k, g, params, gcfg))(jax.random.split(k_mut, n), parents)
+  k_other, k_iso, k_line = jax.random.split(k_mut, 3)
+  others = archive.genomes[jax.random.choice(k_other, cells, (n,), p=p)]
+  line = rcfg.line_sigma * jax.random.normal(k_line, (n, 1))
+  out = parents + rcfg.iso_sigma * jax.random.normal(k_iso, parents.shape) + line * (others - parents)
+  return jnp.clip(out, gcfg.init_low, gcfg.init_high) if gcfg.clip else out
 
 
 class RepertoireResult(NamedTuple):
@@ -190,7 +200,7 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
   split = jax.vmap(jax.random.split)
   uniform = jax.vmap(lambda k: jax.random.uniform(k, (rcfg.batch, gcfg.genome_size), minval=gcfg.init_low,
                                                   maxval=gcfg.init_high))
-  children = jax.vmap(lambda k, a: offspring(k, a, rcfg.batch, params, gcfg))
+  children = jax.vmap(lambda k, a: offspring(k, a, rcfg.batch, params, gcfg, rcfg))
   insert_all = jax.vmap(lambda a, g, f, d: insert(a, g, f, d, rcfg.bins))
   per_start = lambda a: np.asarray(a).reshape((s * r, starts) + np.shape(a)[1:]).mean(1)  # noqa: E731
   t = time.perf_counter()
@@ -267,6 +277,18 @@ def recover(robot, intact, archive: Archive, damages: list, evaluator) -> Repert
   chosen = jax.tree.map(lambda a: a[np.arange(s), pick], traj)
   return RepertoireRecovery(genomes[pick], error[np.arange(s), pick], chosen, ranked,
                             time.perf_counter() - t)
+
+
+def ranked_by_distance(robot, archive: Archive, damages: list, evaluator) -> np.ndarray:
+  """(S, E) the filled elites' indices on each damaged body, farthest along +X first
+  (one batched rollout of every elite on every body; a non-finite one last)."""
+  genomes = elites(archive)
+  if not len(genomes):
+    raise ValueError("the repertoire has no elites")
+  sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+  traj = evaluator.simulate(sc, np.broadcast_to(genomes, (len(damages),) + genomes.shape))
+  distance = np.where(np.asarray(traj.finite), np.asarray(traj.displacement[..., 0]), -np.inf)
+  return np.argsort(-distance, axis=1, kind="stable")
 
 
 def seeds(archive: Archive, ranked: np.ndarray, k: int) -> np.ndarray:

@@ -52,6 +52,12 @@ def search_batch(cfg: Config, scenarios: int, runs: int) -> int:
   return generation_batch(cfg, scenarios, runs)
 
 
+def seed_slots(cfg: Config) -> int:
+  """Genomes of a damaged body's start that seeds can fill: the GA's survivors (P // 2),
+  MAP-Elites' first batch, or CMA-ES's runs' means (one each: as many as the GA's)."""
+  return cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
+
+
 def search_evaluations(cfg: Config) -> int:
   """Genomes one run of a damaged body's search scores (MAP-Elites: one archive's build)."""
   r = cfg.repertoire
@@ -67,7 +73,8 @@ def search_text(cfg: Config) -> str:
             f"{cfg.evaluations_per_run:,} evaluations per run)")
   if cfg.recovery_method == "map-elites":
     r = cfg.repertoire
-    return (f"MAP-Elites on the damaged body over the feet's duty factors ({r.bins} bins each), {r.batch} "
+    how = f", Iso+LineDD {r.iso_sigma:g}/{r.line_sigma:g}" if r.variation == "iso-line" else ""
+    return (f"MAP-Elites on the damaged body over the feet's duty factors ({r.bins} bins each{how}), {r.batch} "
             f"genomes x {r.iterations + 1} iterations ({search_evaluations(cfg):,} evaluations per run)")
   return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"
 

@@ -18,7 +18,7 @@ from mjx_recover.evolution import fitness as fit
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evaluators import make_evaluator
 from mjx_recover.evolution.evolve import EvolveResult
-from mjx_recover.evolution.search import damaged_generations, search_batch, search_damaged, search_text
+from mjx_recover.evolution.search import damaged_generations, search_batch, search_damaged, search_text, seed_slots
 from mjx_recover.evolution.ga import run_keys
 from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
 from mjx_recover.experiments import videos
@@ -208,9 +208,8 @@ def repertoire_seeds(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact,
   search's own evaluations)."""
   archive, _ = rp.load(pathlib.Path(folder) / "repertoire.npz")
   ranked = rp.recover(robot, intact, archive, damages, ev).ranked
-  slots = cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
   tried = int(ranked.shape[1])
-  k = min(slots, tried)
+  k = min(seed_slots(cfg), tried)
   ctx.say(f"recovery seeded with the repertoire's best {k} elites for each damage ({folder}; "
           f"{tried} elites tried on each damaged body)")
   return rp.seeds(archive, ranked, k), tried

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import TINY, TINY_ARGS
+from conftest import TINY, TINY_ARGS, c_distance
 
 from mjx_recover import cli
 from mjx_recover import config as configs
@@ -15,23 +15,11 @@ from mjx_recover.sim import damage as dmg
 from mjx_recover.config import Config
 from mjx_recover import paper
 from mjx_recover.evolution import evaluators
-from mjx_recover.sim import mujoco_backend as mb
-from mjx_recover.sim.rollout import Layout
 
 
 @pytest.fixture(scope="module")
 def intact_run(pipeline_run):
   return pipeline_run
-
-
-def c_distance(robot, damage: str, genome) -> float:
-  """Distance along +X of ``genome`` on the damaged body, re-simulated in C MuJoCo."""
-  cfg = Config(**TINY)
-  sc = dmg.scenario(robot, dmg.parse(damage, robot))
-  m = mb.scenario_model(robot.mj_model, sc.fields)
-  traj = mb.rollout(m, genome, layout=Layout.of(robot), controller=cfg.controller,
-                    episode=cfg.episode, touch_mask=sc.touch_mask, qpos=np.asarray(sc.data0.qpos))
-  return float(traj.displacement[0])
 
 
 def test_table2_is_computed_from_the_saved_controllers(intact_run, robot):

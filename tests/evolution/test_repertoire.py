@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import TINY_ARGS
+from conftest import TINY_ARGS, c_distance
 
 from mjx_recover import cli
 from mjx_recover.evolution import ga
@@ -52,6 +52,40 @@ def test_the_archive_programs_compile_cheaper_to_the_same_bits():
   np.testing.assert_array_equal(mutants, again)
 
 
+def test_iso_line_children_lie_between_two_elites_of_the_filled_cells():
+  """Iso+LineDD: without its isotropic spread a child lies on the line through the two
+  elites of an archive of two (never an empty cell's zeros); with it alone, it is one
+  elite plus N(0, iso_sigma^2) noise on every gene; children are clipped to the genome range."""
+  from mjx_recover.config.parts import RepertoireConfig
+  archive = rp.empty(9, 4, 2)
+  a, b = np.array([0.5, -0.5, 0.2, 0.0], np.float32), np.array([-0.3, 0.1, 0.2, 0.6], np.float32)
+  archive = rp.insert(archive, np.stack([a, b]), np.array([1.0, 2.0]), np.array([[0.1, 0.1], [0.9, 0.9]]), bins=3)
+  params, gcfg = ga.GAParams(), ga.GAConfig(population=8, genome_size=4)
+  line = rp.offspring(jax.random.key(1), archive, n=400, params=params, gcfg=gcfg,
+                      rcfg=RepertoireConfig(variation="iso-line", iso_sigma=0.0, line_sigma=0.1))
+  line = np.asarray(line)
+  inside = np.all(np.abs(line) < 1, axis=1)  # the clipped ones leave the line
+  assert 0.9 < inside.mean()
+  t = (line - a) @ (b - a) / ((b - a) @ (b - a))
+  np.testing.assert_allclose(line[inside], a + t[inside, None] * (b - a), atol=1e-6)
+  assert np.all(line[:, 2] == np.float32(0.2))  # both elites' shared gene: on the line
+  # Half the pairs are one elite twice (the child is that elite); the others step
+  # N(0, line_sigma^2) times b - a from a, or a - b from b.
+  same = np.isclose(t, 0, atol=1e-6) | np.isclose(t, 1, atol=1e-6)
+  assert 0.4 < same.mean() < 0.6
+  np.testing.assert_allclose(np.std(np.where(t < 0.5, t, 1 - t)[~same]), 0.1, rtol=0.15)
+  iso = np.asarray(rp.offspring(jax.random.key(2), archive, n=2000, params=params, gcfg=gcfg,
+                                rcfg=RepertoireConfig(variation="iso-line", iso_sigma=0.05, line_sigma=0.0)))
+  near_a = np.linalg.norm(iso - a, axis=1) < np.linalg.norm(iso - b, axis=1)
+  assert 0.4 < near_a.mean() < 0.6  # parents uniform over the two filled cells
+  noise = np.concatenate([iso[near_a] - a, iso[~near_a] - b])
+  np.testing.assert_allclose(noise.std(axis=0), 0.05, rtol=0.1)
+  assert np.all(noise != 0)  # every gene moves (the GA's mutation moves 5 %)
+  wide = rp.offspring(jax.random.key(3), archive, n=200, params=params, gcfg=gcfg,
+                      rcfg=RepertoireConfig(variation="iso-line", iso_sigma=2.0, line_sigma=0.0))
+  assert np.abs(np.asarray(wide)).max() == 1.0
+
+
 def test_duty_factors_of_a_hand_made_touch_sequence():
   touch = np.array([[1, 0, 0, 1], [1, 1, 0, 1], [0, 0, 0, 1], [1, 0, 0, 1]], bool)  # 4 steps, 4 feet
   np.testing.assert_allclose(rp.duty_factors(touch), [0.75, 0.25, 0.0, 1.0])
@@ -88,11 +122,12 @@ def test_seeds_take_the_first_batch_of_each_bodys_archives(robot, tiny_cfg):
     rp.build_many(robot, tiny_cfg, rcfg, ByFirstWeight(), np.arange(2), keys, seeds=np.zeros((2, 5, 32)))
 
 
-def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path, capsys):
+def test_repertoire_recovery_through_the_cli(pipeline_run, robot, tmp_path, capsys):
   """Build a tiny repertoire on the intact gait's folder, recover from it, then refine
   with the GA seeded by the best elites: the refined recovery is never worse than the
   elite it started from (the GA keeps its best half); so is MAP-Elites seeded with them
-  (its first batch holds the elite, its archive keeps the farthest)."""
+  (its first batch holds the elite, its archive keeps the farthest), and so is the upper
+  bound seeded with them."""
   rep = tmp_path / "rep"
   assert cli.main(["--experiment", "repertoire", "--intact", str(pipeline_run), "--out", str(rep), *TINY_ARGS,
                    "--repertoire-batch", "16", "--repertoire-iterations", "1", "--processes", "1"]) == 0
@@ -122,6 +157,20 @@ def test_repertoire_recovery_through_the_cli(pipeline_run, tmp_path, capsys):
   assert min(row["run_distances_x"]) >= elite["distance_x"] - 1e-4
   assert (f"evaluations per run), seeded with the best elites of the repertoire in {rep} (all {part['filled']} "
           "tried once on each damaged body first):") in (archive / "table2.md").read_text()
+  # The bound seeded by the elites that go farthest on the damaged body: never below the
+  # farthest of them (each re-simulated here in C MuJoCo), and its search Iso+LineDD.
+  farthest = max(c_distance(robot, "5", g) for g in rp.elites(rp.load(rep / "repertoire.npz")[0]))
+  bound = tmp_path / "bound"
+  assert cli.main(["--experiment", "upper-bound", "--damage", "5", "--intact", str(pipeline_run), "--out", str(bound),
+                   *TINY_ARGS, "--recovery", "map-elites", "--repertoire-batch", "16", "--repertoire-iterations", "1",
+                   "--repertoire-variation", "iso-line", "--recovery-init", "repertoire", "--repertoire", str(rep),
+                   "--processes", "1"]) == 0
+  summary = json.loads((bound / "summary.json").read_text())
+  assert summary["upper_bound"][0]["max_distance_x"] >= farthest - 1e-4
+  assert summary["upper_bound_timing"]["seed_rollouts_per_damage"] == part["filled"]
+  assert "Iso+LineDD 0.02/0.2), 16 genomes x 2 iterations" in (bound / "upper_bound.md").read_text()
+  assert f"that go farthest on each body (all {part['filled']} tried once on it first)" in (
+      bound / "upper_bound.md").read_text()
 
 
 def test_repertoire_flags_are_checked(tmp_path, capsys):
@@ -131,9 +180,14 @@ def test_repertoire_flags_are_checked(tmp_path, capsys):
   assert "go with --experiment repertoire" in capsys.readouterr().err
   assert cli.main(["--experiment", "upper-bound", "--recovery-init", "intact", "--out", str(tmp_path / "u")]) == 2
   assert "--experiment upper-bound does not take it" in capsys.readouterr().err
+  assert cli.main(["--iso-sigma", "0.1", "--experiment", "repertoire", "--out", str(tmp_path / "i")]) == 2
+  assert "--iso-sigma and --line-sigma go with --repertoire-variation iso-line" in capsys.readouterr().err
+  assert cli.main(["--experiment", "repertoire", "--repertoire-variation", "iso-line", "--line-sigma", "-1",
+                   "--out", str(tmp_path / "n")]) == 2
+  assert "--line-sigma must be a finite number at least 0, got -1.0" in capsys.readouterr().err
   assert cli.main(["--experiment", "closed-loop", "--damage", "lost:5", "--recovery-init", "repertoire",
                    "--repertoire", str(tmp_path), "--out", str(tmp_path / "l")]) == 2
-  assert "goes with pipeline, table2, recover;" in capsys.readouterr().err
+  assert "goes with pipeline, table2, recover, upper-bound; --experiment closed-loop" in capsys.readouterr().err
   assert cli.main(["--experiment", "recover", "--damage", "5", "--recovery-init", "repertoire",
                    "--repertoire", str(tmp_path), "--out", str(tmp_path / "c")]) == 2
   assert "no readable repertoire" in capsys.readouterr().err
