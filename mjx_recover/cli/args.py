@@ -29,6 +29,7 @@ FLAGS = {
     "upright": "config.upright", "backend": "config.backend",
     "processes": "config.processes", "starts": "config.starts", "start_noise": "config.start_noise_deg",
     "resample_starts": "config.resample_starts", "lock_noise": "config.lock_noise_deg",
+    "model_spread": "config.model_spread",
     "fault_time": "config.faults.fault_time", "intact_episodes": "config.faults.intact_episodes",
     "diagnosis_window": "config.faults.diagnosis.window_s",
     "lock_refinements": "config.faults.diagnosis.lock_refinements",
@@ -126,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
   flag(budget, "--lock-noise", "with --starts: each perturbed start seizes a locked joint at its angle plus an "
                                f"offset within DEG (the closed loops: {CLOSED_LOOP_LOCK_NOISE_DEG})",
        type=float, metavar="DEG")
+
+  flag(budget, "--model-spread", "with --starts: each perturbed start also scores on a self-model whose friction, "
+                                 "masses, motor gains and damping are drawn off the model's at scale S, as "
+                                 "--plant-mismatch draws the plant's (other draws; with --resample-starts, new ones "
+                                 "every generation)", type=float, metavar="S")
 
   back = p.add_argument_group("backend")
   flag(back, "--backend", "auto: MJX-Warp on one NVIDIA GPU with warp (pip install -e '.[cuda]'), MJX-JAX on "
@@ -238,9 +244,9 @@ def check(spec: RunSpec, flags: dict) -> None:
   if cfg.repertoire.variation != "iso-line" and any(f in flags for f in ("iso_sigma", "line_sigma")):
     raise ValueError("--iso-sigma and --line-sigma go with --repertoire-variation iso-line")
   if name in ("detect", "repertoire") and (cfg.starts != 1 or "start_noise" in flags or cfg.resample_starts
-                                           or cfg.lock_noise_deg):
-    raise ValueError(f"--starts, --start-noise, --resample-starts and --lock-noise go with the experiments "
-                     f"that evolve; --experiment {name} evolves nothing")
+                                           or cfg.lock_noise_deg or cfg.model_spread):
+    raise ValueError(f"--starts, --start-noise, --resample-starts, --lock-noise and --model-spread go with the "
+                     f"experiments that evolve; --experiment {name} evolves nothing")
   if (cfg.recovery_init == "repertoire") != bool(spec.repertoire):
     raise ValueError("--recovery-init repertoire and --repertoire DIR go together")
   seeded_by = ("pipeline", "table2", "recover") + (("upper-bound",) if cfg.recovery_init == "repertoire" else

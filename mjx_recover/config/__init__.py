@@ -98,6 +98,12 @@ class Config:
   # offset within this many degrees (the diagnosis estimates the angle to about 0.1 deg,
   # and a recovered gait can depend on the exact angle).
   lock_noise_deg: float = 0.0
+  # With several starts: each perturbed start also scores on a self-model whose friction,
+  # masses, motor gains and damping are drawn off the model's at this scale, as the plant's
+  # mismatch is (faults.mismatch; other draws than the plant's), so that a recovery cannot
+  # owe its distance to the self-model's exact parameters. With resample_starts, drawn afresh
+  # every generation. 0: every start on the model itself.
+  model_spread: float = 0.0
   # The nested parts: the paper's whole-episode detector, the plant trials of fault
   # diagnosis, the behaviour repertoire.
   detection: DetectionConfig = dataclasses.field(default_factory=DetectionConfig)
@@ -126,6 +132,11 @@ class Config:
     if self.lock_noise_deg and self.starts < 2:
       raise ValueError("lock_noise_deg offsets a locked joint's angle in the perturbed starts: it needs starts "
                        "of 2 or more")
+    if not (isinstance(self.model_spread, (int, float)) and not isinstance(self.model_spread, bool)
+            and 0 <= self.model_spread < 1):
+      raise ValueError(f"model_spread must be a fraction in [0, 1), got {self.model_spread!r}")
+    if self.model_spread and self.starts < 2:
+      raise ValueError("model_spread draws the perturbed starts' self-models: it needs starts of 2 or more")
     if not isinstance(self.resample_starts, bool):
       raise ValueError(f"resample_starts must be true or false, got {self.resample_starts!r}")
     if self.resample_starts and self.starts < 2:

@@ -3,8 +3,8 @@
 MAP-Elites over a grid of each foot's **duty factor** (the fraction of control steps the
 foot is down; one dimension per foot of the robot's description), performance = distance
 along +X on the intact body. Each iteration varies elites drawn uniformly from the filled
-cells (the GA's mutation, or Iso+LineDD: ``RepertoireConfig.variation``) and simulates the whole batch in one call of the experiment's evaluator (batched
-MJX, or the C MuJoCo pool). Recovery from the repertoire simulates every elite on the
+cells (the GA's mutation, or Iso+LineDD: ``RepertoireConfig.variation``) and simulates the
+whole batch in one call of the experiment's evaluator (batched MJX, or the C MuJoCo pool). Recovery from the repertoire simulates every elite on the
 damaged body in one batched rollout and keeps the one with the best paper recovery
 fitness (smallest summed 100-point distance to the intact baseline); the GA can refine
 from the top elites (``recovery_init="repertoire"``).
@@ -264,12 +264,8 @@ def elites(archive: Archive) -> np.ndarray:
 def recover(robot, intact, archive: Archive, damages: list, evaluator) -> RepertoireRecovery:
   """Every elite on every damaged body in one batched rollout; the best per damage."""
   t = time.perf_counter()
-  genomes = elites(archive)
-  if not len(genomes):
-    raise ValueError("the repertoire has no elites")
-  sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
+  genomes, traj = _on_every_body(robot, archive, damages, evaluator)
   s = len(damages)
-  traj = evaluator.simulate(sc, np.broadcast_to(genomes, (s,) + genomes.shape))
   error = np.asarray(jax.vmap(fit.trajectory_error, in_axes=(0, None))(traj, jnp.asarray(intact.baseline_xy)))
   error = np.where(np.isfinite(error), error, np.inf)
   ranked = np.argsort(error, axis=1, kind="stable")
@@ -279,14 +275,20 @@ def recover(robot, intact, archive: Archive, damages: list, evaluator) -> Repert
                             time.perf_counter() - t)
 
 
-def ranked_by_distance(robot, archive: Archive, damages: list, evaluator) -> np.ndarray:
-  """(S, E) the filled elites' indices on each damaged body, farthest along +X first
-  (one batched rollout of every elite on every body; a non-finite one last)."""
+def _on_every_body(robot, archive: Archive, damages: list, evaluator) -> tuple[np.ndarray, ro.Trajectory]:
+  """The filled elites (E, G) and their trajectories (S, E, ...) on every damaged body,
+  in one batched rollout."""
   genomes = elites(archive)
   if not len(genomes):
     raise ValueError("the repertoire has no elites")
   sc = dmg.stack([dmg.scenario(robot, d) for d in damages])
-  traj = evaluator.simulate(sc, np.broadcast_to(genomes, (len(damages),) + genomes.shape))
+  return genomes, evaluator.simulate(sc, np.broadcast_to(genomes, (len(damages),) + genomes.shape))
+
+
+def ranked_by_distance(robot, archive: Archive, damages: list, evaluator) -> np.ndarray:
+  """(S, E) the filled elites' indices on each damaged body, farthest along +X first
+  (one batched rollout of every elite on every body; a non-finite one last)."""
+  _, traj = _on_every_body(robot, archive, damages, evaluator)
   distance = np.where(np.asarray(traj.finite), np.asarray(traj.displacement[..., 0]), -np.inf)
   return np.argsort(-distance, axis=1, kind="stable")
 

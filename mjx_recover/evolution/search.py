@@ -53,8 +53,9 @@ def search_batch(cfg: Config, scenarios: int, runs: int) -> int:
 
 
 def seed_slots(cfg: Config) -> int:
-  """Genomes of a damaged body's start that seeds can fill: the GA's survivors (P // 2),
-  MAP-Elites' first batch, or CMA-ES's runs' means (one each: as many as the GA's)."""
+  """How many seeds a damaged body's search starts from: as many as the GA keeps (P // 2;
+  CMA-ES, which takes the GA's settings, starts run r at the (r mod that)-th), or
+  MAP-Elites' first batch."""
   return cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
 
 

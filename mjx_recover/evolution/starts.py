@@ -2,8 +2,9 @@
 
 One start (``Config.starts == 1``) is the paper's. With more, each genome's fitness is the
 mean over the model's own start and ``starts - 1`` perturbed ones, laid out damage-major
-(S x starts scenarios), optionally drawn afresh every generation (``resample_starts``) and
-with a seized joint's angle jittered (``lock_noise_deg``).
+(S x starts scenarios), optionally drawn afresh every generation (``resample_starts``),
+with a seized joint's angle jittered (``lock_noise_deg``) and on self-models whose
+parameters are drawn off the model's (``model_spread``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import jax
 import numpy as np
 
 from mjx_recover.config import Config
+from mjx_recover.faults import mismatch as mm
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.poses import perturbed_poses
 from mjx_recover.sim.robot import Robot
@@ -51,12 +53,30 @@ def start_damages(robot: Robot, cfg: Config, damages: list, generation: int = 0)
           for d in damages for k in range(cfg.starts)]
 
 
+def model_errors(robot: Robot, cfg: Config, generation: int = 0) -> list:
+  """(starts,) each start's self-model parameter error: None for the model's own start;
+  with ``model_spread``, start k >= 1 one drawn at that scale as the plant's mismatch is
+  (:func:`mjx_recover.faults.mismatch.draw`, its own numbers: not the plant's) from the
+  seed, and with ``resample_starts`` from the generation too; None for every start without."""
+  if not cfg.model_spread:
+    return [None] * cfg.starts
+  tag = (generation,) if generation else ()
+  return [None] + [mm.draw(robot, cfg.model_spread, cfg.seed, index=(k, *tag)) for k in range(1, cfg.starts)]
+
+
+def _scenarios(robot: Robot, cfg: Config, damages: list, generation: int) -> list:
+  """The (S x starts) scenarios of generation ``generation``'s starts, damage-major."""
+  poses, errors = start_poses(robot, cfg, generation), model_errors(robot, cfg, generation)
+  fields = dmg.FIELDS + (dmg.ERROR_FIELDS if cfg.model_spread else ())
+  return [dmg.scenario(robot, d, qpos=poses[i % cfg.starts], model_error=errors[i % cfg.starts], fields=fields)
+          for i, d in enumerate(start_damages(robot, cfg, damages, generation))]
+
+
 def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
   """The (S x starts) scenarios of :func:`start_damages`, each from its pose of
-  :func:`start_poses` (the first is the damage's own start, as in the paper)."""
-  poses = start_poses(robot, cfg)
-  return dmg.stack([dmg.scenario(robot, d, qpos=poses[i % cfg.starts])
-                    for i, d in enumerate(start_damages(robot, cfg, damages))])
+  :func:`start_poses` on its self-model of :func:`model_errors` (the first is the
+  damage's own start on the model itself, as in the paper)."""
+  return dmg.stack(_scenarios(robot, cfg, damages, 0))
 
 
 def generation_starts(robot: Robot, cfg: Config, damages: list):
@@ -69,8 +89,12 @@ def generation_starts(robot: Robot, cfg: Config, damages: list):
   def at(generation: int) -> dmg.Restart:
     poses = start_poses(robot, cfg, generation)
     each = start_damages(robot, cfg, damages, generation)
+    fields = None
+    if cfg.model_spread:  # the generation's self-models: every field anew
+      built = _scenarios(robot, cfg, damages, generation)
+      fields = {k: np.stack([sc.fields[k] for sc in built]) for k in built[0].fields}
     return dmg.Restart(qpos=np.stack([dmg.start_pose(robot, d, poses[i % cfg.starts]) for i, d in enumerate(each)]),
-                   jnt_range=np.stack([dmg.joint_ranges(robot, d) for d in each]))
+                       jnt_range=np.stack([dmg.joint_ranges(robot, d) for d in each]), fields=fields)
 
   return at
 

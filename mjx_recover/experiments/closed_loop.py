@@ -50,6 +50,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
     ctx.say(f"  recovery in the self-model from {cfg.starts} start{'s' if cfg.starts > 1 else ''}"
           + (", resampled every generation" if cfg.resample_starts else "")
           + (f", lock angles jittered by up to {cfg.lock_noise_deg:g} deg" if cfg.lock_noise_deg else "")
+          + (f", the perturbed starts on self-models {100 * cfg.model_spread:g} % off" if cfg.model_spread else "")
           + ("" if cfg.starts == 1 else " (--starts 1: the paper's one start)"))
     with ctx.progress(label(planned), cfg.generations) as bar, make_evaluator(
         robot, cfg, "recovery", generation_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
@@ -81,6 +82,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
              "detection_delay_s": r["detection_delay_s"], "diagnosis": r["diagnosis"],
              "diagnosed_correctly": r["diagnosed_correctly"], "starts": cfg.starts,
              "resample_starts": cfg.resample_starts, "lock_noise_deg": cfg.lock_noise_deg,
+             "model_spread": cfg.model_spread,
              "model_distance_x": None,
              "plant_distance_x": None, "transfer_ratio": None, "recovery_ratio": None,
              "plant_distance_x_new_starts": None, "recovery_ratio_new_starts": None,

@@ -30,6 +30,7 @@ from mjx_recover.sim.robot import Robot
 
 ENCODER_BIAS_RAD = math.radians(2.0)  # an encoder's bias at scale 1 (0.2 deg at 10 %)
 SEED_STREAM = 0x6D69  # the mismatch's own random stream of the run's seed
+MODEL_STREAM = 0x5E1F  # within it, the self-model's drawn errors (Config.model_spread), never the plant's
 
 
 class Mismatch(NamedTuple):
@@ -76,13 +77,15 @@ def _scale_damping(m, i, f):
   m.dof_damping[m.jnt_dofadr[i]] *= f
 
 
-def draw(robot: Robot, scale: float, seed: int) -> Optional[Mismatch]:
-  """The robot's errors at ``scale`` from ``seed`` (None at scale 0: the plant is the model)."""
+def draw(robot: Robot, scale: float, seed: int, index: tuple = ()) -> Optional[Mismatch]:
+  """The robot's errors at ``scale`` from ``seed`` (None at scale 0: the plant is the model).
+  ``index`` (ints), if given, draws the self-model's errors of that index instead
+  (``MODEL_STREAM``): other numbers than the plant's of the same seed."""
   if not scale:
     return None
   if not 0 < scale < 1:
     raise ValueError(f"plant mismatch must be a fraction in [0, 1), got {scale}")
-  rng = np.random.default_rng([seed, SEED_STREAM])
+  rng = np.random.default_rng([seed, SEED_STREAM] + ([MODEL_STREAM, *index] if index else []))
   m = robot.mj_model
   u = lambda n: rng.uniform(-1.0, 1.0, n)  # noqa: E731
   bodies = [m.body(i).name for i in range(1, m.nbody) if m.body_mass[i] > 0]

@@ -26,7 +26,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +41,9 @@ FIELDS = ("body_mass", "body_inertia", "geom_margin", "actuator_gainprm", "actua
           "actuator_forcerange", "jnt_range",
           # Derived by mj_setConst from the masses; the contact softness depends on them.
           "body_subtreemass", "body_invweight0", "dof_invweight0")
+# The fields a self-model's parameter error also changes (sim.damage's own do not): a
+# scenario with an error carries FIELDS + ERROR_FIELDS, and so must every scenario of its batch.
+ERROR_FIELDS = ("geom_friction", "dof_damping")
 LOST_MASS = 1e-6  # kg: negligible against the 3.6 kg robot, yet a valid body
 LOST_INERTIA = 1e-9  # kg m^2
 LOST_MARGIN = -1e3  # m: no contact is ever this deep
@@ -231,7 +234,8 @@ def start_pose(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> 
   return q
 
 
-def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Scenario:
+def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None, model_error=None,
+             fields: tuple = FIELDS) -> Scenario:
   """The field values that make the intact model into the damaged one.
 
   Args:
@@ -239,12 +243,19 @@ def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None) -> Sc
     damage: what broke.
     qpos: (nq,) initial pose instead of the model's (for perturbed starts); a locked
       joint keeps its lock angle.
+    model_error: parameter errors applied to the damaged model after the damage (anything
+      with ``apply(MjModel) -> MjModel``: :class:`mjx_recover.faults.mismatch.Mismatch`);
+      None: the model's own parameters.
+    fields: the model fields the scenario carries (FIELDS; with model errors in the batch,
+      FIELDS + ERROR_FIELDS).
   """
   m = damaged_mj_model(robot, damage)
+  if model_error is not None:
+    m = model_error.apply(m)
   d = mujoco.MjData(m)
   d.qpos[:] = start_pose(robot, damage, qpos)
   mujoco.mj_forward(m, d)
-  fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in FIELDS}
+  fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in fields}
   data0 = mjx.put_data(m, d, device=jax.local_devices()[0])
   return Scenario(fields=fields, data0=data0, touch_mask=touch_mask(robot, damage))
 
@@ -258,16 +269,20 @@ def stack(scenarios: list[Scenario]) -> Scenario:
 
 class Restart(NamedTuple):
   """New starts for scenarios (S leading; ``resample_starts``): the pose (S, nq) each
-  starts from at rest, and its joint ranges (S, njnt, 2), which place a locked joint."""
+  starts from at rest, and its joint ranges (S, njnt, 2), which place a locked joint;
+  ``fields``, if not None, every model field of the scenarios anew (self-models with
+  parameter errors drawn for this generation)."""
 
   qpos: jax.Array
   jnt_range: jax.Array
+  fields: Optional[dict] = None
 
 
 def restarted(scenarios: Scenario, start: Restart) -> Scenario:
-  """``scenarios`` from the poses and joint ranges of ``start``; the rest of ``data0`` is
-  stale until forward-computed."""
-  fields = {**scenarios.fields, "jnt_range": jnp.asarray(start.jnt_range, scenarios.fields["jnt_range"].dtype)}
+  """``scenarios`` from the poses, joint ranges (and fields) of ``start``; the rest of
+  ``data0`` is stale until forward-computed."""
+  new = {**(start.fields or {}), "jnt_range": start.jnt_range}
+  fields = {**scenarios.fields, **{k: jnp.asarray(v, scenarios.fields[k].dtype) for k, v in new.items()}}
   return scenarios._replace(fields=fields,
                             data0=scenarios.data0.replace(qpos=jnp.asarray(start.qpos, scenarios.data0.qpos.dtype)))
 

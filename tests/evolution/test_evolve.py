@@ -227,6 +227,48 @@ def test_lock_noise_seizes_each_perturbed_start_near_the_lock_angle(robot, tiny_
     tiny_cfg.replace(lock_noise_deg=0.3)
 
 
+def test_model_spread_scores_the_perturbed_starts_on_drawn_self_models(robot, tiny_cfg):
+  """With ``model_spread`` start k >= 1 runs on the damaged model with a parameter error
+  drawn as the plant's mismatch is (not the plant's own numbers), start 0 on the model
+  itself; resampled, each generation draws new ones; a restart carries them, and C MuJoCo
+  on its fields goes where the mismatched damaged model itself goes."""
+  from mjx_recover.faults import mismatch as mm
+  from mjx_recover.sim import mujoco_backend as mb
+  from mjx_recover.sim.rollout import Layout
+  cfg = tiny_cfg.replace(starts=3, model_spread=0.1, resample_starts=True)
+  damage = dmg.parse("lost:5", robot)
+  sc = starts.start_scenarios(robot, cfg, [damage])
+  names = dmg.FIELDS + dmg.ERROR_FIELDS
+  assert set(sc.fields) == set(names)
+  nominal = dmg.scenario(robot, damage, fields=names)
+  for k in range(3):
+    error = None if k == 0 else mm.draw(robot, 0.1, cfg.seed, index=(k,))
+    own = dmg.damaged_mj_model(robot, damage) if error is None else error.apply(dmg.damaged_mj_model(robot, damage))
+    m = mb.scenario_model(robot.mj_model, jax.tree.map(lambda a: np.asarray(a)[k], sc.fields))
+    for name in names:
+      np.testing.assert_allclose(getattr(m, name), getattr(own, name), rtol=1e-6, atol=1e-9, err_msg=name)
+  np.testing.assert_array_equal(np.asarray(sc.fields["geom_friction"])[0], nominal.fields["geom_friction"])
+  friction = np.asarray(sc.fields["geom_friction"])[:, 0, 0] / nominal.fields["geom_friction"][0, 0]
+  assert friction[0] == 1 and len(set(friction.round(6))) == 3  # two draws, each its own
+  assert mm.draw(robot, 0.1, cfg.seed, index=(1,)).to_dict() != mm.draw(robot, 0.1, cfg.seed).to_dict()
+  at = starts.generation_starts(robot, cfg, [damage])
+  np.testing.assert_allclose(at(0).fields["body_mass"], np.asarray(sc.fields["body_mass"]), rtol=1e-6)
+  later = at(4).fields
+  np.testing.assert_array_equal(later["body_mass"][0], nominal.fields["body_mass"])  # the own start stays
+  assert np.abs(later["body_mass"][1:] - np.asarray(sc.fields["body_mass"])[1:]).max() > 1e-4
+  again = dmg.restarted(sc, at(4))
+  error = mm.draw(robot, 0.1, cfg.seed, index=(2, 4))
+  q0 = at(4).qpos[2]
+  direct = mb.rollout(error.apply(dmg.damaged_mj_model(robot, damage)), np.full(32, 0.5), layout=Layout.of(robot),
+                      controller=cfg.controller, episode=cfg.episode, touch_mask=dmg.touch_mask(robot, damage),
+                      qpos=q0)
+  with evaluators.PoolEvaluator(robot, cfg, "distance_x", processes=2) as ev:
+    pooled = ev.simulate(jax.tree.map(lambda a: np.asarray(a)[2:], again), np.full((1, 1, 32), 0.5, np.float32))
+  np.testing.assert_allclose(pooled.displacement[0, 0], direct.displacement, atol=1e-3)
+  with pytest.raises(ValueError, match="starts of 2"):
+    tiny_cfg.replace(model_spread=0.1)
+
+
 @pytest.mark.slow
 def test_diverging_rollouts_rank_last_and_are_counted(robot, tiny_cfg, intact_evaluator):
   """NaN mutations (sigma = NaN) poison ~80% of the offspring: evolution goes on."""
