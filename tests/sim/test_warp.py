@@ -103,6 +103,31 @@ def test_three_backends_hold_together_in_closed_loop(robot, tiny_cfg, intact_eva
   assert np.abs(c[0, :, 49] - c[1, :, 49]).max() > 0.01
 
 
+@pytest.mark.slow
+def test_warp_runs_each_start_on_its_own_drawn_self_model(robot, tiny_cfg):
+  """``--model-spread``: the perturbed starts' self-models (friction, damping, masses and
+  gains drawn off the model's) are per-world fields in the Warp program too: over 1 s each
+  rollout follows C MuJoCo on its own drawn model, and not the model itself."""
+  from mjx_recover.evolution import starts
+  cfg = tiny_cfg.replace(backend="mjx-warp", starts=3, model_spread=0.2)
+  damage = dmg.parse("lost:6", robot)
+  sc = starts.start_scenarios(robot, cfg, [damage])
+  g = np.asarray(jax.random.uniform(jax.random.key(1), (3, 2, 32), minval=-1, maxval=1))
+  xy = np.asarray(ev.make_evaluator(robot, cfg, "distance_x").simulate(sc, g).xy)[:, :, :50]
+  layout, qpos = ro.Layout.of(robot), np.asarray(sc.data0.qpos)
+
+  def c(i, model):
+    return [mb.rollout(model, g[i, j], layout=layout, controller=cfg.controller, episode=cfg.episode,
+                       touch_mask=dmg.touch_mask(robot, damage), qpos=qpos[i]).xy[:50] for j in range(2)]
+
+  own = np.array([c(i, mb.scenario_model(robot.mj_model, {k: np.asarray(v)[i] for k, v in sc.fields.items()}))
+                  for i in range(3)])
+  nominal = np.array([c(i, dmg.damaged_mj_model(robot, damage)) for i in range(3)])
+  assert np.linalg.norm(xy - own, axis=-1).max() < TORSO_TOL_M
+  assert np.linalg.norm(xy[0] - nominal[0], axis=-1).max() < TORSO_TOL_M  # start 0: the model itself
+  assert np.linalg.norm(xy[1:] - nominal[1:], axis=-1).max(-1).min() > 10 * TORSO_TOL_M
+
+
 @pytest.mark.skipif(not _gpu(), reason="1,000 rollouts of 10 s need a CUDA GPU "
                     "(python -m pytest tests/sim/test_warp.py there)")
 def test_warp_random_genomes_stay_finite_and_above_the_floor(robot):
