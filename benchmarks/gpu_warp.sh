@@ -110,12 +110,14 @@ for stage in $stages; do
             OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall METHODS_S=${MEW_S:-450} \
               METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire --repertoire $out/rep" \
               bash benchmarks/gpu_warp.sh methods ;;
-    mewrepiso) # mewrep with Iso+LineDD children, once per ISO="ISO/LINE ..." (default 0.02/0.2), into
-               # table2_map-elites_repertoire_ga_wall_iso${ISO/LINE}
+    mewrepiso) # mewrep with Iso+LineDD children (VARIATION=mixed: half of each batch), once per
+               # ISO="ISO/LINE ..." (default 0.02/0.2), into table2_map-elites_repertoire_ga_wall_iso${ISO/LINE}
+               # (_mixed${ISO/LINE} with mixed)
                for sig in ${ISO:-0.02/0.2}; do
-                 OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall_iso${sig/\//_} METHODS_S=${MEW_S:-450} \
+                 v=${VARIATION:-iso-line}; tag=${v%-line}
+                 OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall_$tag${sig/\//_} METHODS_S=${MEW_S:-450} \
                    METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire \
---repertoire $out/rep --repertoire-variation iso-line --iso-sigma ${sig%/*} --line-sigma ${sig#*/}" \
+--repertoire $out/rep --repertoire-variation $v --iso-sigma ${sig%/*} --line-sigma ${sig#*/}" \
                    bash benchmarks/gpu_warp.sh methods
                done ;;
     upperrep) # the upper bound by MAP-Elites seeded with the repertoire of rep (its elites that go

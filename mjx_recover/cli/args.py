@@ -179,8 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(rep, "--repertoire-bins", "cells per duty factor", type=int, metavar="N")
   flag(rep, "--repertoire-batch", "genomes per iteration", type=int, metavar="N")
   flag(rep, "--repertoire-iterations", "iterations after the random one", type=int, metavar="N")
-  flag(rep, "--repertoire-variation", "how a child is made: the GA's mutation of one elite, or Iso+LineDD of two "
-                                      "(Vassiliades and Mouret 2018)", choices=VARIATIONS)
+  flag(rep, "--repertoire-variation", "how a child is made: the GA's mutation of one elite, Iso+LineDD of two "
+                                      "(Vassiliades and Mouret 2018), or half of each batch by each", choices=VARIATIONS)
   flag(rep, "--iso-sigma", "Iso+LineDD's isotropic spread, in genome units", type=float, metavar="S")
   flag(rep, "--line-sigma", "Iso+LineDD's spread along the line between the two elites", type=float, metavar="S")
 
@@ -241,8 +241,8 @@ def check(spec: RunSpec, flags: dict) -> None:
   if name != "repertoire" and cfg.recovery_method != "map-elites" and any(f in flags for f in REPERTOIRE_FLAGS):
     raise ValueError("--repertoire-bins, --repertoire-batch, --repertoire-iterations, --repertoire-variation, "
                      "--iso-sigma and --line-sigma go with --experiment repertoire or --recovery map-elites")
-  if cfg.repertoire.variation != "iso-line" and any(f in flags for f in ("iso_sigma", "line_sigma")):
-    raise ValueError("--iso-sigma and --line-sigma go with --repertoire-variation iso-line")
+  if cfg.repertoire.variation == "mutation" and any(f in flags for f in ("iso_sigma", "line_sigma")):
+    raise ValueError("--iso-sigma and --line-sigma go with --repertoire-variation iso-line or mixed")
   if name in ("detect", "repertoire") and (cfg.starts != 1 or "start_noise" in flags or cfg.resample_starts
                                            or cfg.lock_noise_deg or cfg.model_spread):
     raise ValueError(f"--starts, --start-noise, --resample-starts, --lock-noise and --model-spread go with the "

@@ -48,7 +48,7 @@ class GAConfig:
 
 
 # How MAP-Elites makes a child (RepertoireConfig.variation).
-VARIATIONS = ("mutation", "iso-line")
+VARIATIONS = ("mutation", "iso-line", "mixed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +61,9 @@ class RepertoireConfig:
     iterations: iterations after the random one.
     variation: how a child is made from the archive: "mutation", the GA's mutation of one
       elite; or "iso-line", Iso+LineDD (Vassiliades and Mouret 2018, QDax's
-      ``isoline_variation``) of two elites x, y: ``x + iso_sigma N(0, I) + line_sigma N(0, 1) (y - x)``.
+      ``isoline_variation``) of two elites x, y: ``x + iso_sigma N(0, I) + line_sigma N(0, 1) (y - x)``;
+      or "mixed": the first half of each batch by the mutation, the rest by Iso+LineDD (as
+      QDax's ``MixingEmitter`` splits a batch between two operators).
     iso_sigma, line_sigma: Iso+LineDD's spreads, in genome units (the genome range is 2 wide).
   """
 

@@ -95,19 +95,25 @@ def insert(archive: Archive, genomes, fitness, descriptors, bins: int) -> Archiv
 def offspring(key: jax.Array, archive: Archive, n: int, params: ga.GAParams, gcfg: ga.GAConfig,
               rcfg: RepertoireConfig = RepertoireConfig()) -> jax.Array:
   """(n, G) children of elites drawn uniformly from the filled cells, by ``rcfg.variation``:
-  the GA's mutation of one elite, or Iso+LineDD of two (clipped to the genome range as the
-  GA's mutation is, when ``gcfg.clip``)."""
+  the GA's mutation of one elite, Iso+LineDD of two (clipped to the genome range as the
+  GA's mutation is, when ``gcfg.clip``), or the first ``n // 2`` by the one and the rest
+  by the other ("mixed")."""
   k_pick, k_mut = jax.random.split(key)
   p = archive.filled / jnp.maximum(archive.filled.sum(), 1)
   cells = archive.fitness.shape[0]
   parents = archive.genomes[jax.random.choice(k_pick, cells, (n,), p=p)]
-  if rcfg.variation == "mutation":
+  mutated = n if rcfg.variation == "mutation" else n // 2 if rcfg.variation == "mixed" else 0
+  if mutated == n:
     return jax.vmap(lambda k, g: ga.mutate(k, g, params, gcfg))(jax.random.split(k_mut, n), parents)
-  k_other, k_iso, k_line = jax.random.split(k_mut, 3)
+  k_other, k_iso, k_line, k_mix = jax.random.split(k_mut, 4)
   others = archive.genomes[jax.random.choice(k_other, cells, (n,), p=p)]
   line = rcfg.line_sigma * jax.random.normal(k_line, (n, 1))
   out = parents + rcfg.iso_sigma * jax.random.normal(k_iso, parents.shape) + line * (others - parents)
-  return jnp.clip(out, gcfg.init_low, gcfg.init_high) if gcfg.clip else out
+  out = jnp.clip(out, gcfg.init_low, gcfg.init_high) if gcfg.clip else out
+  if not mutated:
+    return out
+  first = jax.vmap(lambda k, g: ga.mutate(k, g, params, gcfg))(jax.random.split(k_mix, mutated), parents[:mutated])
+  return jnp.concatenate([first, out[mutated:]])
 
 
 class RepertoireResult(NamedTuple):

@@ -74,7 +74,8 @@ def search_text(cfg: Config) -> str:
             f"{cfg.evaluations_per_run:,} evaluations per run)")
   if cfg.recovery_method == "map-elites":
     r = cfg.repertoire
-    how = f", Iso+LineDD {r.iso_sigma:g}/{r.line_sigma:g}" if r.variation == "iso-line" else ""
+    how = {"iso-line": f", Iso+LineDD {r.iso_sigma:g}/{r.line_sigma:g}",
+           "mixed": f", half the GA's mutation and half Iso+LineDD {r.iso_sigma:g}/{r.line_sigma:g}"}.get(r.variation, "")
     return (f"MAP-Elites on the damaged body over the feet's duty factors ({r.bins} bins each{how}), {r.batch} "
             f"genomes x {r.iterations + 1} iterations ({search_evaluations(cfg):,} evaluations per run)")
   return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"

@@ -84,6 +84,12 @@ def test_iso_line_children_lie_between_two_elites_of_the_filled_cells():
   wide = rp.offspring(jax.random.key(3), archive, n=200, params=params, gcfg=gcfg,
                       rcfg=RepertoireConfig(variation="iso-line", iso_sigma=2.0, line_sigma=0.0))
   assert np.abs(np.asarray(wide)).max() == 1.0
+  # Mixed: the first half mutated as the GA mutates (about 5 % of the genes move), the rest
+  # Iso+LineDD (every gene moves).
+  mixed = np.asarray(rp.offspring(jax.random.key(4), archive, n=400, params=params, gcfg=gcfg,
+                                  rcfg=RepertoireConfig(variation="mixed", iso_sigma=0.05, line_sigma=0.0)))
+  moved = np.minimum(np.abs(mixed - a), np.abs(mixed - b)) > 0  # per gene, off the nearer elite
+  assert moved[:200].mean() < 0.15 and moved[200:].all()
 
 
 def test_duty_factors_of_a_hand_made_touch_sequence():
@@ -181,7 +187,7 @@ def test_repertoire_flags_are_checked(tmp_path, capsys):
   assert cli.main(["--experiment", "upper-bound", "--recovery-init", "intact", "--out", str(tmp_path / "u")]) == 2
   assert "--experiment upper-bound does not take it" in capsys.readouterr().err
   assert cli.main(["--iso-sigma", "0.1", "--experiment", "repertoire", "--out", str(tmp_path / "i")]) == 2
-  assert "--iso-sigma and --line-sigma go with --repertoire-variation iso-line" in capsys.readouterr().err
+  assert "--iso-sigma and --line-sigma go with --repertoire-variation iso-line or mixed" in capsys.readouterr().err
   assert cli.main(["--experiment", "repertoire", "--repertoire-variation", "iso-line", "--line-sigma", "-1",
                    "--out", str(tmp_path / "n")]) == 2
   assert "--line-sigma must be a finite number at least 0, got -1.0" in capsys.readouterr().err
