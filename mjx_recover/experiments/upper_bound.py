@@ -5,9 +5,8 @@ travel, as far as that search finds."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import pathlib
+from typing import NamedTuple
 
 import jax
 import numpy as np
