@@ -64,19 +64,19 @@ def model_errors(robot: Robot, cfg: Config, generation: int = 0) -> list:
   return [None] + [mm.draw(robot, cfg.model_spread, cfg.seed, index=(k, *tag)) for k in range(1, cfg.starts)]
 
 
-def _scenarios(robot: Robot, cfg: Config, damages: list, generation: int) -> list:
-  """The (S x starts) scenarios of generation ``generation``'s starts, damage-major."""
-  poses, errors = start_poses(robot, cfg, generation), model_errors(robot, cfg, generation)
-  fields = dmg.FIELDS + (dmg.ERROR_FIELDS if cfg.model_spread else ())
-  return [dmg.scenario(robot, d, qpos=poses[i % cfg.starts], model_error=errors[i % cfg.starts], fields=fields)
-          for i, d in enumerate(start_damages(robot, cfg, damages, generation))]
+def _fields(cfg: Config) -> tuple:
+  """The model fields every start's scenario carries."""
+  return dmg.FIELDS + (dmg.ERROR_FIELDS if cfg.model_spread else ())
 
 
 def start_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario:
   """The (S x starts) scenarios of :func:`start_damages`, each from its pose of
   :func:`start_poses` on its self-model of :func:`model_errors` (the first is the
   damage's own start on the model itself, as in the paper)."""
-  return dmg.stack(_scenarios(robot, cfg, damages, 0))
+  poses, errors = start_poses(robot, cfg), model_errors(robot, cfg)
+  return dmg.stack([dmg.scenario(robot, d, qpos=poses[i % cfg.starts], model_error=errors[i % cfg.starts],
+                                 fields=_fields(cfg))
+                    for i, d in enumerate(start_damages(robot, cfg, damages))])
 
 
 def generation_starts(robot: Robot, cfg: Config, damages: list):
@@ -91,8 +91,9 @@ def generation_starts(robot: Robot, cfg: Config, damages: list):
     each = start_damages(robot, cfg, damages, generation)
     fields = None
     if cfg.model_spread:  # the generation's self-models: every field anew
-      built = _scenarios(robot, cfg, damages, generation)
-      fields = {k: np.stack([sc.fields[k] for sc in built]) for k in built[0].fields}
+      errors = model_errors(robot, cfg, generation)
+      built = [dmg.model_fields(robot, d, errors[i % cfg.starts], _fields(cfg)) for i, d in enumerate(each)]
+      fields = {k: np.stack([f[k] for f in built]) for k in built[0]}
     return dmg.Restart(qpos=np.stack([dmg.start_pose(robot, d, poses[i % cfg.starts]) for i, d in enumerate(each)]),
                        jnt_range=np.stack([dmg.joint_ranges(robot, d) for d in each]), fields=fields)
 

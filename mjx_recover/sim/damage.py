@@ -249,15 +249,27 @@ def scenario(robot: Robot, damage: Damage, qpos: np.ndarray | None = None, model
     fields: the model fields the scenario carries (FIELDS; with model errors in the batch,
       FIELDS + ERROR_FIELDS).
   """
-  m = damaged_mj_model(robot, damage)
-  if model_error is not None:
-    m = model_error.apply(m)
+  m = _with_error(damaged_mj_model(robot, damage), model_error)
   d = mujoco.MjData(m)
   d.qpos[:] = start_pose(robot, damage, qpos)
   mujoco.mj_forward(m, d)
-  fields = {name: np.asarray(getattr(m, name), np.float32).copy() for name in fields}
+  fields = _fields(m, fields)
   data0 = mjx.put_data(m, d, device=jax.local_devices()[0])
   return Scenario(fields=fields, data0=data0, touch_mask=touch_mask(robot, damage))
+
+
+def model_fields(robot: Robot, damage: Damage, model_error=None, fields: tuple = FIELDS) -> dict:
+  """The ``fields`` of the damaged model with ``model_error`` (as :func:`scenario`'s), without
+  a start state."""
+  return _fields(_with_error(damaged_mj_model(robot, damage), model_error), fields)
+
+
+def _with_error(m: mujoco.MjModel, model_error) -> mujoco.MjModel:
+  return m if model_error is None else model_error.apply(m)
+
+
+def _fields(m: mujoco.MjModel, fields: tuple) -> dict:
+  return {name: np.asarray(getattr(m, name), np.float32).copy() for name in fields}
 
 
 def stack(scenarios: list[Scenario]) -> Scenario:
