@@ -10,7 +10,9 @@ folders' ``summary.json`` (``table2`` rows; a ``recover`` run has one) or
 first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
 the joints every method covers. ``--bound`` files (``upper-bound`` summaries, or
 ``recovery_methods.py --fitness distance_x`` JSON) give each body's bound: the farthest
-run of that search. The table's last column is the farthest any search (bound or method)
+run of that search. A search seeded by a repertoire first ran every elite once on each
+body (the ranking): its rollouts, shared by the runs, are named beside the evaluations. The
+table's last column is the farthest any search (bound or method)
 took that body, and each joint where a method's best run beats the bound is listed under
 ``bound_beaten``: that bound is not one.
 """
@@ -36,15 +38,19 @@ def _runs(path: str) -> tuple[float, dict]:
     rows = raw.get("table2") or raw["upper_bound"]
     evaluations = search_evaluations(Config.from_dict(raw["config"]))
     wall = raw.get("timing", {}).get("wall_s")
+    part = raw.get("recovery") or raw.get("upper_bound_timing") or {}
+    ranking = part.get("seed_rollouts_per_damage") or None  # a seeded search's ranking (0: none)
+    if part.get("init") == "repertoire" and ranking is None:
+      ranking = "?"  # seeded before the summary counted it
   else:  # benchmarks/recovery_methods.py
     intact, rows = raw["intact_distance_x"], raw["rows"]
-    evaluations, wall = raw["evaluations_per_run"], raw["wall_s"]
+    evaluations, wall, ranking = raw["evaluations_per_run"], raw["wall_s"], None
   out = {}
   for r in rows:
     name = r.get("damage") or r["name"]
     out[name] = {"runs": np.asarray(r["run_distances_x"], float), "upright": r.get("upright_fraction"),
                  "upside_down": r.get("upside_down_runs"), "evaluations": evaluations, "wall_s": wall,
-                 "file": path}
+                 "ranking": ranking, "file": path}
   return intact, out
 
 
@@ -90,7 +96,8 @@ def main(argv=None) -> int:
       row["methods"][m] = {"ratio_mean": float(ratios.mean()), "ratio_std": float(ratios.std()),
                            "run_ratios": ratios.round(4).tolist(), "upright_fraction": e["upright"],
                            "upside_down_runs": e["upside_down"], "runs": int(ratios.size),
-                           "evaluations_per_run": e["evaluations"], "wall_s": e["wall_s"], "file": e["file"]}
+                           "evaluations_per_run": e["evaluations"], "ranking_rollouts": e["ranking"],
+                           "wall_s": e["wall_s"], "file": e["file"]}
     bound = max((float(btable[b][d]["runs"].max()) for b in bounds if d in btable[b]), default=None)
     best_method = max(float(table[m][d]["runs"].max()) for m in methods)
     row["bound_ratio"] = None if bound is None else bound / intact
@@ -121,8 +128,11 @@ def main(argv=None) -> int:
     walls = {e["file"]: e["wall_s"] for e in (r["methods"][m] for r in rows)}  # one wall time a file
     wall = "-" if None in walls.values() else f"{sum(walls.values()):,.0f}"
     evaluations = sorted({r["methods"][m]["evaluations_per_run"] for r in rows})
+    ranking = sorted({r["methods"][m]["ranking_rollouts"] for r in rows} - {None}, key=str)
+    shared = (" + the ranking (" + ", ".join("uncounted" if k == "?" else f"{k:,}" for k in ranking)
+              + " rollouts a joint, shared by its runs)") if ranking else ""
     lines.append(f"| {m} | " + " | ".join(cells) + f" | {100 * means[m]:.1f} % | "
-                 + ", ".join(f"{e:,}" for e in evaluations) + f" | {wall} |")
+                 + ", ".join(f"{e:,}" for e in evaluations) + shared + f" | {wall} |")
   lines.append("| best run of any search | " + " | ".join(f"{100 * r['best_found_ratio']:.1f} %" for r in rows)
                + " | | | |")
   if bounds:
