@@ -4,10 +4,11 @@ MAP-Elites over a grid of each foot's **duty factor** (the fraction of control s
 foot is down; one dimension per foot of the robot's description), performance = distance
 along +X on the intact body. Each iteration varies elites drawn uniformly from the filled
 cells (the GA's mutation, or Iso+LineDD: ``RepertoireConfig.variation``) and simulates the
-whole batch in one call of the experiment's evaluator (batched MJX, or the C MuJoCo pool). Recovery from the repertoire simulates every elite on the
-damaged body in one batched rollout and keeps the one with the best paper recovery
-fitness (smallest summed 100-point distance to the intact baseline); the GA can refine
-from the top elites (``recovery_init="repertoire"``).
+whole batch in one call of the experiment's evaluator (batched MJX, or the C MuJoCo pool).
+Recovery from the repertoire simulates every elite on the damaged body in one batched
+rollout and keeps the one with the best paper recovery fitness (smallest summed 100-point
+distance to the intact baseline); the GA can refine from the top elites
+(``recovery_init="repertoire"``).
 
 A grid archive of our own, not QDax's: QDax 0.3 pulls in brax, jumanji and
 tensorflow-probability and their own JAX pins for what is here about forty lines
