@@ -103,18 +103,19 @@ def offspring(key: jax.Array, archive: Archive, n: int, params: ga.GAParams, gcf
   p = archive.filled / jnp.maximum(archive.filled.sum(), 1)
   cells = archive.fitness.shape[0]
   parents = archive.genomes[jax.random.choice(k_pick, cells, (n,), p=p)]
-  mutated = n if rcfg.variation == "mutation" else n // 2 if rcfg.variation == "mixed" else 0
+  mutated = {"mutation": n, "mixed": n // 2}.get(rcfg.variation, 0)  # children by the GA's mutation
   if mutated == n:
     return jax.vmap(lambda k, g: ga.mutate(k, g, params, gcfg))(jax.random.split(k_mut, n), parents)
   k_other, k_iso, k_line, k_mix = jax.random.split(k_mut, 4)
-  others = archive.genomes[jax.random.choice(k_other, cells, (n,), p=p)]
-  line = rcfg.line_sigma * jax.random.normal(k_line, (n, 1))
-  out = parents + rcfg.iso_sigma * jax.random.normal(k_iso, parents.shape) + line * (others - parents)
+  x = parents[mutated:]
+  y = archive.genomes[jax.random.choice(k_other, cells, (n - mutated,), p=p)]
+  line = rcfg.line_sigma * jax.random.normal(k_line, (n - mutated, 1))
+  out = x + rcfg.iso_sigma * jax.random.normal(k_iso, x.shape) + line * (y - x)
   out = jnp.clip(out, gcfg.init_low, gcfg.init_high) if gcfg.clip else out
   if not mutated:
     return out
   first = jax.vmap(lambda k, g: ga.mutate(k, g, params, gcfg))(jax.random.split(k_mix, mutated), parents[:mutated])
-  return jnp.concatenate([first, out[mutated:]])
+  return jnp.concatenate([first, out])
 
 
 class RepertoireResult(NamedTuple):
