@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -17,6 +17,8 @@ export PYTHONPATH=/tmp/site:$warp_dir:$PWD PYTHONUNBUFFERED=1
 for stage in $stages; do
   t0=$(date +%s)
   case $stage in
+    set:*) export "${stage#set:}"; continue ;;
+    carried) mkdir -p "$out/rep" && cp .whl/rep/* "$out/rep/" ;;  # a repertoire carried in .whl/rep, as rep's
     setup) nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
            python3 -c "import warp, jax, mujoco; print('warp', warp.__version__, 'jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" 2>&1 | grep -v "^ " ;;
     test) timeout ${TEST_S:-210} python3 -m pytest -q -rs tests/sim/test_warp.py 2>&1 | tee "$out/test_warp.txt" | tail -6 ;;
@@ -93,14 +95,16 @@ for stage in $stages; do
                | grep -v "gen/s\]$" | tee "$out/$name.txt" | tail -22
              rm -rf "$out/$name/checkpoints"
              if [ -n "${PACK:-}" ]; then tar czf "$out/$name.tgz" -C "$out" "$name" && rm -rf "${out:?}/$name"; fi ;;
-    rep) # the intact body's MAP-Elites repertoire on its defaults (rep/repertoire.npz), for reprec
+    rep) # the intact body's MAP-Elites repertoire on its defaults (rep/repertoire.npz), for reprec;
+         # REP_FLAGS after (e.g. "--repertoire-bins 8"), into rep${REP_TAG}
+         r=rep${REP_TAG:-}
          timeout ${REP_S:-300} python3 -m mjx_recover.run --experiment repertoire --backend mjx-warp \
-           --intact .whl/intact --out "$out/rep" 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/rep.txt" | tail -14
-         rm -rf "$out/rep/checkpoints" ;;
+           --intact .whl/intact --out "$out/$r" ${REP_FLAGS:-} 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/$r.txt" | tail -14
+         rm -rf "$out/$r/checkpoints" ;;
     reprec) # the paper's GA seeded with the repertoire of rep (--recovery-init repertoire), REPREC_FLAGS
             # beside it (e.g. --upright), into table2_ga_repertoire${REPREC_TAG}
             OUT=$out RECOVERY=ga TAG=_repertoire${REPREC_TAG:-} METHODS_S=${REPREC_S:-500} \
-              METHODS_FLAGS="--recovery-init repertoire --repertoire $out/rep ${REPREC_FLAGS:-}" bash benchmarks/gpu_warp.sh methods ;;
+              METHODS_FLAGS="--recovery-init repertoire --repertoire ${REPDIR:-$out/rep} ${REPREC_FLAGS:-}" bash benchmarks/gpu_warp.sh methods ;;
     reprecw) # reprec at the paper's GA's wall time: the population the GPU fits then (gaw's 1,024 x 59),
              # with --upright (table2_ga_repertoire_1024x59_upright)
              OUT=$out REPREC_TAG=_1024x59_upright REPREC_FLAGS="--population 1024 --generations 59 --upright" \
@@ -108,27 +112,27 @@ for stage in $stages; do
     mewrep) # mew seeded by the repertoire of rep (its elites fill each damaged body's first batch),
             # into table2_map-elites_repertoire_ga_wall
             OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall METHODS_S=${MEW_S:-450} \
-              METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire --repertoire $out/rep" \
+              METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire --repertoire ${REPDIR:-$out/rep}" \
               bash benchmarks/gpu_warp.sh methods ;;
     mewrepiso) # mewrep with Iso+LineDD children (VARIATION=mixed: half of each batch), once per
                # ISO="ISO/LINE ..." (default 0.02/0.2), into table2_map-elites_repertoire_ga_wall_iso${ISO/LINE}
-               # (_mixed${ISO/LINE} with mixed)
+               # (_mixed${ISO/LINE} with mixed), ${REP_TAG} after it when REPDIR names another repertoire
                for sig in ${ISO:-0.02/0.2}; do
                  v=${VARIATION:-iso-line}; tag=${v%-line}
-                 OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall_$tag${sig/\//_} METHODS_S=${MEW_S:-450} \
+                 OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall_$tag${sig/\//_}${REPDIR:+${REP_TAG:-}} METHODS_S=${MEW_S:-450} \
                    METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire \
---repertoire $out/rep --repertoire-variation $v --iso-sigma ${sig%/*} --line-sigma ${sig#*/}" \
+--repertoire ${REPDIR:-$out/rep} --repertoire-variation $v --iso-sigma ${sig%/*} --line-sigma ${sig#*/}" \
                    bash benchmarks/gpu_warp.sh methods
                done ;;
     upperrep) # the upper bound by MAP-Elites seeded with the repertoire of rep (its elites that go
               # farthest on each body), 512 x 148 = 75,776 evaluations a run (10x the paper's), 2 runs;
               # UPPERREP_FLAGS after (e.g. "--repertoire-variation iso-line"), into upper_rep
               OUT=$out UPPER_TAG=_rep UPPER_S=${UPPERREP_S:-600} UPPER_FLAGS="--recovery map-elites --repertoire-batch 512 \
---repertoire-iterations 147 --recovery-init repertoire --repertoire $out/rep ${UPPERREP_FLAGS:-}" \
+--repertoire-iterations 147 --recovery-init repertoire --repertoire ${REPDIR:-$out/rep} ${UPPERREP_FLAGS:-}" \
                 bash benchmarks/gpu_warp.sh upper ;;
     meprep) # mep seeded by the repertoire of rep, into table2_map-elites_repertoire_paper_evals
             OUT=$out RECOVERY=map-elites TAG=_repertoire_paper_evals METHODS_S=${MEP_S:-300} \
-              METHODS_FLAGS="--repertoire-batch 128 --repertoire-iterations 58 --recovery-init repertoire --repertoire $out/rep" \
+              METHODS_FLAGS="--repertoire-batch 128 --repertoire-iterations 58 --recovery-init repertoire --repertoire ${REPDIR:-$out/rep}" \
               bash benchmarks/gpu_warp.sh methods ;;
     mep) # Table 2 by MAP-Elites for distance at the paper's evaluations a run (128 x 59 = 7,552)
          OUT=$out RECOVERY=map-elites TAG=_paper_evals METHODS_S=${MEP_S:-300} \
