@@ -37,12 +37,14 @@ mujoco_backend.keep_pools()  # one C MuJoCo pool per test worker, as one per CLI
 TINY = dict(population=8, generations=4, chunk=2, episode_seconds=2.0, recovery_runs=2)
 
 
-def c_distance(robot, damage: str, genome) -> float:
-  """Distance along +X of ``genome`` (tiny episodes) on the damaged body, re-simulated in C MuJoCo."""
+def c_distance(robot, damage: str, genome, model_error=None, qpos=None) -> float:
+  """Distance along +X of ``genome`` (tiny episodes) on the damaged body, re-simulated in C MuJoCo
+  (with ``model_error``'s parameters, from ``qpos``, if given)."""
   from mjx_recover.sim import damage as dmg
   from mjx_recover.sim.rollout import Layout
   cfg = Config(**TINY)
-  sc = dmg.scenario(robot, dmg.parse(damage, robot))
+  sc = dmg.scenario(robot, dmg.parse(damage, robot), qpos=qpos, model_error=model_error,
+                    fields=dmg.FIELDS + (dmg.ERROR_FIELDS if model_error else ()))
   m = mujoco_backend.scenario_model(robot.mj_model, sc.fields)
   traj = mujoco_backend.rollout(m, genome, layout=Layout.of(robot), controller=cfg.controller,
                                 episode=cfg.episode, touch_mask=sc.touch_mask, qpos=np.asarray(sc.data0.qpos))

@@ -37,6 +37,7 @@ FLAGS = {
     "noise_encoder": "config.faults.noise.encoder_rad", "noise_position": "config.faults.noise.position_m",
     "noise_orientation": "config.faults.noise.orientation_rad", "noise_gyro": "config.faults.noise.gyro_rad_s",
     "noise_touch": "config.faults.noise.touch_flip", "plant_mismatch": "config.faults.mismatch",
+    "deploy_spread": "config.faults.deploy_spread",
     "repertoire_bins": "config.repertoire.bins",
     "repertoire_batch": "config.repertoire.batch", "repertoire_iterations": "config.repertoire.iterations",
     "repertoire_variation": "config.repertoire.variation", "iso_sigma": "config.repertoire.iso_sigma",
@@ -175,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 "friction and damping x (1 +- S), each mass and motor gain x (1 +- S/2), each "
                                 "encoder biased by up to S x 2 deg (0.1: '10 %%'; 0: the plant is the model)",
        type=float, metavar="S")
+  flag(det, "--deploy-spread", "the closed loops deploy, of a damage's recovery runs, the one whose distance "
+                               "holds best on self-models drawn at scale S off the model (as --plant-mismatch "
+                               "draws, other draws; no plant run chooses it; 0: the farthest in the self-model)",
+       type=float, metavar="S")
   rep = p.add_argument_group("behaviour repertoire (--experiment repertoire)")
   flag(rep, "--repertoire-bins", "cells per duty factor", type=int, metavar="N")
   flag(rep, "--repertoire-batch", "genomes per iteration", type=int, metavar="N")
@@ -232,6 +237,9 @@ def check(spec: RunSpec, flags: dict) -> None:
   if spec.scenarios and name in CLOSED_LOOPS:
     raise ValueError("--scenarios goes with --experiment detect; closed-loop takes --damage, "
                      "closed-loop-table the 8 amputations")
+  if name not in CLOSED_LOOPS and "deploy_spread" in flags:
+    raise ValueError("--deploy-spread goes with the closed loops (closed-loop, closed-loop-table): they deploy "
+                     "one recovery")
   if name not in ("detect", "pipeline", "table2", *CLOSED_LOOPS) and any(f in flags for f in DETECT_FLAGS):
     raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window, --lock-refinements and "
                      "--noise-* go with the experiments that detect faults on the plant (pipeline, table2, "

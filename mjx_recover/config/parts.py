@@ -207,6 +207,11 @@ class FaultTrials:
       masses, motor gains, damping, encoder biases: :mod:`mjx_recover.faults.mismatch`),
       drawn once from the run's seed; 0: the plant is the model plus the fault.
     diagnosis: the residual detector's and the hypothesis bank's settings.
+    deploy_spread: the closed loops deploy, of a damage's recovery runs, the one whose
+      distance holds best (the largest worst case) on ``deploy_models`` self-models whose
+      parameters are drawn off the model's at this scale (no plant is run to choose it);
+      0: the run that goes farthest in the self-model itself.
+    deploy_models: how many self-models ``deploy_spread`` draws.
   """
 
   fault_time: float = 1.0
@@ -214,6 +219,8 @@ class FaultTrials:
   noise: SensorNoise = dataclasses.field(default_factory=SensorNoise)
   mismatch: float = 0.0
   diagnosis: DiagnosisConfig = dataclasses.field(default_factory=DiagnosisConfig)
+  deploy_spread: float = 0.1
+  deploy_models: int = 8
 
   def __post_init__(self):
     if not (isinstance(self.fault_time, (int, float)) and self.fault_time > 0):
@@ -222,3 +229,8 @@ class FaultTrials:
       raise ValueError(f"intact_episodes must be at least 1, got {self.intact_episodes}")
     if not (isinstance(self.mismatch, (int, float)) and 0 <= self.mismatch < 1):
       raise ValueError(f"plant mismatch must be a fraction in [0, 1), got {self.mismatch!r}")
+    if not (isinstance(self.deploy_spread, (int, float)) and not isinstance(self.deploy_spread, bool)
+            and 0 <= self.deploy_spread < 1):
+      raise ValueError(f"deploy_spread must be a fraction in [0, 1), got {self.deploy_spread!r}")
+    if not isinstance(self.deploy_models, int) or isinstance(self.deploy_models, bool) or self.deploy_models < 1:
+      raise ValueError(f"deploy_models must be at least 1, got {self.deploy_models!r}")

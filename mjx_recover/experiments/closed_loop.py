@@ -1,6 +1,10 @@
 """The closed loop: the plant breaks, detection fires, diagnosis picks a hypothesis,
 recovery evolves a controller in the self-model built from it, and that controller runs
 on the plant; the transfer ratio says how much of the self-model's promise the plant keeps.
+
+Every recovery run is measured on the plant; the one the robot would deploy is chosen
+without the plant, by how well its distance holds on self-models drawn off the model's
+parameters (:func:`deploy_scores`).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from mjx_recover.sim.robot import Robot
 from mjx_recover.storage import report
 
 FRESH_STARTS = 8  # randomised plant starts the recovered controllers are also measured from
+DEPLOY_STREAM = 0xDE9  # the random stream of the self-models that choose the deployed run
 
 
 def label(planned: list) -> str:
@@ -57,6 +62,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
       rec = recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, should_stop=ctx.stop,
                     checkpoints=ctx.checkpoints("recovery", cfg, robot, damages=[d.name for d in damages]))
       model_fresh = model_distances(robot, ev, rec.genomes, damages, fresh)  # (S, R)
+      deploy = deploy_scores(robot, cfg, ev, rec.genomes, damages, start_poses(robot, cfg))  # (S, R)
   # Self-model and plant from the same start poses, the GA's (the model's own start, and
   # with --starts the perturbed ones: with --resample-starts those of generation 0), each
   # distance their mean; then on the plant from starts the GA never saw.
@@ -82,14 +88,15 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
              "detection_delay_s": r["detection_delay_s"], "diagnosis": r["diagnosis"],
              "diagnosed_correctly": r["diagnosed_correctly"], "starts": cfg.starts,
              "resample_starts": cfg.resample_starts, "lock_noise_deg": cfg.lock_noise_deg,
-             "model_spread": cfg.model_spread,
-             "model_distance_x": None,
+             "model_spread": cfg.model_spread, "deploy_spread": cfg.faults.deploy_spread,
+             "deploy_score_x": None, "deployed": None, "model_distance_x": None,
              "plant_distance_x": None, "transfer_ratio": None, "recovery_ratio": None,
              "plant_distance_x_new_starts": None, "recovery_ratio_new_starts": None,
              "model_distance_x_new_starts": None, "transfer_ratio_new_starts": None}
       if k is not None:
         model = float(rec.start_distance_x[s, k].mean())
-        row.update(model_distance_x=model, plant_distance_x=float(on_starts[k]),
+        row.update(deploy_score_x=float(deploy[s, k]), deployed=bool(k == int(np.argmax(deploy[s]))),
+                   model_distance_x=model, plant_distance_x=float(on_starts[k]),
                    transfer_ratio=float(on_starts[k] / model) if model else None,
                    recovery_ratio=float(on_starts[k] / plant_intact),
                    plant_distance_x_new_starts=float(on_fresh[k]),
@@ -99,6 +106,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
       rows.append(row)
   ctx.table("closed_loop.md", report.closed_loop_markdown(rows, plant_intact, intact.distance_x, plant_intact_fresh))
   return {"closed_loop": rows, "closed_loop_transfer": report.transfer_at_target(rows),
+          "closed_loop_deployed": report.deployed_transfer(rows),
           "closed_loop_plant_intact_distance_x": plant_intact,
           "closed_loop_plant_intact_distance_x_new_starts": plant_intact_fresh,
           "fault_diagnosis": {"settings": res.settings, "false_alarms": res.false_alarms, "rows": res.rows}}
@@ -126,6 +134,24 @@ def plant_distances(robot: Robot, cfg: Config, genomes: np.ndarray, damages: lis
     x = robot.root_qpos[0]
     out.append(log.true_qpos[-1, x] - log.true_qpos[0, x])
   return np.array(out)
+
+
+def deploy_scores(robot: Robot, cfg: Config, evaluator, genomes: np.ndarray, damages: list,
+                  poses: np.ndarray) -> np.ndarray:
+  """(S, R) what the deployed run is chosen by: each genome's (S, R, G) worst distance along
+  +X over ``cfg.faults.deploy_models`` self-models of its damage whose parameters are drawn at
+  scale ``cfg.faults.deploy_spread`` (:func:`mjx_recover.faults.mismatch.draw`, the seed's
+  DEPLOY_STREAM: neither the plant's numbers nor the GA's), on each the mean over ``poses``
+  (M, nq); with a spread of 0 its mean distance in the self-model itself. One batch."""
+  spread = cfg.faults.deploy_spread
+  errors = ([mm.draw(robot, spread, cfg.seed, index=(DEPLOY_STREAM, k)) for k in range(cfg.faults.deploy_models)]
+            if spread else [None])
+  fields = dmg.FIELDS + (dmg.ERROR_FIELDS if spread else ())
+  sc = dmg.stack([dmg.scenario(robot, d, qpos=p, model_error=e, fields=fields)
+                  for d in damages for e in errors for p in poses])
+  traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), len(errors) * len(poses), 0))
+  x = np.asarray(traj.displacement[..., 0]).reshape(len(damages), len(errors), len(poses), -1)
+  return x.mean(2).min(1)
 
 
 def model_distances(robot: Robot, evaluator, genomes: np.ndarray, damages: list, poses: np.ndarray) -> np.ndarray:

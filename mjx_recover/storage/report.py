@@ -183,6 +183,32 @@ def transfer_at_target(rows: list[dict], target: float = TRANSFER_TARGET) -> dic
   return out
 
 
+def deployed_transfer(rows: list[dict], target: float = TRANSFER_TARGET) -> dict:
+  """The deployed run of each damage recovered on the right hypothesis (``deployed`` rows):
+  how many reach ``target`` transfer from the GA's starts and from new ones, and each one's
+  numbers."""
+  chosen = [r for r in rows if r.get("deployed") and r["diagnosed_correctly"]]
+  keys = ("damage", "run", "deploy_score_x", "model_distance_x", "plant_distance_x", "transfer_ratio",
+          "plant_distance_x_new_starts", "transfer_ratio_new_starts")
+  return {"target": target, "deploy_spread": rows[0].get("deploy_spread") if rows else None,
+          "deployed": len(chosen),
+          "at_target_starts": sum((r["transfer_ratio"] or 0) >= target for r in chosen),
+          "at_target_new_starts": sum((r["transfer_ratio_new_starts"] or 0) >= target for r in chosen),
+          "rows": [{k: r[k] for k in keys} for r in chosen]}
+
+
+def _deployed_line(d: dict) -> str:
+  if not d["deployed"]:
+    return "No recovery on the right hypothesis was deployed."
+  how = (f"the run whose worst distance over self-models drawn {100 * d['deploy_spread']:g} % off is the largest"
+         if d["deploy_spread"] else "the run that goes farthest in the self-model")
+  each = "; ".join(f"{r['damage']} run {r['run']}: transfer {r['transfer_ratio']:.3f}, from new starts "
+                   f"{r['transfer_ratio_new_starts']:.3f} ({r['plant_distance_x']:.3f} m on the plant)"
+                   for r in d["rows"])
+  return (f"Deployed ({how}; chosen without the plant): {d['at_target_starts']} of {d['deployed']} at "
+          f"{d['target']:g} or more, from new starts {d['at_target_new_starts']} of {d['deployed']}. {each}.")
+
+
 def _target_line(t: dict) -> str:
   if not t["recoveries"]:
     return f"No recovery was evolved on the right hypothesis: transfer target {t['target']:g} not measured."
@@ -237,5 +263,5 @@ def closed_loop_markdown(rows: list[dict], plant_intact: float, model_intact: fl
                  f"{stat('transfer_ratio', group)} | {stat('recovery_ratio', group, pct=True)} | "
                  f"{stat('plant_distance_x_new_starts', group)} | "
                  f"{stat('recovery_ratio_new_starts', group, pct=True)} | {stat('transfer_ratio_new_starts', group)} |")
-  lines += ["", _target_line(transfer_at_target(rows))]
+  lines += ["", _target_line(transfer_at_target(rows)), "", _deployed_line(deployed_transfer(rows))]
   return "\n".join(lines) + "\n"

@@ -315,6 +315,41 @@ def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pi
   assert target["lowest_new_starts"] == {"damage": "lost:1", "run": low["run"],
                                          "transfer_ratio": low["transfer_ratio_new_starts"]}
   assert f"for {target['at_target_starts']} of 2 recoveries" in table
+  # One run deployed, chosen by its worst distance on the drawn self-models, not by the plant.
+  chosen = [r for r in rows if r["deployed"]]
+  assert len(chosen) == 1 and chosen[0] == max(rows, key=lambda r: r["deploy_score_x"])
+  assert all(r["deploy_spread"] == 0.1 for r in rows)
+  deployed = summary["closed_loop_deployed"]
+  assert deployed["deployed"] == 1 and deployed["rows"][0]["run"] == chosen[0]["run"]
+  assert deployed["at_target_starts"] == int(chosen[0]["transfer_ratio"] >= 0.9)
+  assert f"lost:1 run {chosen[0]['run']}: transfer {chosen[0]['transfer_ratio']:.3f}" in table
+
+
+def test_the_deployed_run_is_scored_by_its_worst_drawn_self_model_in_c_mujoco(robot, tiny_cfg):
+  """:func:`closed_loop.deploy_scores`: each genome's worst distance over the drawn self-models
+  (each the mean over the GA's start poses) equals C MuJoCo's on ``Mismatch.apply`` of each
+  draw; with a spread of 0 its mean distance on the self-model itself."""
+  import dataclasses
+
+  from conftest import c_distance
+
+  from mjx_recover.evolution.evaluators import PoolEvaluator
+  from mjx_recover.evolution.starts import start_poses
+  from mjx_recover.experiments import closed_loop as cl
+  from mjx_recover.faults import mismatch as mm
+  cfg = tiny_cfg.replace(starts=2, faults=dataclasses.replace(tiny_cfg.faults, deploy_models=2))
+  genomes = np.random.default_rng(3).uniform(-1, 1, (1, 2, cfg.controller.genome_size)).astype(np.float32)
+  poses, damage = start_poses(robot, cfg), "lost:5"
+  with PoolEvaluator(robot, cfg, "recovery", processes=1) as ev:
+    drawn = cl.deploy_scores(robot, cfg, ev, genomes, [dmg.parse(damage, robot)], poses)
+    own = cl.deploy_scores(robot, cfg.replace(faults=dataclasses.replace(cfg.faults, deploy_spread=0.0)), ev,
+                           genomes, [dmg.parse(damage, robot)], poses)
+  errors = [mm.draw(robot, 0.1, cfg.seed, index=(cl.DEPLOY_STREAM, k)) for k in range(2)]
+  each = np.array([[np.mean([c_distance(robot, damage, g, e, p) for p in poses]) for e in errors] for g in genomes[0]])
+  assert drawn.shape == (1, 2) and np.allclose(drawn[0], each.min(1), atol=1e-5), (drawn, each)
+  assert np.allclose(own[0], [np.mean([c_distance(robot, damage, g, qpos=p) for p in poses]) for g in genomes[0]],
+                     atol=1e-5)
+  assert np.abs(each[:, 0] - each[:, 1]).max() > 1e-3  # the two drawn self-models differ
 
 
 def test_the_transfer_target_counts_only_recoveries_evolved_on_the_right_hypothesis():
