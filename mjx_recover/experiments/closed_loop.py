@@ -49,7 +49,10 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
           f"diagnosis {r['diagnosis'] or '-'}")
   found = [r for r in seen if r["detected"]]
   rec = None
-  fresh = fresh_poses(robot, FRESH_STARTS, cfg.seed)
+  # Self-model and plant from the same start poses, the GA's (the model's own start, and
+  # with --starts the perturbed ones: with --resample-starts those of generation 0), each
+  # distance their mean; then on the plant from starts the GA never saw.
+  starts, fresh = start_poses(robot, cfg), fresh_poses(robot, FRESH_STARTS, cfg.seed)
   if found:
     damages = [dmg.parse(r["diagnosis_damage"], robot) for r in found]
     ctx.say(f"  recovery in the self-model from {cfg.starts} start{'s' if cfg.starts > 1 else ''}"
@@ -62,11 +65,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
       rec = recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, should_stop=ctx.stop,
                     checkpoints=ctx.checkpoints("recovery", cfg, robot, damages=[d.name for d in damages]))
       model_fresh = model_distances(robot, ev, rec.genomes, damages, fresh)  # (S, R)
-      deploy = deploy_scores(robot, cfg, ev, rec.genomes, damages, start_poses(robot, cfg))  # (S, R)
-  # Self-model and plant from the same start poses, the GA's (the model's own start, and
-  # with --starts the perturbed ones: with --resample-starts those of generation 0), each
-  # distance their mean; then on the plant from starts the GA never saw.
-  starts = start_poses(robot, cfg)
+      deploy = deploy_scores(robot, cfg, ev, rec.genomes, damages, starts)  # (S, R)
 
   def on_plant(genomes, damage, poses):
     """(N, len(poses)) distances of each genome from each pose."""
