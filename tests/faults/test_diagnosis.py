@@ -370,6 +370,18 @@ def test_the_transfer_target_counts_only_recoveries_evolved_on_the_right_hypothe
   assert t["lowest_new_starts"] == {"damage": "locked:2", "run": 0, "transfer_ratio": 0.85}
   assert "for 2 of 3 recoveries" in report._target_line(t) and "from new starts 1 of 2" in report._target_line(t)
   assert "not measured" in report._target_line(report.transfer_at_target(rows[2:4]))
+  # The deployed run of each damage, on the right hypothesis only; a ratio that could not be
+  # measured counts as missing the target.
+  for r, deployed in zip(rows, (True, False, True, None, False, False)):
+    r.update(deployed=deployed, deploy_spread=0.1, deploy_score_x=1.0, model_distance_x=1.0,
+             plant_distance_x=0.9, plant_distance_x_new_starts=0.8)
+  rows.append(dict(row("lost:6", 0, True, None, 0.95), deployed=True, deploy_spread=0.1, deploy_score_x=0.0,
+                   model_distance_x=0.0, plant_distance_x=0.1, plant_distance_x_new_starts=0.2))
+  d = report.deployed_transfer(rows)
+  assert d["deployed"] == 2 and [r["run"] for r in d["rows"]] == [0, 0]  # limp:3 was the wrong hypothesis
+  assert d["at_target_starts"] == 1 and d["at_target_new_starts"] == 1
+  assert "1 of 2 at 0.9 or more, from new starts 1 of 2" in report._deployed_line(d)
+  assert "lost:6 run 0: transfer -, from new starts 0.950" in report._deployed_line(d)
 
 
 def test_the_bank_holds_a_robot_whose_joint_ranges_exclude_zero(tmp_path):
