@@ -81,7 +81,7 @@ CASES = {
     "deploy spread outside the closed loops": (lambda t: ["--deploy-spread", "0.1"],
                                                "--deploy-spread goes with the closed loops"),
     "deploy spread of 1": (lambda t: ["--experiment", "closed-loop", "--damage", "5", "--deploy-spread", "1"],
-                           "deploy_spread must be a fraction in [0, 1)"),
+                           "--deploy-spread must be a fraction in [0, 1)"),
     "checkpoint interval 0": (lambda t: ["--checkpoint-every", "0"], "--checkpoint-every must be at least 1"),
     "process id alone": (lambda t: ["--process-id", "0"], "missing --coordinator, --num-processes"),
     "process id out of range": (lambda t: ["--coordinator", "localhost:1", "--num-processes", "2",
