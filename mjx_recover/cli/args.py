@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(exp, "--repertoire", "an earlier repertoire folder (its repertoire.npz), for --recovery-init repertoire",
        metavar="DIR")
   flag(exp, "--upright", "recovery fitness term (not the paper's): a sample with the torso upside down costs "
-                         "at least what standing still would", action="store_true", default=None)
+                         "at least what standing still would (with --recovery map-elites: the distance counts "
+                         "until the torso first turns upside down)", action="store_true", default=None)
 
   budget = p.add_argument_group("budget")
   flag(budget, "--population", "genomes per GA run", type=int)
@@ -237,6 +238,9 @@ def check(spec: RunSpec, flags: dict) -> None:
   if spec.scenarios and name in CLOSED_LOOPS:
     raise ValueError("--scenarios goes with --experiment detect; closed-loop takes --damage, "
                      "closed-loop-table the 8 amputations")
+  if cfg.upright and name in ("intact", "repertoire", "upper-bound", "detect"):
+    raise ValueError(f"--upright is a term of recovery's fitness (pipeline, table2, recover, the closed loops); "
+                     f"--experiment {name} recovers nothing")
   if name not in CLOSED_LOOPS and "deploy_spread" in flags:
     raise ValueError("--deploy-spread goes with the closed loops (closed-loop, closed-loop-table): they deploy "
                      "one recovery")

@@ -8,6 +8,9 @@
   at which the torso is upside down (its up axis below the horizontal) costs at least
   ``|bt_i|``, what it would cost had the robot not moved at all. A controller that flips
   the robot and slides on its back then scores no better than standing still.
+* Distance with the upright term (``upright=True``; MAP-Elites' recovery for distance):
+  the distance along +X until the torso first turns upside down; what a gait makes on
+  its back does not count.
 
 A trajectory whose state went non-finite scores NaN here; the GA maps that to -inf.
 """
@@ -22,9 +25,10 @@ from mjx_recover.sim.rollout import Trajectory
 KINDS = ("distance_x", "recovery")
 
 
-def distance_x(traj: Trajectory) -> jax.Array:
-  """Distance along +X; batch axes of ``traj`` are kept."""
-  return jnp.where(traj.finite, traj.displacement[..., 0], jnp.nan)
+def distance_x(traj: Trajectory, upright: bool = False) -> jax.Array:
+  """Distance along +X (``upright``: until the torso first turns upside down); batch axes
+  of ``traj`` are kept."""
+  return jnp.where(traj.finite, traj.upright_distance_x if upright else traj.displacement[..., 0], jnp.nan)
 
 
 def trajectory_error(traj: Trajectory, baseline_xy: jax.Array, upright: bool = False) -> jax.Array:
@@ -44,9 +48,9 @@ def trajectory_error(traj: Trajectory, baseline_xy: jax.Array, upright: bool = F
 def fitness(kind: str, traj: Trajectory, baseline_xy: jax.Array | None = None, upright: bool = False
             ) -> jax.Array:
   """The GA's fitness (maximised) of kind "distance_x" or "recovery" (``upright``: with
-  the upright term; recovery only)."""
+  the upright term of either)."""
   if kind == "distance_x":
-    return distance_x(traj)
+    return distance_x(traj, upright)
   if kind == "recovery":
     if baseline_xy is None:
       raise ValueError("recovery fitness needs the intact baseline trajectory")

@@ -159,7 +159,7 @@ def build(robot, cfg, rcfg: RepertoireConfig, evaluator, progress=None, check_st
 
 def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Scenario, keys: jax.Array,
                starts: int = 1, progress=None, check_stop=None, checkpoints=None,
-               seeds: np.ndarray | None = None) -> RepertoireResult:
+               seeds: np.ndarray | None = None, upright: bool = False) -> RepertoireResult:
   """MAP-Elites on each of S bodies, R independent archives each (``keys`` (S, R)), every
   archive's batch of every iteration in one call of ``evaluator.simulate``.
 
@@ -171,7 +171,8 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
   checkpoint of one archive holds unbatched arrays, as :func:`build` always has).
   ``seeds`` (G,) or (S, K, G), K <= ``rcfg.batch``: genomes that take the first slots of
   the first iteration's batch of every archive of that body (the rest stay random), so
-  the archives start from them within the same evaluations."""
+  the archives start from them within the same evaluations. ``upright``: performance is the
+  distance until the torso first turns upside down (:func:`mjx_recover.evolution.fitness.distance_x`)."""
   dims = robot.num_feet
   gcfg, params = cfg.ga, cfg.ga_params
   s, r = keys.shape
@@ -228,7 +229,8 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
     if it == 0 and seeds is not None:  # each body's seeds lead the first batch of its R archives
       genomes = ga.place_seeds(genomes.reshape(s, r, *genomes.shape[1:]), seeds).reshape(genomes.shape)
     traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), starts, axis=0))
-    distance = per_start(np.where(traj.finite, traj.displacement[..., 0], -np.inf))
+    moved = traj.upright_distance_x if upright else traj.displacement[..., 0]
+    distance = per_start(np.where(traj.finite, moved, -np.inf))
     archive = insert_all(archive, genomes, distance, per_start(duty_factors(traj.touch)))
     coverage.append(np.asarray(archive.filled.mean(axis=1), np.float64))
     best.append(np.asarray(archive.fitness.max(axis=1), np.float64))

@@ -133,7 +133,7 @@ def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=No
       raise Interrupted(0, 0, during="MAP-Elites on the damaged bodies")
 
   built = rp.build_many(ev.robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
-                        check_stop=check_stop, checkpoints=checkpoints, seeds=seeds)
+                        check_stop=check_stop, checkpoints=checkpoints, seeds=seeds, upright=cfg.upright)
   fitness = built.archive.fitness  # (S, R, C)
   genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
   history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),

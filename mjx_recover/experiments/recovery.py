@@ -247,7 +247,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
             "repertoire": f", seeded with the best elites of the repertoire in {repertoire} (all {tried} tried once "
                           "on each damaged body first)"}.get(cfg.recovery_init, "")
   ctx.table("table2.md", report.table2_markdown(rows, intact.distance_x, cfg.recovery_runs, cfg.upright,
-                                                   search_text(cfg) + seeded))
+                                                   search_text(cfg) + seeded, cfg.recovery_method == "map-elites"))
   ctx.write_text("table2.csv", report.table2_csv(rows))
   ctx.write_npz("recovery.npz", genomes=rec.genomes, error=rec.error, distance_x=rec.distance_x,
                 xy=rec.recovered.xy, start_xy=rec.recovered.start_xy, touch=rec.recovered.touch,

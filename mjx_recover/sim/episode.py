@@ -123,6 +123,16 @@ class Trajectory(NamedTuple):
     return self.xy[..., -1, :] - self.start_xy
 
   @property
+  def upright_distance_x(self) -> Array:
+    """Distance along +X until the first sample with the torso upside down (its x there
+    minus the start's); the whole displacement if it never turns over. NumPy or JAX
+    arrays alike."""
+    flipped = self.up < 0
+    first = flipped & (flipped.cumsum(axis=-1) == 1)  # one-hot at the first upside-down sample
+    x = self.xy[..., 0] - self.start_xy[..., None, 0]
+    return (x * first).sum(axis=-1) + (1 - first.sum(axis=-1)) * self.displacement[..., 0]
+
+  @property
   def upright_fraction(self) -> Array:
     """Fraction of the samples with the torso's up axis above the horizontal."""
     return (self.up > 0).mean(axis=-1)

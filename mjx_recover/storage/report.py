@@ -20,9 +20,13 @@ def _num(x, fmt="{:.3f}"):
 
 
 def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright: bool = False,
-                    search: str = "the paper's GA") -> str:
-  """Table 2 with the paper's columns beside ours; ``search`` names the recovery's search."""
-  term = " (fitness with the upright term: an upside-down sample costs at least standing still)" if upright else ""
+                    search: str = "the paper's GA", by_distance: bool = False) -> str:
+  """Table 2 with the paper's columns beside ours; ``search`` names the recovery's search
+  (``by_distance``: one for distance, whose upright term counts the way until the torso
+  first turns over)."""
+  term = ("" if not upright else " (fitness with the upright term: the distance until the torso first turns "
+          "upside down)" if by_distance else
+          " (fitness with the upright term: an upside-down sample costs at least standing still)")
   lines = [
       f"Intact gait: {intact_distance:.3f} m along +X (paper: {paper.INTACT_DISTANCE} units). "
       f"Recovery by {search}: {runs} runs per joint{term}; distance = the recovered controller on the damaged body; "

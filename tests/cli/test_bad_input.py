@@ -78,6 +78,8 @@ CASES = {
     "negative start noise": (lambda t: ["--start-noise", "-1"], "--start-noise must be a number of degrees"),
     "resampling one start": (lambda t: ["--resample-starts"], "it needs starts of 2 or more"),
     "lock noise on one start": (lambda t: ["--lock-noise", "0.2"], "it needs starts of 2 or more"),
+    "upright term on the upper bound": (lambda t: ["--experiment", "upper-bound", "--upright"],
+                                        "--experiment upper-bound recovers nothing"),
     "deploy spread outside the closed loops": (lambda t: ["--deploy-spread", "0.1"],
                                                "--deploy-spread goes with the closed loops"),
     "deploy spread of 1": (lambda t: ["--experiment", "closed-loop", "--damage", "5", "--deploy-spread", "1"],

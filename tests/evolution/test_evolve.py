@@ -119,7 +119,13 @@ def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():
   # a flipped sample that is already further off than standing still keeps its own cost
   far = traj._replace(xy=traj.xy.at[-1].add(jnp.array([0.0, 3.0])))
   assert float(fit.fitness("recovery", far, baseline, upright=True)) == pytest.approx(-(0.9 + 3.0), abs=1e-5)
-  assert float(fit.fitness("distance_x", traj)) == float(fit.fitness("distance_x", traj, upright=True))
+  # For distance, the term counts the way until the first upside-down sample (the 9th, at 0.9 m),
+  # the same in NumPy as in JAX; a gait that never turns over keeps its whole distance.
+  assert float(fit.fitness("distance_x", traj)) == pytest.approx(1.0, abs=1e-6)
+  assert float(fit.fitness("distance_x", traj, upright=True)) == pytest.approx(0.9, abs=1e-6)
+  as_numpy = Trajectory(*(None if a is None else np.asarray(a) for a in traj))
+  assert float(as_numpy.upright_distance_x) == pytest.approx(0.9, abs=1e-6)
+  assert float(fit.fitness("distance_x", traj._replace(up=jnp.ones(10)), upright=True)) == pytest.approx(1.0, abs=1e-6)
 
 
 @pytest.mark.slow

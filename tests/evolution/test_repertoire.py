@@ -109,6 +109,35 @@ class ByFirstWeight:
                                  displacement=np.stack([g[..., 0], 0 * g[..., 0], 0 * g[..., 0]], -1))
 
 
+class FlipsOnWeightFive(ByFirstWeight):
+  """ByFirstWeight's rollout as a trajectory of 10 samples, genome[0] m along +X at an even
+  pace, turning upside down at the 6th sample (0.6 of the way) while weight 5 is positive."""
+
+  def simulate(self, scenarios, genomes):
+    from mjx_recover.sim.rollout import Trajectory
+    g, base = np.asarray(genomes), super().simulate(scenarios, genomes)
+    x = g[..., :1, None] * np.linspace(0.1, 1.0, 10)[:, None] * np.array([1.0, 0.0])  # (N, batch, 10, 2)
+    up = np.where((g[..., 5:6] > 0) & (np.arange(10) >= 5), -1.0, 1.0)
+    return Trajectory(xy=x.reshape(g.shape[:-1] + (10, 2)), start_xy=np.zeros(g.shape[:-1] + (2,)), touch=base.touch,
+                      min_height=np.zeros(g.shape[:-1]), finite=base.finite, up=up)
+
+
+def test_upright_map_elites_counts_the_distance_until_the_torso_turns_over(robot, tiny_cfg):
+  """``upright``: an elite's performance is its distance until its first upside-down
+  sample; without it, its whole distance."""
+  from mjx_recover.config.parts import RepertoireConfig
+  rcfg = RepertoireConfig(bins=2, batch=16, iterations=2)
+  keys = ga.run_keys(0, 1, 1, stream=2)
+  for upright in (False, True):
+    built = rp.build_many(robot, tiny_cfg, rcfg, FlipsOnWeightFive(), np.arange(1), keys, upright=upright)
+    filled = built.archive.fitness[0, 0] > -np.inf
+    g = built.archive.genomes[0, 0][filled]
+    flips = g[:, 5] > 0
+    want = np.where(flips & upright, 0.6 * g[:, 0], g[:, 0])
+    np.testing.assert_allclose(built.archive.fitness[0, 0][filled], want, rtol=1e-6)
+    assert flips.any() and (~flips).any()
+
+
 def test_seeds_take_the_first_batch_of_each_bodys_archives(robot, tiny_cfg):
   """MAP-Elites seeded (``seeds``, the repertoire's elites on a damaged body): each body's
   archives start from its own seeds, within the same batch, the rest random."""
