@@ -116,12 +116,13 @@ for stage in $stages; do
               bash benchmarks/gpu_warp.sh methods ;;
     mewrepiso) # mewrep with Iso+LineDD children (VARIATION=mixed: half of each batch), once per
                # ISO="ISO/LINE ..." (default 0.02/0.2), into table2_map-elites_repertoire_ga_wall_iso${ISO/LINE}
-               # (_mixed${ISO/LINE} with mixed), ${REP_TAG} after it when REPDIR names another repertoire
+               # (_mixed${ISO/LINE} with mixed), ${REP_TAG} after it when REPDIR names another repertoire;
+               # MEWREPISO_FLAGS after the flags (e.g. --upright), MEWREPISO_TAG after the name
                for sig in ${ISO:-0.02/0.2}; do
                  v=${VARIATION:-iso-line}; tag=${v%-line}
-                 OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall_$tag${sig/\//_}${REPDIR:+${REP_TAG:-}} METHODS_S=${MEW_S:-450} \
+                 OUT=$out RECOVERY=map-elites TAG=_repertoire_ga_wall_$tag${sig/\//_}${REPDIR:+${REP_TAG:-}}${MEWREPISO_TAG:-} METHODS_S=${MEW_S:-450} \
                    METHODS_FLAGS="--repertoire-batch 512 --repertoire-iterations 59 --recovery-init repertoire \
---repertoire ${REPDIR:-$out/rep} --repertoire-variation $v --iso-sigma ${sig%/*} --line-sigma ${sig#*/}" \
+--repertoire ${REPDIR:-$out/rep} --repertoire-variation $v --iso-sigma ${sig%/*} --line-sigma ${sig#*/} ${MEWREPISO_FLAGS:-}" \
                    bash benchmarks/gpu_warp.sh methods
                done ;;
     upperrep) # the upper bound by MAP-Elites seeded with the repertoire of rep (its elites that go
