@@ -145,17 +145,20 @@ def deploy_scores(robot: Robot, cfg: Config, evaluator, genomes: np.ndarray, dam
   spread = cfg.faults.deploy_spread
   errors = ([mm.draw(robot, spread, cfg.seed, index=(DEPLOY_STREAM, k)) for k in range(cfg.faults.deploy_models)]
             if spread else [None])
-  fields = dmg.FIELDS + (dmg.ERROR_FIELDS if spread else ())
+  return model_distances(robot, evaluator, genomes, damages, poses, errors).min(1)
+
+
+def model_distances(robot: Robot, evaluator, genomes: np.ndarray, damages: list, poses: np.ndarray,
+                    errors: Optional[list] = None) -> np.ndarray:
+  """(S, R) mean distance along +X of each genome (S, R, G) in the self-model of its damage
+  (S of them) from each of ``poses`` (M, nq) (a locked joint at its angle), in one batch;
+  with ``errors`` (E parameter errors, :class:`mjx_recover.faults.mismatch.Mismatch` or None)
+  (S, E, R), on each of those self-models."""
+  drawn = errors is not None
+  errors = errors if drawn else [None]
+  fields = dmg.FIELDS + (dmg.ERROR_FIELDS if any(e is not None for e in errors) else ())
   sc = dmg.stack([dmg.scenario(robot, d, qpos=p, model_error=e, fields=fields)
                   for d in damages for e in errors for p in poses])
   traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), len(errors) * len(poses), 0))
-  x = np.asarray(traj.displacement[..., 0]).reshape(len(damages), len(errors), len(poses), -1)
-  return x.mean(2).min(1)
-
-
-def model_distances(robot: Robot, evaluator, genomes: np.ndarray, damages: list, poses: np.ndarray) -> np.ndarray:
-  """(S, R) mean distance along +X of each genome (S, R, G) in the self-model of its damage
-  (S of them) from each of ``poses`` (M, nq) (a locked joint at its angle), in one batch."""
-  sc = dmg.stack([dmg.scenario(robot, d, qpos=p) for d in damages for p in poses])
-  traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), len(poses), 0))
-  return np.asarray(traj.displacement[..., 0]).reshape(len(damages), len(poses), -1).mean(1)
+  x = np.asarray(traj.displacement[..., 0]).reshape(len(damages), len(errors), len(poses), -1).mean(2)
+  return x if drawn else x[:, 0]
