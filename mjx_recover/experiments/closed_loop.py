@@ -64,7 +64,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
         robot, cfg, "recovery", generation_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
       rec = recover(robot, cfg, intact, damages, progress=bar, evaluator=ev, should_stop=ctx.stop,
                     checkpoints=ctx.checkpoints("recovery", cfg, robot, damages=[d.name for d in damages]))
-      model_fresh = model_distances(robot, ev, rec.genomes, damages, fresh)  # (S, R)
+      model_fresh = model_distances(robot, ev, rec.genomes, damages, fresh)[:, 0]  # (S, R)
       deploy = deploy_scores(robot, cfg, ev, rec.genomes, damages, starts)  # (S, R)
 
   def on_plant(genomes, damage, poses):
@@ -149,16 +149,13 @@ def deploy_scores(robot: Robot, cfg: Config, evaluator, genomes: np.ndarray, dam
 
 
 def model_distances(robot: Robot, evaluator, genomes: np.ndarray, damages: list, poses: np.ndarray,
-                    errors: Optional[list] = None) -> np.ndarray:
-  """(S, R) mean distance along +X of each genome (S, R, G) in the self-model of its damage
-  (S of them) from each of ``poses`` (M, nq) (a locked joint at its angle), in one batch;
-  with ``errors`` (E parameter errors, :class:`mjx_recover.faults.mismatch.Mismatch` or None)
-  (S, E, R), on each of those self-models."""
-  drawn = errors is not None
-  errors = errors if drawn else [None]
+                    errors: tuple = (None,)) -> np.ndarray:
+  """(S, E, R) mean distance along +X of each genome (S, R, G) in the self-model of its damage
+  (S of them) with each of ``errors`` (E parameter errors,
+  :class:`mjx_recover.faults.mismatch.Mismatch`, or None: the self-model's own) from each of
+  ``poses`` (M, nq) (a locked joint at its angle), in one batch."""
   fields = dmg.FIELDS + (dmg.ERROR_FIELDS if any(e is not None for e in errors) else ())
   sc = dmg.stack([dmg.scenario(robot, d, qpos=p, model_error=e, fields=fields)
                   for d in damages for e in errors for p in poses])
   traj = evaluator.simulate(sc, np.repeat(np.asarray(genomes), len(errors) * len(poses), 0))
-  x = np.asarray(traj.displacement[..., 0]).reshape(len(damages), len(errors), len(poses), -1).mean(2)
-  return x if drawn else x[:, 0]
+  return np.asarray(traj.displacement[..., 0]).reshape(len(damages), len(errors), len(poses), -1).mean(2)
