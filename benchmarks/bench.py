@@ -90,11 +90,15 @@ def time_rollouts(run, sc, n: int):
   return compile_s, min(times), out, exe
 
 
-def mjx_throughput(sizes, seconds: float, impl: str = "jax"):
+def mjx_throughput(sizes, seconds: float, impl: str = "jax", precision: bool = True):
   """One row per batch size: env-steps/s, ms per physics step, compile time, finite
-  fraction, of the MJX implementation ``impl`` ("jax" or "warp")."""
+  fraction, of the MJX implementation ``impl`` ("jax" or "warp"), traced as the evaluators
+  trace it (:func:`rollout.physics_precision`), or without it (``precision=False``: the
+  row's impl reads "jax-tf32" for MJX-JAX on a GPU, XLA's default matmuls)."""
+  import contextlib
   import jax
   from mjx_recover.sim import damage as dmg
+  from mjx_recover.sim import rollout as ro
   from mjx_recover.config import Config
   from mjx_recover.evolution import evaluators
   from mjx_recover.sim.robot import load_robot
@@ -103,16 +107,19 @@ def mjx_throughput(sizes, seconds: float, impl: str = "jax"):
   ev = evaluators.Evaluator(robot, cfg, "distance_x", impl=impl)
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   run = jax.jit(ev._rollouts)
+  traced = lambda: ro.physics_precision(impl, jax.devices()[0]) if precision else contextlib.nullcontext()  # noqa: E731
+  name = impl if precision else f"{impl}-tf32"
   rows = []
   for n in sizes:
-    compile_s, dt, out, _ = time_rollouts(run, sc, n)
+    with traced():
+      compile_s, dt, out, _ = time_rollouts(run, sc, n)
     steps = n * ev.physics_steps
     stats = jax.devices()[0].memory_stats() or {}
     finite = float(np.asarray(out.finite).mean())
-    rows.append({"impl": impl, "batch": n, "compile_s": compile_s, "run_s": dt, "steps_per_s": steps / dt,
+    rows.append({"impl": name, "batch": n, "compile_s": compile_s, "run_s": dt, "steps_per_s": steps / dt,
                  "ms_per_step": 1e3 * dt / ev.physics_steps, "finite": finite,
                  "peak_bytes": stats.get("peak_bytes_in_use")})
-    print(f"{impl} batch {n:6d}: {steps / dt:14,.0f} env-steps/s  ({1e3 * dt / ev.physics_steps:.3f} ms/step, "
+    print(f"{name} batch {n:6d}: {steps / dt:14,.0f} env-steps/s  ({1e3 * dt / ev.physics_steps:.3f} ms/step, "
           f"compile {compile_s:.1f} s, finite {finite:.3f})", flush=True)
     del out
   return rows
@@ -165,6 +172,9 @@ def main():
                  help="MJX implementations to time, each at every --sizes batch")
   p.add_argument("--jax-sizes", type=int, nargs="+",
                  help="batches for the jax implementation (default: --sizes)")
+  p.add_argument("--jax-tf32", action="store_true",
+                 help="also time MJX-JAX traced without float32 matmuls (jax-tf32 rows), for the "
+                      "cost of rollout.physics_precision on a GPU")
   p.add_argument("--table2-backend", default="mjx", help="--backend of the Table 2 pipeline")
   p.add_argument("--seconds", type=float, default=10.0)
   p.add_argument("--peer-rollouts", type=int, default=64)
@@ -187,6 +197,8 @@ def main():
   for impl in args.impls:
     sizes = args.jax_sizes if impl == "jax" and args.jax_sizes else args.sizes
     rows += mjx_throughput(sizes, args.seconds, impl)
+    if impl == "jax" and args.jax_tf32:
+      rows += mjx_throughput(sizes, args.seconds, impl, precision=False)
   peer_pool = peer(args.peer_rollouts, args.workers, args.seconds)
   peer_one = peer(max(4, args.peer_rollouts // args.workers), 1, args.seconds)
   best = max(rows, key=lambda r: r["steps_per_s"])

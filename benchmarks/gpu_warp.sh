@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -37,6 +37,11 @@ for stage in $stages; do
             echo "Warp's graph capture failed; again with MJX_RECOVER_WARP_GRAPH=jax"
             export MJX_RECOVER_WARP_GRAPH=jax; lite
           fi ;;
+    precision) # MJX-JAX's cost of float32 matmuls on the GPU (rollout.physics_precision): jax rows
+               # as the evaluators trace them beside jax-tf32 rows (XLA's default), batch PRECISION_SIZES
+               timeout ${PRECISION_S:-200} python3 benchmarks/bench.py --impls jax --sizes ${PRECISION_SIZES:-8192} \
+                 --seconds 2 --peer-rollouts 64 --jax-tf32 --jsonl "$out/precision.jsonl" --results-md "$out/precision.md" \
+                 2>&1 | grep -v "^Module" | tee "$out/precision.txt" | tail -8 ;;
     levers) timeout 240 python3 benchmarks/warp_levers.py --sizes ${LEVER_SIZES:-25 1000 8192} 2>&1 | grep -v "^Module" \
               | tee "$out/levers.txt" | tail -20 ;;
     e2e) timeout 400 python3 benchmarks/bench.py --impls warp --sizes 1000 --seconds 2 --peer-rollouts 256 \
