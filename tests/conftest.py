@@ -54,8 +54,9 @@ def c_distance(robot, damage: str, genome, model_error=None, qpos=None) -> float
 TINY_ARGS = ["--population", "8", "--generations", "4", "--chunk", "2", "--episode-seconds", "2",
              "--recovery-runs", "2", "--checkpoint-every", "2"]
 # The main job (intact gait, detection, Table 2): its detection on the plant calibrates on
-# 10 intact episodes instead of 100 (the programs compile once per test run).
-PIPELINE_ARGS = [*TINY_ARGS, "--intact-episodes", "10"]
+# 10 intact episodes instead of 100 and watches 1 s after the fault instead of 3 (the
+# programs compile once per test run).
+PIPELINE_ARGS = [*TINY_ARGS, "--intact-episodes", "10", "--watch", "1"]
 
 
 # The long test files, longest first; the rest follow in pytest's order. With

@@ -32,6 +32,8 @@ FLAGS = {
     "model_spread": "config.model_spread",
     "fault_time": "config.faults.fault_time", "intact_episodes": "config.faults.intact_episodes",
     "diagnosis_window": "config.faults.diagnosis.window_s",
+    "torso_window": "config.faults.diagnosis.torso_window_s",
+    "watch": "config.faults.diagnosis.watch_s",
     "lock_refinements": "config.faults.diagnosis.lock_refinements",
     "residual_offsets": "config.faults.diagnosis.offsets",
     "noise_encoder": "config.faults.noise.encoder_rad", "noise_position": "config.faults.noise.position_m",
@@ -43,7 +45,8 @@ FLAGS = {
     "repertoire_variation": "config.repertoire.variation", "iso_sigma": "config.repertoire.iso_sigma",
     "line_sigma": "config.repertoire.line_sigma",
 }
-DETECT_FLAGS = ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "lock_refinements",
+DETECT_FLAGS = ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "torso_window", "watch",
+                "lock_refinements",
                 "noise_encoder", "noise_position", "noise_orientation", "noise_gyro", "noise_touch",
                 "plant_mismatch", "residual_offsets")
 REPERTOIRE_FLAGS = ("repertoire_bins", "repertoire_batch", "repertoire_iterations", "repertoire_variation",
@@ -160,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
   flag(det, "--fault-time", "seconds into the plant episode the fault strikes", type=float, metavar="S")
   flag(det, "--diagnosis-window", "seconds after the alarm over which the hypotheses are ranked", type=float,
        metavar="S")
+  flag(det, "--torso-window", "the same with the torso and touch sensors only", type=float, metavar="S")
+  flag(det, "--watch", "seconds after the fault the detector watches (calibrated and judged on that span; a "
+                       "later alarm is no detection)", type=float, metavar="S")
   flag(det, "--lock-refinements", "times a locked hypothesis' angle is corrected by its encoder's mean "
                                   "residual (0: the readings' mean)", type=int, metavar="N")
   flag(det, "--intact-episodes", "intact noisy episodes that calibrate, and as many that measure false alarms",
@@ -245,7 +251,8 @@ def check(spec: RunSpec, flags: dict) -> None:
     raise ValueError("--deploy-spread goes with the closed loops (closed-loop, closed-loop-table): they deploy "
                      "one recovery")
   if name not in ("detect", "pipeline", "table2", *CLOSED_LOOPS) and any(f in flags for f in DETECT_FLAGS):
-    raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window, --lock-refinements and "
+    raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window, --torso-window, "
+                     "--watch, --lock-refinements and "
                      "--noise-* go with the experiments that detect faults on the plant (pipeline, table2, "
                      "detect, closed-loop)")
   if name in ("pipeline", "table2") and spec.scenarios:

@@ -155,6 +155,13 @@ class DiagnosisConfig:
       ``persist_s`` seconds (0 s: CUSUM only); it catches a steady moderate excess (a
       limp hip) that the CUSUM's level lets through.
     window_s: seconds after the alarm over which the hypotheses are ranked.
+    torso_window_s: the same for the torso and touch sensors only: without encoders a
+      fault shows only through what it does to the torso, which takes longer to tell
+      one joint's fault from another's.
+    watch_s: seconds after the fault's time that the detector watches: its calibration
+      maxima and false alarms are over the first ``fault_time + watch_s`` seconds of an
+      episode, and an alarm later than that is no detection (the ranking windows run past
+      it, but do not lengthen what the detector is calibrated on).
     weak_factor: the motor strength of the "weak" hypotheses.
     offsets: subtract each residual component's mean over the intact calibration
       episodes before detection and ranking (the self-model's steady error on this plant,
@@ -175,6 +182,8 @@ class DiagnosisConfig:
   persist_s: float = 0.6
   persist_quantile: float = 0.4
   window_s: float = 2.0
+  torso_window_s: float = 4.0
+  watch_s: float = 3.0
   weak_factor: float = 0.5
   offsets: bool = False
 
@@ -186,10 +195,12 @@ class DiagnosisConfig:
       raise ValueError("torso_onset_s must be >= 0 and torso_onset_step_s > 0")
     if not isinstance(self.lock_refinements, int) or self.lock_refinements < 0:
       raise ValueError(f"lock_refinements must be a whole number >= 0, got {self.lock_refinements!r}")
-    if not (self.drift >= 0 and self.margin >= 1 and self.window_s > 0 and self.weak_factor >= 0
+    if not (self.drift >= 0 and self.margin >= 1 and min(self.window_s, self.torso_window_s, self.watch_s) > 0
+            and self.weak_factor >= 0
             and min(self.detector_gain, self.bank_gain) >= 0 and self.lock_slack_rad > 0
             and self.still_factor >= 0 and self.persist_s >= 0 and 0 <= self.persist_quantile <= 1):
-      raise ValueError("drift must be >= 0, margin >= 1, window_s > 0, weak_factor >= 0, the gains >= 0, "
+      raise ValueError("drift must be >= 0, margin >= 1, window_s, torso_window_s and watch_s > 0, "
+                       "weak_factor >= 0, the gains >= 0, "
                        "lock_slack_rad > 0, still_factor >= 0, persist_s >= 0 and persist_quantile in [0, 1]")
 
 

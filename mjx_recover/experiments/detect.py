@@ -107,7 +107,7 @@ class DiagnosisResult(NamedTuple):
   settings: dict
 
 
-def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, detect_s: float = 1.0,
+def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
              levels=("noise", "noise-free"), sensor_sets: tuple = observer.SENSOR_SETS,
              check_stop: Callable[[], None] = lambda: None,
              progress: Optional[Callable[[Step], None]] = None) -> DiagnosisResult:
@@ -122,10 +122,12 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   runs (a noisy calibration would hide their residuals under the noise's share). Every
   start is randomised (hinges and torso yaw, as the paper's detector's perturbed starts,
   ``cfg.detection``). Each episode is tracked by the intact self-model with each of
-  ``sensor_sets`` (every sensor, "all"; the torso and touch sensors only, "torso"); each
-  fault detected within ``detect_s`` is then diagnosed by every hypothesis of
-  :func:`mjx_recover.faults.diagnosis.hypotheses` over ``cfg.faults.diagnosis.window_s``
-  from the alarm. The self-model runs on
+  ``sensor_sets`` (every sensor, "all"; the torso and touch sensors only, "torso"); the
+  detector watches ``cfg.faults.diagnosis.watch_s`` after the fault's time (calibration,
+  false alarms and alarms over the same span), and each fault it detects there is
+  diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
+  the sensor set's window from the alarm (``window_s``; ``torso_window_s`` for the torso
+  only). The self-model runs on
   :func:`mjx_recover.sim.backends.self_model_backend`'s engine (C MuJoCo by default). ``check_stop()`` is
   called before each plant episode (it raises to stop); ``progress`` gets a :class:`Step`
   after each plant episode and after the tracking and the bank. Impure: C MuJoCo plant
@@ -134,14 +136,13 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   trials = cfg.faults
   dcfg, noise, fault_time, seed = trials.diagnosis, trials.noise, trials.fault_time, cfg.seed
   calibration = holdout = trials.intact_episodes
-  if detect_s <= 0:
-    raise ValueError(f"detection time must be positive, got {detect_s}")
-  episode = ro.EpisodeConfig(seconds=fault_time + detect_s + dcfg.window_s,
+  longest = max(dcfg.torso_window_s if s == "torso" else dcfg.window_s for s in sensor_sets)
+  episode = ro.EpisodeConfig(seconds=fault_time + dcfg.watch_s + longest,
                              control_substeps=cfg.control_substeps, samples=1)
   dt = episode.control_dt(robot.timestep)
   steps = episode.control_steps(robot.timestep)
-  window = dg.window_steps(dcfg, dt)
-  rng = np.random.default_rng(seed)
+  watched = int(round((fault_time + dcfg.watch_s) / dt))  # residual steps the detector sees
+  windows = {s: dg.window_steps(dcfg, dt, s) for s in sensor_sets}
   jitter = cfg.detection
   mismatch = mm.draw(robot, trials.mismatch, seed)
 
@@ -157,7 +158,10 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
       progress(Step(done[0], total, text))
 
   def plant_run(fault, sensors):
+    """The next plant episode, from its own random stream (its start and its noise, step
+    by step: the same first seconds whatever the episode's length)."""
     check_stop()
+    rng = np.random.default_rng([seed, done[0]])
     q0 = perturbed_pose(robot, rng, jitter.joint_noise_deg, jitter.yaw_noise_deg)
     log = pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0,
                  mismatch=mismatch)
@@ -187,29 +191,31 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
   for level in calibrated:
     for sensors, r in resid.items():
       i = first[level]
-      cal[level, sensors] = c = residuals.calibrate(r[i:i + calibration], robot, sensors, dcfg,
-                                             sensor_noise[level].encoder_rad, dt)
-      alarms[level, sensors] = residuals.first_alarm(residuals.detector(r, c), c.threshold)
+      cal[level, sensors] = c = residuals.calibrate(r[i:i + calibration, :watched], robot, sensors, dcfg,
+                                                    sensor_noise[level].encoder_rad, dt)
+      alarms[level, sensors] = residuals.first_alarm(residuals.detector(r[:, :watched], c), c.threshold)
       held = alarms[level, sensors][i + calibration:i + episodes] >= 0
       false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
                                                          "alarms": int(held.sum())}
   judged = {level: level if level in calibrated else "noise" for level in levels}  # whose calibration
 
-  # The bank, from each detected fault's alarm on.
-  jobs = []  # (sequence, sensor set, window start, calibration), trials in order
-  for t, (log, (_, level)) in enumerate(zip(fault_logs, trials)):
-    for sensors in sensor_sets:
+  # The bank, from each detected fault's alarm on, over each sensor set's window.
+  ranked, locked_deg, still = {}, {}, {}  # keyed (trial, sensor set)
+  for sensors, window in windows.items():
+    jobs = []  # (sequence, sensor set, window start, calibration), trials in order
+    for t, (log, (_, level)) in enumerate(zip(fault_logs, trials)):
       a = alarms[judged[level], sensors][len(intact_logs) + t]
       if a >= log.fault_step - 1:
         jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
-  scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
-                                         dcfg.lock_refinements, dg.onset_steps(dcfg, dt))
+    scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
+                                           dcfg.lock_refinements, dg.onset_steps(dcfg, dt))
+    stops = dg.at_stop(robot, angles)
+    for b, (i, *_) in enumerate(jobs):
+      key = (i - len(intact_logs), sensors)
+      locked_deg[key] = np.degrees(angles[b])
+      still[key] = spread[b] < dcfg.still_factor if sensors == "all" else None
+      ranked[key] = dg.rank(scores[b], bank.names, still[key], stops[b])
   step("hypotheses scored")
-  locked_deg = {(i - len(intact_logs), s): np.degrees(a) for (i, s, *_), a in zip(jobs, angles)}
-  still = {(i - len(intact_logs), s): spread[b] < dcfg.still_factor if s == "all" else None
-           for b, (i, s, *_) in enumerate(jobs)}
-  stops = dg.at_stop(robot, angles)
-  ranked = {key: dg.rank(scores[b], bank.names, still[key], stops[b]) for b, key in enumerate(still)}
   hyps = dict(zip(bank.names, dg.hypotheses(robot, dcfg.weak_factor)))
 
   def as_damage(name, t, sensors) -> str:
@@ -246,7 +252,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *, det
           "scores": {name: value for name, value in top[:5]},
           "still_encoders": still_joints(still.get((t, sensors))),
       })
-  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "window_s": dcfg.window_s,
+  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "watch_s": dcfg.watch_s,
+              "window_s": dcfg.window_s, "torso_window_s": dcfg.torso_window_s,
               "resync_every": dcfg.resync_every, "torso_resync_every": dcfg.torso_resync_every,
               "torso_onset_s": dcfg.torso_onset_s, "torso_onset_step_s": dcfg.torso_onset_step_s,
               "drift": dcfg.drift, "margin": dcfg.margin,

@@ -145,8 +145,11 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
   lines = ["Residual fault detection and diagnosis on the plant (C MuJoCo, genuinely damaged"
            + (f", parameter errors against the self-model at scale {mismatch['scale']:g}" if mismatch else "")
            + f"; fault at {settings['fault_time_s']:g} s; {len(settings['hypotheses'])} hypotheses ranked over "
-           f"{settings['window_s']:g} s after the alarm (torso only: from the likeliest start up to "
-           f"{settings.get('torso_onset_s', 0):g} s before it); re-synchronised every {settings['resync_every']} "
+           f"{settings['window_s']:g} s after the alarm (torso only: "
+           f"{settings.get('torso_window_s', settings['window_s']):g} s, from the likeliest start up to "
+           f"{settings.get('torso_onset_s', 0):g} s before it)"
+           + (f"; alarms looked for up to {settings['watch_s']:g} s after the fault" if "watch_s" in settings else "")
+           + f"; re-synchronised every {settings['resync_every']} "
            f"control steps ({settings.get('torso_resync_every', settings['resync_every'])} while detecting "
            f"with the torso only); alarm at {settings['margin']:g} x each component's calibration maximum of its "
            f"CUSUM" + (f" or of its {100 * settings['persist_quantile']:g}th percentile over "

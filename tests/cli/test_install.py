@@ -32,7 +32,7 @@ def test_the_wheel_installs_and_runs_the_main_job_from_another_folder(tmp_path):
                          capture_output=True, text=True, cwd=elsewhere, check=True).stdout.split()
   assert where[0].startswith(site) and where[1].startswith(site), where  # not the checkout's copy
   run = subprocess.run([str(python), "-m", "mjx_recover.run", "--quick", "--generations", "1", "--population", "4",
-                        "--recovery-runs", "1", "--episode-seconds", "2", "--intact-episodes", "4", "--out", "r"],
+                        "--recovery-runs", "1", "--episode-seconds", "2", "--intact-episodes", "4", "--watch", "1", "--out", "r"],
                        capture_output=True, text=True, cwd=elsewhere, timeout=600)
   assert run.returncode == 0, run.stderr[-2000:]
   assert (elsewhere / "r" / "table2.md").is_file() and (elsewhere / "r" / "summary.json").is_file()

@@ -15,7 +15,8 @@ from mjx_recover import cli
 from mjx_recover.sim.robot import CORNER_XML, load_robot
 
 SMALL = [*TINY_ARGS, "--generations", "2", "--processes", "1"]
-PLANT = ["--intact-episodes", "4", "--fault-time", "0.5", "--diagnosis-window", "0.5"]
+PLANT = ["--intact-episodes", "4", "--fault-time", "0.5", "--diagnosis-window", "0.5", "--torso-window", "0.5",
+         "--watch", "1"]
 
 
 @pytest.fixture(scope="module")

@@ -253,7 +253,8 @@ def test_detect_through_the_cli_diagnoses_amputations_with_few_false_alarms(pipe
   out = tmp_path / "detect"
   code = cli.main(["--experiment", "detect", "--intact", str(pipeline_run), "--episode-seconds",
                    str(TINY["episode_seconds"]), "--out", str(out), "--scenarios", "lost:1,lost:5",
-                   "--intact-episodes", "50", "--fault-time", "0.5", "--diagnosis-window", "0.5"])
+                   "--intact-episodes", "50", "--fault-time", "0.5", "--diagnosis-window", "0.5",
+                   "--torso-window", "0.5", "--watch", "1"])
   assert code == 0, capfd.readouterr().err[-2000:]
   result = json.loads((out / "summary.json").read_text())["fault_diagnosis"]
   assert len(result["settings"]["hypotheses"]) == 33
@@ -289,7 +290,7 @@ def test_closed_loop_detects_diagnoses_recovers_and_transfers_through_the_cli(pi
   code = cli.main(["--experiment", "closed-loop", "--damage", "lost:1", "--intact", str(pipeline_run),
                    "--episode-seconds", str(TINY["episode_seconds"]), "--population", "8", "--generations", "2",
                    "--chunk", "1", "--recovery-runs", "2", "--intact-episodes", "10", "--fault-time", "0.5",
-                   "--diagnosis-window", "0.5", "--out", str(out)])  # the closed loop's default: 2 starts, resampled
+                   "--diagnosis-window", "0.5", "--watch", "1", "--out", str(out)])  # the closed loop's default: 2 starts, resampled
   assert code == 0, capfd.readouterr().err[-2000:]
   summary = json.loads((out / "summary.json").read_text())
   rows = summary["closed_loop"]
@@ -443,3 +444,27 @@ def test_residual_offsets_take_the_self_models_steady_error_out(robot):
   held = rng.normal(0.0, 0.01, (20, 200, n))
   held[..., 0] += 0.05
   assert np.mean(residuals.first_alarm(residuals.detector(held, centred), centred.threshold) >= 0) <= 0.1
+
+
+def test_a_longer_ranking_window_leaves_the_detector_as_it_was(robot, tiny_cfg):
+  """The detector is calibrated and judged on the first ``fault_time + watch_s`` seconds of
+  each episode, each episode drawn from its own random stream: a longer torso-only window
+  lengthens the episodes but changes no threshold, false alarm or alarm, nor the
+  every-sensor diagnosis."""
+  from mjx_recover.experiments.detect import diagnose
+  cfg = (tiny_cfg.with_path("faults.intact_episodes", 4).with_path("faults.fault_time", 0.5)
+         .with_path("faults.diagnosis.watch_s", 0.5).with_path("faults.diagnosis.window_s", 0.3))
+  genome = np.random.default_rng(1).uniform(-1, 1, 32).astype(np.float32)
+  runs = [diagnose(robot, cfg.with_path("faults.diagnosis.torso_window_s", w), genome,
+                   [dmg.Fault("lost", 1, None), dmg.Fault("limp", 6, None)], levels=("noise",))
+          for w in (0.3, 0.8)]
+  short, long = runs
+  assert (short.settings["episode_s"], long.settings["episode_s"]) == (1.3, 1.8)
+  assert short.false_alarms == long.false_alarms
+  for name, c in short.calibration.items():
+    assert np.array_equal(c.reach, long.calibration[name].reach), name
+    assert np.array_equal(c.persist_reach, long.calibration[name].persist_reach), name
+  delays = [[r["detection_delay_s"] for r in res.rows] for res in runs]
+  assert delays[0] == delays[1] and any(d is not None for d in delays[0])
+  every = [[(r["diagnosis"], r["scores"]) for r in res.rows if r["sensors"] == "all"] for res in runs]
+  assert every[0] == every[1]
