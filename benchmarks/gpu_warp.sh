@@ -25,7 +25,7 @@ for stage in $stages; do
     carried) mkdir -p "$out/rep" && cp .whl/${CARRIED:-rep_cross}/* "$out/rep/" ;;  # a repertoire carried in .whl (CARRIED=rep: the corner robot's), as rep's
     setup) nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
            python3 -c "import warp, jax, mujoco; print('warp', warp.__version__, 'jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" 2>&1 | grep -v "^ " ;;
-    test) timeout ${TEST_S:-210} python3 -m pytest -q -rs tests/sim/test_warp.py 2>&1 | tee "$out/test_warp.txt" | tail -6 ;;
+    test) timeout ${TEST_S:-210} python3 -m pytest -q -rs tests/sim/test_warp.py ${TEST_K:+-k "$TEST_K"} 2>&1 | tee "$out/test_warp.txt" | tail -6 ;;
     bench) timeout 300 python3 benchmarks/bench.py --impls warp jax --sizes 25 1000 2000 8192 32768 131072 \
              --jax-sizes 25 1000 --seconds 2 --peer-rollouts 512 --jsonl "$out/results.jsonl" \
              --results-md "$out/row.md" 2>&1 | tee "$out/bench.txt" | grep -v "^Module" | tail -16 ;;
