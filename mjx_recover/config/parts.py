@@ -187,6 +187,10 @@ class DiagnosisConfig:
   weak_factor: float = 0.5
   offsets: bool = False
 
+  def window_of(self, sensors: str) -> float:
+    """Seconds the bank ranks the hypotheses of sensor set ``sensors`` over."""
+    return self.torso_window_s if sensors == "torso" else self.window_s
+
   def __post_init__(self):
     for name in ("resync_every", "torso_resync_every"):
       if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:

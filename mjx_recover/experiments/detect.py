@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -136,8 +137,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
   trials = cfg.faults
   dcfg, noise, fault_time, seed = trials.diagnosis, trials.noise, trials.fault_time, cfg.seed
   calibration = holdout = trials.intact_episodes
-  longest = max(dcfg.torso_window_s if s == "torso" else dcfg.window_s for s in sensor_sets)
-  episode = ro.EpisodeConfig(seconds=fault_time + dcfg.watch_s + longest,
+  episode = ro.EpisodeConfig(seconds=fault_time + dcfg.watch_s + max(map(dcfg.window_of, sensor_sets)),
                              control_substeps=cfg.control_substeps, samples=1)
   dt = episode.control_dt(robot.timestep)
   steps = episode.control_steps(robot.timestep)
@@ -151,6 +151,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
   two_levels = "noise-free" in levels and "noise" in levels
   total = episodes * (1 + two_levels) + len(faults) * len(levels) + 2  # plant episodes, tracking, bank
   done = [0]
+  drawn = itertools.count()  # the plant episodes' random streams
 
   def step(text):
     done[0] += 1
@@ -161,7 +162,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
     """The next plant episode, from its own random stream (its start and its noise, step
     by step: the same first seconds whatever the episode's length)."""
     check_stop()
-    rng = np.random.default_rng([seed, done[0]])
+    rng = np.random.default_rng([seed, next(drawn)])
     q0 = perturbed_pose(robot, rng, jitter.joint_noise_deg, jitter.yaw_noise_deg)
     log = pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0,
                  mismatch=mismatch)

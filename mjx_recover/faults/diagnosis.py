@@ -281,8 +281,7 @@ def at_stop(robot: Robot, angles: np.ndarray, margin_rad: float = math.radians(1
 
 def window_steps(cfg: DiagnosisConfig, control_dt: float, sensors: str = "all") -> int:
   """Control steps the bank ranks the hypotheses of sensor set ``sensors`` over."""
-  seconds = cfg.torso_window_s if sensors == "torso" else cfg.window_s
-  return max(1, int(math.ceil(seconds / control_dt)))
+  return max(1, int(math.ceil(cfg.window_of(sensors) / control_dt)))
 
 
 def onset_steps(cfg: DiagnosisConfig, control_dt: float) -> tuple[int, ...]:
