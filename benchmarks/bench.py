@@ -107,7 +107,10 @@ def mjx_throughput(sizes, seconds: float, impl: str = "jax", precision: bool = T
   ev = evaluators.Evaluator(robot, cfg, "distance_x", impl=impl)
   sc = dmg.stack([dmg.scenario(robot, dmg.INTACT)])
   run = jax.jit(ev._rollouts)
-  traced = lambda: ro.physics_precision(impl, jax.devices()[0]) if precision else contextlib.nullcontext()  # noqa: E731
+
+  def traced():
+    return ro.physics_precision(impl, jax.devices()[0]) if precision else contextlib.nullcontext()
+
   name = impl if precision else f"{impl}-tf32"
   rows = []
   for n in sizes:
