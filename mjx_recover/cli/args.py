@@ -34,6 +34,7 @@ FLAGS = {
     "diagnosis_window": "config.faults.diagnosis.window_s",
     "torso_window": "config.faults.diagnosis.torso_window_s",
     "watch": "config.faults.diagnosis.watch_s",
+    "silence_margin": "config.faults.diagnosis.silence_margin",
     "lock_refinements": "config.faults.diagnosis.lock_refinements",
     "residual_offsets": "config.faults.diagnosis.offsets",
     "noise_encoder": "config.faults.noise.encoder_rad", "noise_position": "config.faults.noise.position_m",
@@ -46,7 +47,7 @@ FLAGS = {
     "line_sigma": "config.repertoire.line_sigma",
 }
 DETECT_FLAGS = ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "torso_window", "watch",
-                "lock_refinements",
+                "silence_margin", "lock_refinements",
                 "noise_encoder", "noise_position", "noise_orientation", "noise_gyro", "noise_touch",
                 "plant_mismatch", "residual_offsets")
 REPERTOIRE_FLAGS = ("repertoire_bins", "repertoire_batch", "repertoire_iterations", "repertoire_variation",
@@ -166,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(det, "--torso-window", "the same with the torso and touch sensors only", type=float, metavar="S")
   flag(det, "--watch", "seconds after the fault the detector watches (calibrated and judged on that span; a "
                        "later alarm is no detection)", type=float, metavar="S")
+  flag(det, "--silence-margin", "with the torso and touch sensors only, alarm when a foot has not touched for "
+                                "this x its longest intact silence (0: off)", type=float, metavar="X")
   flag(det, "--lock-refinements", "times a locked hypothesis' angle is corrected by its encoder's mean "
                                   "residual (0: the readings' mean)", type=int, metavar="N")
   flag(det, "--intact-episodes", "intact noisy episodes that calibrate, and as many that measure false alarms",
@@ -252,7 +255,7 @@ def check(spec: RunSpec, flags: dict) -> None:
                      "one recovery")
   if name not in ("detect", "pipeline", "table2", *CLOSED_LOOPS) and any(f in flags for f in DETECT_FLAGS):
     raise ValueError("--scenarios, --fault-time, --intact-episodes, --diagnosis-window, --torso-window, "
-                     "--watch, --lock-refinements and "
+                     "--watch, --silence-margin, --lock-refinements and "
                      "--noise-* go with the experiments that detect faults on the plant (pipeline, table2, "
                      "detect, closed-loop)")
   if name in ("pipeline", "table2") and spec.scenarios:

@@ -162,6 +162,11 @@ class DiagnosisConfig:
       maxima and false alarms are over the first ``fault_time + watch_s`` seconds of an
       episode, and an alarm later than that is no detection (the ranking windows run past
       it, but do not lengthen what the detector is calibrated on).
+    silence_margin: with the torso and touch sensors only, the detector also watches each
+      foot's silence (the seconds since its touch sensor last read contact) and alarms when
+      it passes this x that foot's longest silence over the calibration episodes: a lost
+      foot never touches again, which the torso may not show for seconds (0: off). The
+      every-sensor set does not watch it: a lost segment's encoder reads 0 at once.
     weak_factor: the motor strength of the "weak" hypotheses.
     offsets: subtract each residual component's mean over the intact calibration
       episodes before detection and ranking (the self-model's steady error on this plant,
@@ -184,6 +189,7 @@ class DiagnosisConfig:
   window_s: float = 2.0
   torso_window_s: float = 4.0
   watch_s: float = 3.0
+  silence_margin: float = 1.2
   weak_factor: float = 0.5
   offsets: bool = False
 
@@ -197,6 +203,8 @@ class DiagnosisConfig:
         raise ValueError(f"{name} must be a whole number >= 1, got {getattr(self, name)!r}")
     if not (self.torso_onset_s >= 0 and self.torso_onset_step_s > 0):
       raise ValueError("torso_onset_s must be >= 0 and torso_onset_step_s > 0")
+    if not (self.silence_margin == 0 or self.silence_margin >= 1):
+      raise ValueError(f"silence_margin must be 0 (off) or >= 1, got {self.silence_margin!r}")
     if not isinstance(self.lock_refinements, int) or self.lock_refinements < 0:
       raise ValueError(f"lock_refinements must be a whole number >= 0, got {self.lock_refinements!r}")
     if not (self.drift >= 0 and self.margin >= 1 and min(self.window_s, self.torso_window_s, self.watch_s) > 0

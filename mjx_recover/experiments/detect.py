@@ -62,6 +62,9 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, planned: lis
                                              for k, c in res.calibration.items()},
                               "persistence_thresholds": {k: (c.threshold * c.persist_reach[c.persist_use]).tolist()
                                                          for k, c in res.calibration.items()},
+                              "silence_thresholds_s": {k: (c.silence_margin * c.silence_reach).tolist()
+                                                       for k, c in res.calibration.items()
+                                                       if c.silence_reach is not None},
                               "summary": summary, "rows": res.rows, "wall_s": time.perf_counter() - t}}
 
 
@@ -125,23 +128,28 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
   ``cfg.detection``). Each episode is tracked by the intact self-model with each of
   ``sensor_sets`` (every sensor, "all"; the torso and touch sensors only, "torso"); the
   detector watches ``cfg.faults.diagnosis.watch_s`` after the fault's time (calibration,
-  false alarms and alarms over the same span), and each fault it detects there is
+  false alarms and alarms over the same span; the intact episodes end there), and each fault it detects there is
   diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
   the sensor set's window from the alarm (``window_s``; ``torso_window_s`` for the torso
   only). The self-model runs on
   :func:`mjx_recover.sim.backends.self_model_backend`'s engine (C MuJoCo by default). ``check_stop()`` is
   called before each plant episode (it raises to stop); ``progress`` gets a :class:`Step`
-  after each plant episode and after the tracking and the bank. Impure: C MuJoCo plant
-  runs; on MJX, two compiled programs.
+  after each plant episode, each tracking and the bank. Impure: C MuJoCo plant runs; on
+  MJX, three compiled programs (the intact episodes' tracking, the faults' and the bank).
   """
+  if not faults:
+    raise ValueError("fault diagnosis needs at least one fault")
   trials = cfg.faults
   dcfg, noise, fault_time, seed = trials.diagnosis, trials.noise, trials.fault_time, cfg.seed
   calibration = holdout = trials.intact_episodes
+  # A fault episode runs on for the ranking windows; an intact one only over the span the
+  # detector watches (its calibration and false alarms read no further).
   episode = ro.EpisodeConfig(seconds=fault_time + dcfg.watch_s + max(map(dcfg.window_of, sensor_sets)),
                              control_substeps=cfg.control_substeps, samples=1)
+  watch = dataclasses.replace(episode, seconds=fault_time + dcfg.watch_s)
   dt = episode.control_dt(robot.timestep)
   steps = episode.control_steps(robot.timestep)
-  watched = int(round((fault_time + dcfg.watch_s) / dt))  # residual steps the detector sees
+  watched = watch.control_steps(robot.timestep)  # residual steps the detector sees
   windows = {s: dg.window_steps(dcfg, dt, s) for s in sensor_sets}
   jitter = cfg.detection
   mismatch = mm.draw(robot, trials.mismatch, seed)
@@ -149,7 +157,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
   sensor_noise = {"noise": noise, "noise-free": pl.NOISE_FREE}
   episodes = calibration + holdout
   two_levels = "noise-free" in levels and "noise" in levels
-  total = episodes * (1 + two_levels) + len(faults) * len(levels) + 2  # plant episodes, tracking, bank
+  total = episodes * (1 + two_levels) + len(faults) * len(levels) + 3  # plant episodes, 2 trackings, bank
   done = [0]
   drawn = itertools.count()  # the plant episodes' random streams
 
@@ -158,44 +166,56 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
     if progress is not None:
       progress(Step(done[0], total, text))
 
-  def plant_run(fault, sensors):
-    """The next plant episode, from its own random stream (its start and its noise, step
-    by step: the same first seconds whatever the episode's length)."""
+  def plant_run(fault, sensors, span):
+    """The next plant episode, ``span`` long, from its own random stream (its start and its
+    noise, step by step: the same first seconds whatever the episode's length)."""
     check_stop()
     rng = np.random.default_rng([seed, next(drawn)])
     q0 = perturbed_pose(robot, rng, jitter.joint_noise_deg, jitter.yaw_noise_deg)
-    log = pl.run(robot, genome, cfg.controller, episode, fault, fault_time, sensors, rng, start_qpos=q0,
+    log = pl.run(robot, genome, cfg.controller, span, fault, fault_time, sensors, rng, start_qpos=q0,
                  mismatch=mismatch)
-    step(f"plant episode {done[0] + 1} of {total - 2}")
+    step(f"plant episode {done[0] + 1} of {total - 3}")
     return log
 
-  intact_logs = [plant_run(None, noise) for _ in range(episodes)]
+  intact_logs = [plant_run(None, noise, watch) for _ in range(episodes)]
   trials = [(f, level) for f in faults for level in levels]
-  fault_logs = [plant_run(f, sensor_noise[level]) for f, level in trials]
+  fault_logs = [plant_run(f, sensor_noise[level], episode) for f, level in trials]
   # Noise-free intact episodes last, so that the noisy ones and the faults' starts are
   # those of a run without them.
   calibrated = ["noise", "noise-free"] if two_levels else ["noise"]
-  free_logs = [plant_run(None, pl.NOISE_FREE) for _ in range(episodes)] if two_levels else []
-  logs = intact_logs + fault_logs + free_logs
-  first = {"noise": 0, "noise-free": len(intact_logs) + len(fault_logs)}  # each level's intact episodes
+  if two_levels:
+    intact_logs += [plant_run(None, pl.NOISE_FREE, watch) for _ in range(episodes)]
+  first = {"noise": 0, "noise-free": episodes}  # each level's intact episodes in intact_logs
   ch = pl.Channels.of(robot)
   self_model = self_model_backend(cfg.backend)
   tracker = observer.Tracker(robot, cfg.control_substeps, dcfg.resync_every, cfg.controller.touch_threshold,
                              backend=self_model)
   bank = dg.Bank.of(robot, dg.hypotheses(robot, dcfg.weak_factor))
-  obs = np.stack([x.obs for x in logs])
-  ctrl = np.stack([x.ctrl for x in logs])
-  tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain, dcfg.torso_resync_every, sensor_sets)
-  step("tracked by the self-model")
-  resid = {sensors: residuals.residuals(obs, tracked[sensors][0], ch) for sensors in sensor_sets}
-  cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set)
+
+  def tracked_by_the_self_model(logs, what):
+    """Observations, motor targets, the intact self-model's tracking (diagnosis.track_intact),
+    and per sensor set the residuals over the watched span; and the feet's silence there."""
+    obs, ctrl = np.stack([x.obs for x in logs]), np.stack([x.ctrl for x in logs])
+    tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain, dcfg.torso_resync_every, sensor_sets)
+    step(f"{what} tracked by the self-model")
+    resid = {sensors: residuals.residuals(obs[:, :watched + 1], tracked[sensors][0][:, :watched], ch)
+             for sensors in sensor_sets}
+    return obs, ctrl, tracked, resid, residuals.silence(obs[:, :watched + 1, ch.touch], dt)
+
+  *_, intact_resid, intact_silent = tracked_by_the_self_model(intact_logs, "intact episodes")
+  obs, ctrl, tracked, fault_resid, fault_silent = tracked_by_the_self_model(fault_logs, "fault episodes")
+  cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set); alarms of the fault trials
   for level in calibrated:
-    for sensors, r in resid.items():
+    for sensors, r in intact_resid.items():
       i = first[level]
-      cal[level, sensors] = c = residuals.calibrate(r[i:i + calibration, :watched], robot, sensors, dcfg,
-                                                    sensor_noise[level].encoder_rad, dt)
-      alarms[level, sensors] = residuals.first_alarm(residuals.detector(r[:, :watched], c), c.threshold)
-      held = alarms[level, sensors][i + calibration:i + episodes] >= 0
+      cal[level, sensors] = c = residuals.calibrate(r[i:i + calibration], robot, sensors, dcfg,
+                                                    sensor_noise[level].encoder_rad, dt,
+                                                    intact_silent[i:i + calibration])
+      alarms[level, sensors] = residuals.first_alarm(
+          residuals.detector(fault_resid[sensors], c, fault_silent), c.threshold)
+      held = residuals.first_alarm(residuals.detector(r[i + calibration:i + episodes], c,
+                                                      intact_silent[i + calibration:i + episodes]),
+                                   c.threshold) >= 0
       false_alarms[_calibration_name(level, sensors)] = {"rate": float(np.mean(held)), "episodes": holdout,
                                                          "alarms": int(held.sum())}
   judged = {level: level if level in calibrated else "noise" for level in levels}  # whose calibration
@@ -205,14 +225,14 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
   for sensors, window in windows.items():
     jobs = []  # (sequence, sensor set, window start, calibration), trials in order
     for t, (log, (_, level)) in enumerate(zip(fault_logs, trials)):
-      a = alarms[judged[level], sensors][len(intact_logs) + t]
+      a = alarms[judged[level], sensors][t]
       if a >= log.fault_step - 1:
-        jobs.append((len(intact_logs) + t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
+        jobs.append((t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
     scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
                                            dcfg.lock_refinements, dg.onset_steps(dcfg, dt))
     stops = dg.at_stop(robot, angles)
-    for b, (i, *_) in enumerate(jobs):
-      key = (i - len(intact_logs), sensors)
+    for b, (t, *_) in enumerate(jobs):
+      key = (t, sensors)
       locked_deg[key] = np.degrees(angles[b])
       still[key] = spread[b] < dcfg.still_factor if sensors == "all" else None
       ranked[key] = dg.rank(scores[b], bank.names, still[key], stops[b])
@@ -235,7 +255,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
     truth = dg.hypothesis_name(dmg.Damage((fault,)))
     log = fault_logs[t]
     for sensors in sensor_sets:
-      a = alarms[judged[level], sensors][len(intact_logs) + t]
+      a = alarms[judged[level], sensors][t]
       top = ranked.get((t, sensors), [])
       names = [name for name, _ in top]
       rows.append({
@@ -253,11 +273,11 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
           "scores": {name: value for name, value in top[:5]},
           "still_encoders": still_joints(still.get((t, sensors))),
       })
-  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "watch_s": dcfg.watch_s,
+  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "intact_episode_s": watch.seconds, "watch_s": dcfg.watch_s,
               "window_s": dcfg.window_s, "torso_window_s": dcfg.torso_window_s,
               "resync_every": dcfg.resync_every, "torso_resync_every": dcfg.torso_resync_every,
               "torso_onset_s": dcfg.torso_onset_s, "torso_onset_step_s": dcfg.torso_onset_step_s,
-              "drift": dcfg.drift, "margin": dcfg.margin,
+              "drift": dcfg.drift, "margin": dcfg.margin, "silence_margin": dcfg.silence_margin,
               "persist_s": dcfg.persist_s, "persist_quantile": dcfg.persist_quantile,
               "detector_gain": dcfg.detector_gain, "bank_gain": dcfg.bank_gain,
               "lock_slack_rad": dcfg.lock_slack_rad,

@@ -12,7 +12,11 @@ The touch sensors are watched by the CUSUM alone: their residual is a disagreeme
 +-1), whose running percentile is 0 on every intact calibration episode but jumps to its
 full value when a foot's contact differs for most of a window, so it has no level to
 calibrate. An alarm is raised when one of them passes ``margin`` x its own largest value
-over intact calibration episodes.
+over intact calibration episodes. With the torso and touch sensors only, each foot's
+silence (the seconds since its touch sensor last read contact, no self-model needed)
+raises the alarm too when it passes ``silence_margin`` x that foot's longest silence on
+the calibration episodes: a lost foot never touches again, while the torso may carry on
+much as before.
 """
 
 
@@ -115,13 +119,31 @@ class Calibration(NamedTuple):
   # (components,) the intact residuals' mean, subtracted before anything is judged
   # (zeros unless DiagnosisConfig.offsets).
   offset: np.ndarray
+  # (feet,) each foot's longest silence (s) over the calibration episodes; None: silence
+  # not watched (every sensor, or DiagnosisConfig.silence_margin 0)
+  silence_reach: np.ndarray | None = None
+  silence_margin: float = 0.0
 
 
-def detector(r: np.ndarray, cal: Calibration) -> np.ndarray:
+def silence(touch: np.ndarray, control_dt: float) -> np.ndarray:
+  """(..., L, F) seconds since each foot's touch sensor last read contact, at observations
+  1..L of ``touch`` (..., L + 1, F) (0/1 readings; the residuals' steps); counted from the
+  first observation where a foot has not touched since."""
+  out = np.empty(touch.shape, np.float64)
+  since = np.zeros(touch.shape[:-2] + touch.shape[-1:])
+  for t in range(touch.shape[-2]):
+    since = np.where(touch[..., t, :] > 0.5, 0.0, since + (t > 0) * control_dt)
+    out[..., t, :] = since
+  return out[..., 1:, :]
+
+
+def detector(r: np.ndarray, cal: Calibration, silent: np.ndarray | None = None) -> np.ndarray:
   """(..., L) the largest of the per-component detectors, each divided by its reach (its
   largest value on intact calibration episodes): a CUSUM of the squared normalised
   residuals and, unless off, their running quantile (:func:`persistence`, on
-  ``cal.persist_use``).
+  ``cal.persist_use``); where ``cal`` watches silence, each foot's :func:`silence`
+  ``silent`` (..., L, F) too, scaled so that ``silence_margin`` x its reach meets the
+  threshold.
 
   One pair per sensor component rather than one of their mean: a single broken joint
   moves a few components a lot, which a mean over all of them would dilute.
@@ -131,6 +153,10 @@ def detector(r: np.ndarray, cal: Calibration) -> np.ndarray:
   if cal.persist_steps and cal.persist_use.size:
     p = persistence(r, cal.scale, cal.persist_use, cal.persist_steps, cal.persist_quantile)
     g = np.maximum(g, np.max(p / cal.persist_reach[cal.persist_use][:, None], axis=-2))
+  if cal.silence_reach is not None:
+    if silent is None:
+      raise ValueError("this calibration watches the feet's silence: pass silent")
+    g = np.maximum(g, np.max(silent / cal.silence_reach, -1) * (cal.threshold / cal.silence_margin))
   return g
 
 
@@ -154,10 +180,12 @@ def persistence(r: np.ndarray, scale: np.ndarray, use: np.ndarray, steps: int, q
 
 
 def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisConfig,
-              encoder_noise_rad: float, control_dt: float) -> Calibration:
+              encoder_noise_rad: float, control_dt: float, silent: np.ndarray | None = None) -> Calibration:
   """Scales and alarm levels from intact-hypothesis residuals (E, L, C) of intact
   episodes whose encoders had noise ``encoder_noise_rad`` (the sensor's specification);
-  with ``cfg.offsets``, about each component's mean there."""
+  with ``cfg.offsets``, about each component's mean there. With the torso and touch
+  sensors only (and ``cfg.silence_margin``), the feet's longest silences from the same
+  episodes' :func:`silence` ``silent`` (E, L, F)."""
   flat = r_intact.reshape(-1, r_intact.shape[-1])
   offset = flat.mean(0) if cfg.offsets else np.zeros(flat.shape[-1])
   r_intact, flat = r_intact - offset, flat - offset
@@ -170,10 +198,15 @@ def calibrate(r_intact: np.ndarray, robot: Robot, sensors: str, cfg: DiagnosisCo
   if steps:
     p = persistence(r_intact, scale, persist_use, steps, cfg.persist_quantile)
     persist_reach[persist_use] = np.maximum(p.max(axis=(0, 2)), SCALE_FLOOR)
+  watch_silence = sensors == "torso" and cfg.silence_margin > 0
+  if watch_silence and silent is None:
+    raise ValueError("the torso-only detector watches the feet's silence: pass silent")
+  silence_reach = np.maximum(silent.max(axis=(0, 1)), control_dt) if watch_silence else None
   return Calibration(scale=scale, threshold=float(cfg.margin), use=use, reach=reach, persist_use=persist_use,
                      persist_reach=persist_reach,
                      drift=cfg.drift, persist_steps=steps, persist_quantile=cfg.persist_quantile,
-                     lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad), offset=offset)
+                     lock_scale=math.hypot(encoder_noise_rad, cfg.lock_slack_rad), offset=offset,
+                     silence_reach=silence_reach, silence_margin=cfg.silence_margin)
 
 
 def first_alarm(g: np.ndarray, threshold: float) -> np.ndarray:

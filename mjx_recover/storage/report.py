@@ -154,6 +154,8 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
            f"with the torso only); alarm at {settings['margin']:g} x each component's calibration maximum of its "
            f"CUSUM" + (f" or of its {100 * settings['persist_quantile']:g}th percentile over "
                         f"{settings['persist_s']:g} s (not the touch sensors)" if settings["persist_s"] else "")
+           + (f"; torso only, also when a foot has not touched for {settings['silence_margin']:g} x its longest "
+              "intact silence" if settings.get("silence_margin") else "")
            + ").", "",
            "False alarms on intact episodes: " + "; ".join(
                f"{s}: {v['alarms']} of {v['episodes']} ({100 * v['rate']:.1f} %)" for s, v in false_alarms.items()),

@@ -58,6 +58,8 @@ CASES = {
                               "position_m must be a finite number >= 0"),
     "negative lock refinements": (lambda t: ["--experiment", "detect", "--lock-refinements", "-1"],
                                   "--lock-refinements must be a whole number >= 0"),
+    "silence margin under 1": (lambda t: ["--experiment", "detect", "--silence-margin", "0.5"],
+                               "--silence-margin must be 0 (off) or >= 1, got 0.5"),
     "unknown joint number": (lambda t: ["--experiment", "recover", "--damage", "9"], "9"),
     "unknown joint of Table 2": (lambda t: ["--joints", "1,9"], "unknown joint '9'"),
     "a joint of Table 2 twice": (lambda t: ["--joints", "5,knee_front_left"], "name one joint twice"),

@@ -132,6 +132,30 @@ def test_a_torso_only_job_is_scored_from_its_likeliest_onset(robot):
   assert scores[0].argmin() == 1, scores
 
 
+def test_a_foot_that_stops_touching_raises_the_torso_only_alarm(robot):
+  """A foot's silence counts the seconds since its last contact and restarts on a touch.
+  The torso-only detector alarms at the first step where one foot's silence passes
+  silence_margin x its longest over the calibration episodes, with every residual at 0;
+  the every-sensor detector and a margin of 0 do not watch it."""
+  np.testing.assert_allclose(residuals.silence(np.array([[1.0], [0], [0], [1], [0]]), 0.5)[:, 0], [0.5, 1, 0, 0.5])
+  np.testing.assert_allclose(residuals.silence(np.zeros((3, 1)), 0.5)[:, 0], [0.5, 1.0])
+  dt, steps, feet = 0.02, 80, robot.num_feet
+  touch = np.zeros((6, steps + 1, feet))
+  touch[:, ::10] = 1.0  # every foot touches every 10th step: 9 steps (0.18 s) its longest silence
+  touch[5, 21:, 2] = 0.0  # the last episode's third foot touches for the last time at step 20
+  silent = residuals.silence(touch, dt)
+  r = np.zeros((6, steps, len(residuals.components(robot, "all"))))
+  cal = residuals.calibrate(r[:5], robot, "torso", DiagnosisConfig(silence_margin=1.2), 0.002, dt, silent[:5])
+  np.testing.assert_allclose(cal.silence_reach, 0.18)
+  alarm = residuals.first_alarm(residuals.detector(r, cal, silent), cal.threshold)
+  # 0.2 s after its last touch is under 1.2 x 0.18 s, 0.22 s over: observation 31, residual step 30
+  assert alarm.tolist() == [-1] * 5 + [30]
+  for quiet in (residuals.calibrate(r[:5], robot, "all", DiagnosisConfig(), 0.002, dt, silent[:5]),
+                residuals.calibrate(r[:5], robot, "torso", DiagnosisConfig(silence_margin=0), 0.002, dt)):
+    assert quiet.silence_reach is None
+    assert (residuals.first_alarm(residuals.detector(r, quiet, silent), quiet.threshold) == -1).all()
+
+
 def test_cusum_accumulates_only_above_the_intact_mean():
   s = np.array([1.0, 1.0, 4.0, 4.0, 0.0, 0.0, 0.0])
   g = residuals.cusum(s, drift=1.0)
