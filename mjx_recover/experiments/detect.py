@@ -128,12 +128,12 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
   ``cfg.detection``). Each episode is tracked by the intact self-model with each of
   ``sensor_sets`` (every sensor, "all"; the torso and touch sensors only, "torso"); the
   detector watches ``cfg.faults.diagnosis.watch_s`` after the fault's time (calibration,
-  false alarms and alarms over the same span; the intact episodes end there), and each fault it detects there is
-  diagnosed by every hypothesis of :func:`mjx_recover.faults.diagnosis.hypotheses` over
-  the sensor set's window from the alarm (``window_s``; ``torso_window_s`` for the torso
-  only). The self-model runs on
-  :func:`mjx_recover.sim.backends.self_model_backend`'s engine (C MuJoCo by default). ``check_stop()`` is
-  called before each plant episode (it raises to stop); ``progress`` gets a :class:`Step`
+  false alarms and alarms over the same span; the intact episodes end there), and each
+  fault it detects there is diagnosed by every hypothesis of
+  :func:`mjx_recover.faults.diagnosis.hypotheses` over the sensor set's window from the
+  alarm (``window_s``; ``torso_window_s`` for the torso only). The self-model runs on
+  :func:`mjx_recover.sim.backends.self_model_backend`'s engine (C MuJoCo by default).
+  ``check_stop()`` is called before each plant episode (it raises to stop); ``progress`` gets a :class:`Step`
   after each plant episode, each tracking and the bank. Impure: C MuJoCo plant runs; on
   MJX, three compiled programs (the intact episodes' tracking, the faults' and the bank).
   """
@@ -273,7 +273,8 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
           "scores": {name: value for name, value in top[:5]},
           "still_encoders": still_joints(still.get((t, sensors))),
       })
-  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "intact_episode_s": watch.seconds, "watch_s": dcfg.watch_s,
+  settings = {"fault_time_s": fault_time, "episode_s": episode.seconds, "intact_episode_s": watch.seconds,
+              "watch_s": dcfg.watch_s,
               "window_s": dcfg.window_s, "torso_window_s": dcfg.torso_window_s,
               "resync_every": dcfg.resync_every, "torso_resync_every": dcfg.torso_resync_every,
               "torso_onset_s": dcfg.torso_onset_s, "torso_onset_step_s": dcfg.torso_onset_step_s,
