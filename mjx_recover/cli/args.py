@@ -7,7 +7,8 @@ import argparse
 import dataclasses
 import pathlib
 
-from mjx_recover.config import CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_STARTS, RECOVERY_INITS, RECOVERY_METHODS, Config
+from mjx_recover.config import (CLOSED_LOOP_LOCK_NOISE_DEG, CLOSED_LOOP_MODEL_SPREAD, CLOSED_LOOP_STARTS, RECOVERY_INITS,
+                                RECOVERY_METHODS, Config)
 from mjx_recover.config.parts import VARIATIONS
 from mjx_recover.config.spec import RunSpec
 from mjx_recover.experiments import CLOSED_LOOPS, EXPERIMENTS
@@ -124,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(budget, "--chunk", "generations per chunk (progress and checkpoint granularity)", type=int)
   flag(budget, "--starts", "score every genome from N start poses, the model's own and N-1 perturbed ones, by "
                            f"its mean (the closed loops: {CLOSED_LOOP_STARTS}, resampled, with lock noise "
-                           f"{CLOSED_LOOP_LOCK_NOISE_DEG})", type=int, metavar="N")
+                           f"{CLOSED_LOOP_LOCK_NOISE_DEG} and model spread {CLOSED_LOOP_MODEL_SPREAD})", type=int,
+       metavar="N")
   flag(budget, "--start-noise", "how far the perturbed starts offset every hinge and the torso yaw, uniform",
        type=float, metavar="DEG")
   flag(budget, "--resample-starts", "with --starts: draw the perturbed starts afresh every generation and score "
@@ -137,7 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
   flag(budget, "--model-spread", "with --starts: each perturbed start also scores on a self-model whose friction, "
                                  "masses, motor gains and damping are drawn off the model's at scale S, as "
                                  "--plant-mismatch draws the plant's (other draws; with --resample-starts, new ones "
-                                 "every generation)", type=float, metavar="S")
+                                 f"every generation; the closed loops: {CLOSED_LOOP_MODEL_SPREAD}, 0 for the model's "
+                                 "own)", type=float, metavar="S")
 
   back = p.add_argument_group("backend")
   flag(back, "--backend", "auto: MJX-Warp on one NVIDIA GPU with warp (pip install -e '.[cuda]'), MJX-JAX on "

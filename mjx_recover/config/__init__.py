@@ -36,6 +36,7 @@ QUICK_FAULTS = FaultTrials(intact_episodes=20)
 # by up to 0.25 deg (the diagnosis estimates its angle to about 0.1 deg); Config.closed_loop.
 CLOSED_LOOP_STARTS = 2
 CLOSED_LOOP_LOCK_NOISE_DEG = 0.25
+CLOSED_LOOP_MODEL_SPREAD = 0.1
 
 
 # The parts: the GA's static sizes and traced rates, and the repertoire's settings.
@@ -236,12 +237,15 @@ class Config:
     ``quick``: :meth:`quick`'s small budget (a small repertoire too). ``closed_loop``: the closed loops' evolution,
     robust to a chaotic plant (from one start, a recovery evolved in the self-model owes
     much of its distance to that exact start): ``CLOSED_LOOP_STARTS`` starts, resampled
-    every generation, a seized joint jittered by ``CLOSED_LOOP_LOCK_NOISE_DEG``, unless
-    ``changes`` say otherwise (``starts=1`` is the paper's one start, without either).
+    every generation, a seized joint jittered by ``CLOSED_LOOP_LOCK_NOISE_DEG`` and the
+    perturbed starts scored on self-models drawn ``CLOSED_LOOP_MODEL_SPREAD`` off (a real
+    robot's model is off by about that much), unless ``changes`` say otherwise
+    (``starts=1`` is the paper's one start, without any of them).
     """
     if closed_loop:
       starts = changes.get("starts", CLOSED_LOOP_STARTS)
-      several = {"resample_starts": True, "lock_noise_deg": CLOSED_LOOP_LOCK_NOISE_DEG} if starts > 1 else {}
+      several = {"resample_starts": True, "lock_noise_deg": CLOSED_LOOP_LOCK_NOISE_DEG,
+                 "model_spread": CLOSED_LOOP_MODEL_SPREAD} if starts > 1 else {}
       changes = {**several, "starts": starts, **changes}
     flat = {k: v for k, v in changes.items() if "." not in k}
     cfg = cls.quick(**flat) if quick else cls(**flat)

@@ -118,14 +118,18 @@ def test_the_closed_loops_evolve_from_resampled_starts_unless_told_otherwise():
     return cli_args.spec_from_args(cli.build_parser().parse_args(["--experiment", experiment, *flags])).config
 
   def evolution(cfg):
-    return cfg.starts, cfg.resample_starts, cfg.lock_noise_deg
+    return cfg.starts, cfg.resample_starts, cfg.lock_noise_deg, cfg.model_spread
 
-  robust = (configs.CLOSED_LOOP_STARTS, True, configs.CLOSED_LOOP_LOCK_NOISE_DEG)
+  spread = configs.CLOSED_LOOP_MODEL_SPREAD
+  robust = (configs.CLOSED_LOOP_STARTS, True, configs.CLOSED_LOOP_LOCK_NOISE_DEG, spread)
+  assert spread > 0
   assert evolution(config()) == evolution(config(experiment="closed-loop-table")) == robust
-  assert evolution(config("--starts", "1")) == (1, False, 0.0)  # the paper's one start
-  assert evolution(config("--starts", "4")) == (4, True, configs.CLOSED_LOOP_LOCK_NOISE_DEG)
-  assert evolution(config("--no-resample-starts", "--lock-noise", "0")) == (configs.CLOSED_LOOP_STARTS, False, 0.0)
-  assert evolution(config(experiment="recover")) == evolution(config(experiment="table2")) == (1, False, 0.0)
+  assert evolution(config("--starts", "1")) == (1, False, 0.0, 0.0)  # the paper's one start
+  assert evolution(config("--starts", "4")) == (4, True, configs.CLOSED_LOOP_LOCK_NOISE_DEG, spread)
+  assert evolution(config("--no-resample-starts", "--lock-noise", "0")) == (configs.CLOSED_LOOP_STARTS, False, 0.0,
+                                                                            spread)
+  assert evolution(config("--model-spread", "0")) == (*robust[:3], 0.0)  # scored on the model's own parameters
+  assert evolution(config(experiment="recover")) == evolution(config(experiment="table2")) == (1, False, 0.0, 0.0)
 
 
 def test_the_start_up_work_line_counts_every_rollout_of_the_run():
