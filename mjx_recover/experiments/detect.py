@@ -194,16 +194,18 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
 
   def tracked_by_the_self_model(logs, what):
     """Observations, motor targets, the intact self-model's tracking (diagnosis.track_intact),
-    and per sensor set the residuals over the watched span; and the feet's silence there."""
+    and per sensor set the residuals over the watched span."""
     obs, ctrl = np.stack([x.obs for x in logs]), np.stack([x.ctrl for x in logs])
     tracked = dg.track_intact(tracker, bank, obs, ctrl, dcfg.detector_gain, dcfg.torso_resync_every, sensor_sets)
     step(f"{what} tracked by the self-model")
     resid = {sensors: residuals.residuals(obs[:, :watched + 1], tracked[sensors][0][:, :watched], ch)
              for sensors in sensor_sets}
-    return obs, ctrl, tracked, resid, residuals.silence(obs[:, :watched + 1, ch.touch], dt)
+    return obs, ctrl, tracked, resid
 
-  *_, intact_resid, intact_silent = tracked_by_the_self_model(intact_logs, "intact episodes")
-  obs, ctrl, tracked, fault_resid, fault_silent = tracked_by_the_self_model(fault_logs, "fault episodes")
+  intact_obs, _, _, intact_resid = tracked_by_the_self_model(intact_logs, "intact episodes")
+  obs, ctrl, tracked, fault_resid = tracked_by_the_self_model(fault_logs, "fault episodes")
+  # The feet's silence over the watched span: the plant's touch readings alone, no self-model.
+  intact_silent, fault_silent = (residuals.silence(o[:, :watched + 1, ch.touch], dt) for o in (intact_obs, obs))
   cal, false_alarms, alarms = {}, {}, {}  # keyed (level, sensor set); alarms of the fault trials
   for level in calibrated:
     for sensors, r in intact_resid.items():
