@@ -9,8 +9,9 @@
   ``|bt_i|``, what it would cost had the robot not moved at all. A controller that flips
   the robot and slides on its back then scores no better than standing still.
 * Distance with the upright term (``upright=True``; MAP-Elites' recovery for distance):
-  the distance along +X until the torso first turns upside down; what a gait makes on
-  its back does not count.
+  the distance along +X until the torso first turns upside down, less 100 m if it does
+  (:data:`mjx_recover.sim.episode.TURNED_OVER_M`): what a gait makes on its back does not
+  count, and a gait that turns over ranks below every one that stays upright.
 
 A trajectory whose state went non-finite scores NaN here; the GA maps that to -inf.
 """
@@ -27,8 +28,8 @@ KINDS = ("distance_x", "recovery")
 
 
 def distance_x(traj: Trajectory, upright: bool = False) -> jax.Array:
-  """Distance along +X (``upright``: until the torso first turns upside down); batch axes
-  of ``traj`` are kept."""
+  """Distance along +X (``upright``: until the torso first turns upside down, less
+  :data:`mjx_recover.sim.episode.TURNED_OVER_M` if it does); batch axes of ``traj`` are kept."""
   return jnp.where(traj.finite, episode.distance_x(traj, upright), jnp.nan)
 
 

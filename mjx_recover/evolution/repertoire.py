@@ -173,7 +173,8 @@ def build_many(robot, cfg, rcfg: RepertoireConfig, evaluator, scenarios: dmg.Sce
   ``seeds`` (G,) or (S, K, G), K <= ``rcfg.batch``: genomes that take the first slots of
   the first iteration's batch of every archive of that body (the rest stay random), so
   the archives start from them within the same evaluations. ``upright``: performance is the
-  distance until the torso first turns upside down (:func:`mjx_recover.evolution.fitness.distance_x`)."""
+  distance until the torso first turns upside down, less 100 m if it does
+  (:func:`mjx_recover.evolution.fitness.distance_x`)."""
   dims = robot.num_feet
   gcfg, params = cfg.ga, cfg.ga_params
   s, r = keys.shape

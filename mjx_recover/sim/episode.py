@@ -148,10 +148,18 @@ class Trajectory(NamedTuple):
     return self.xy - self.start_xy[..., None, :]
 
 
+# What turning over costs the upright distance (m): more than any gait of these robots
+# travels in an episode, so a genome that turns over ranks below every one that does not.
+TURNED_OVER_M = 100.0
+
+
 def distance_x(traj: Trajectory, upright: bool = False) -> Array:
   """Distance along +X of ``traj`` (batch axes kept): the whole displacement, or
-  (``upright``) the way until the torso first turns upside down. NumPy or JAX arrays alike."""
-  return traj.upright_distance_x if upright else traj.displacement[..., 0]
+  (``upright``) the way until the torso first turns upside down, less
+  :data:`TURNED_OVER_M` if it does. NumPy or JAX arrays alike."""
+  if not upright:
+    return traj.displacement[..., 0]
+  return traj.upright_distance_x - TURNED_OVER_M * (traj.up < 0).any(axis=-1)
 
 
 def up_axis_z(quat):

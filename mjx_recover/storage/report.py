@@ -23,9 +23,9 @@ def table2_markdown(rows: list[dict], intact_distance: float, runs: int, upright
                     search: str = "the paper's GA", by_distance: bool = False) -> str:
   """Table 2 with the paper's columns beside ours; ``search`` names the recovery's search
   (``by_distance``: one for distance, whose upright term counts the way until the torso
-  first turns over)."""
+  first turns over and ranks a gait that turns over below every one that does not)."""
   term = ("" if not upright else " (fitness with the upright term: the distance until the torso first turns "
-          "upside down)" if by_distance else
+          "upside down, a gait that turns over ranked below every upright one)" if by_distance else
           " (fitness with the upright term: an upside-down sample costs at least standing still)")
   lines = [
       f"Intact gait: {intact_distance:.3f} m along +X (paper: {paper.INTACT_DISTANCE} units). "

@@ -109,6 +109,7 @@ def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():
   exactly; with it, those two samples cost what a robot that never moved would."""
   import jax.numpy as jnp
   from mjx_recover.evolution import fitness as fit
+  from mjx_recover.sim import episode
   from mjx_recover.sim.rollout import Trajectory
   baseline = jnp.stack([jnp.linspace(0.1, 1.0, 10), jnp.zeros(10)], -1)
   up = jnp.ones(10).at[-2:].set(-1.0)
@@ -119,13 +120,17 @@ def test_upright_term_charges_an_upside_down_sample_at_least_standing_still():
   # a flipped sample that is already further off than standing still keeps its own cost
   far = traj._replace(xy=traj.xy.at[-1].add(jnp.array([0.0, 3.0])))
   assert float(fit.fitness("recovery", far, baseline, upright=True)) == pytest.approx(-(0.9 + 3.0), abs=1e-5)
-  # For distance, the term counts the way until the first upside-down sample (the 9th, at 0.9 m),
-  # the same in NumPy as in JAX; a gait that never turns over keeps its whole distance.
+  # For distance, the term counts the way until the first upside-down sample (the 9th, at 0.9 m)
+  # less 100 m for turning over, the same in NumPy as in JAX; a gait that never turns over
+  # keeps its whole distance, and one that crawls 0.1 m upright ranks above the one that flips.
   assert float(fit.fitness("distance_x", traj)) == pytest.approx(1.0, abs=1e-6)
-  assert float(fit.fitness("distance_x", traj, upright=True)) == pytest.approx(0.9, abs=1e-6)
+  assert float(fit.fitness("distance_x", traj, upright=True)) == pytest.approx(0.9 - 100.0, abs=1e-4)
   as_numpy = Trajectory(*(None if a is None else np.asarray(a) for a in traj))
   assert float(as_numpy.upright_distance_x) == pytest.approx(0.9, abs=1e-6)
+  assert float(episode.distance_x(as_numpy, upright=True)) == pytest.approx(0.9 - 100.0, abs=1e-4)
   assert float(fit.fitness("distance_x", traj._replace(up=jnp.ones(10)), upright=True)) == pytest.approx(1.0, abs=1e-6)
+  crawl = traj._replace(xy=jnp.stack([jnp.linspace(5.01, 5.1, 10), jnp.full(10, 5.0)], -1), up=jnp.ones(10))
+  assert float(fit.fitness("distance_x", crawl, upright=True)) > float(fit.fitness("distance_x", traj, upright=True))
 
 
 @pytest.mark.slow

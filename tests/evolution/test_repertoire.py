@@ -124,7 +124,7 @@ class FlipsOnWeightFive(ByFirstWeight):
 
 def test_upright_map_elites_counts_the_distance_until_the_torso_turns_over(robot, tiny_cfg):
   """``upright``: an elite's performance is its distance until its first upside-down
-  sample; without it, its whole distance."""
+  sample, less 100 m if it turns over; without it, its whole distance."""
   from mjx_recover.config.parts import RepertoireConfig
   rcfg = RepertoireConfig(bins=2, batch=16, iterations=2)
   keys = ga.run_keys(0, 1, 1, stream=2)
@@ -133,8 +133,8 @@ def test_upright_map_elites_counts_the_distance_until_the_torso_turns_over(robot
     filled = built.archive.fitness[0, 0] > -np.inf
     g = built.archive.genomes[0, 0][filled]
     flips = g[:, 5] > 0
-    want = np.where(flips & upright, 0.6 * g[:, 0], g[:, 0])
-    np.testing.assert_allclose(built.archive.fitness[0, 0][filled], want, rtol=1e-6)
+    want = np.where(flips & upright, 0.6 * g[:, 0] - 100.0, g[:, 0])
+    np.testing.assert_allclose(built.archive.fitness[0, 0][filled], want, rtol=1e-6, atol=1e-4)
     assert flips.any() and (~flips).any()
 
 
