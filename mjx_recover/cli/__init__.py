@@ -22,7 +22,7 @@ from mjx_recover.cli.runtime import (Processes, StopRequest, agreed, backend_lin
 from mjx_recover.config.spec import RunSpec
 from mjx_recover.evolution.evolve import Interrupted
 from mjx_recover.experiments import intact as intact_gait
-from mjx_recover.experiments import videos
+from mjx_recover.experiments import upper_bound, videos
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim import mujoco_backend
@@ -99,6 +99,8 @@ def _main(args, stop: StopRequest, procs: Processes, where: dict) -> int:
     from mjx_recover.evolution import repertoire as rp
     rp.load(pathlib.Path(spec.repertoire) / "repertoire.npz")  # a missing or bad one fails before any work
   loaded = intact_gait.load(spec.intact, cfg, robot) if spec.intact else None  # a bad one fails before any folder
+  if spec.seed_runs:
+    upper_bound.seed_controllers(spec.seed_runs, list(plan.damages), cfg, robot)  # likewise
   summary = {"experiment": spec.experiment, "device": device_info(), "versions": versions(),
              "backend": resolve_backend(cfg.backend), "config": cfg.to_dict()}
   out = _results_folder(args, spec)

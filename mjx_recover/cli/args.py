@@ -21,7 +21,7 @@ from mjx_recover.storage import results as rs
 FLAGS = {
     "experiment": "experiment", "intact": "intact", "damage": "damage", "joints": "joints",
     "scenarios": "scenarios",
-    "repertoire": "repertoire", "checkpoint_every": "checkpoint_every", "video": "video",
+    "repertoire": "repertoire", "seed_runs": "seed_runs", "checkpoint_every": "checkpoint_every", "video": "video",
     "xml": "config.xml", "seed": "config.seed", "population": "config.population",
     "generations": "config.generations", "runs": "config.runs", "recovery_runs": "config.recovery_runs",
     "episode_seconds": "config.episode_seconds", "chunk": "config.chunk",
@@ -112,9 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
        choices=RECOVERY_INITS)
   flag(exp, "--repertoire", "an earlier repertoire folder (its repertoire.npz), for --recovery-init repertoire",
        metavar="DIR")
+  flag(exp, "--seed-runs", "for upper-bound: earlier results folders (comma separated; recoveries or bounds of "
+                           "this robot) whose controllers for each damaged body lead its search, before the "
+                           "--repertoire elites", metavar="DIR[,DIR...]")
   flag(exp, "--upright", "recovery fitness term (not the paper's): a sample with the torso upside down costs "
                          "at least what standing still would (with --recovery map-elites: the distance counts "
-                         "until the torso first turns upside down)", action="store_true", default=None)
+                         "until the torso first turns upside down, and a gait that turns over ranks below "
+                         "every one that does not)", action="store_true", default=None)
 
   budget = p.add_argument_group("budget")
   flag(budget, "--population", "genomes per GA run", type=int)
@@ -245,6 +249,8 @@ def check(spec: RunSpec, flags: dict) -> None:
   name, cfg = spec.experiment, spec.config
   if spec.damage and name not in ("recover", "upper-bound", "closed-loop"):
     raise ValueError("--damage goes with --experiment recover, upper-bound or closed-loop")
+  if spec.seed_runs and name != "upper-bound":
+    raise ValueError("--seed-runs goes with --experiment upper-bound (recovery seeds by --recovery-init)")
   if spec.joints and name not in ("pipeline", "table2"):
     raise ValueError("--joints goes with --experiment pipeline or table2 (recover takes one --damage)")
   if spec.scenarios and name in CLOSED_LOOPS:

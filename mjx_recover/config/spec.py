@@ -23,6 +23,8 @@ class RunSpec:
       separated paper numbers or names (None: all 8).
     scenarios: the single faults of ``detect`` (None: every joint lost, limp, locked).
     repertoire: an earlier repertoire folder, for ``recovery_init="repertoire"``.
+    seed_runs: earlier results folders, comma separated, whose controllers for each damaged
+      body start ``upper-bound``'s search of it (None: none).
     checkpoint_every: generations between checkpoints (None: the default).
     video: also render GIFs and Fig. 8 strips.
   """
@@ -34,6 +36,7 @@ class RunSpec:
   joints: str | None = None
   scenarios: str | None = None
   repertoire: str | None = None
+  seed_runs: str | None = None
   checkpoint_every: int | None = None
   video: bool | None = None
 

@@ -97,7 +97,7 @@ EXPERIMENTS = {
     "upper-bound": Experiment("each damaged body (or --damage) evolved for distance: what its body reaches",
                               "upper_bound.md, upper_bound.npz", _upper_bound_plan,
                               lambda ctx, robot, spec, gait, plan: upper_bound.run(
-                                  ctx, robot, spec.config, gait, list(plan.damages), spec.repertoire)),
+                                  ctx, robot, spec.config, gait, list(plan.damages), spec.repertoire, spec.seed_runs)),
     "repertoire": Experiment("MAP-Elites repertoire on the intact body, each amputation recovered by its "
                              "best elite, beside the GA", "repertoire.md, repertoire.npz, repertoire.png",
                              lambda spec, robot: Plan(),

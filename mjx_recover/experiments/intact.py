@@ -133,22 +133,28 @@ def load(folder: str, cfg: Config, robot: Robot) -> tuple[Intact, dict]:
                        saved["touch"])
   except (OSError, KeyError, ValueError) as e:
     raise rs.ResultsError(f"--intact {path}: no readable intact gait there ({e})") from None
-  for key in INTACT_SETTINGS:
-    if summary["config"].get(key) != getattr(cfg, key):
-      raise rs.ResultsError(
-          f"--intact {path} was evolved with {key}={summary['config'].get(key)!r}, but this run "
-          f"uses {getattr(cfg, key)!r}; pass the same setting or evolve a new intact gait")
-  theirs = summary["intact"].get("robot") or _stored_fingerprint(summary["config"]["xml"])
-  ours = robot.fingerprint()
-  differ = [k for k in ours if theirs is None or theirs.get(k) != ours[k]]
-  if differ:
-    what = "its MJCF is not readable any more" if theirs is None else f"{', '.join(differ)} differ"
-    raise rs.ResultsError(f"--intact {path} was evolved for another robot than {cfg.xml} ({what}); "
-                          "evolve a new intact gait for this one")
+  ours = same_robot(summary, cfg, robot, f"--intact {path}", "evolve a new intact gait")
   if intact.genome.shape != (cfg.controller.genome_size,):
     raise rs.ResultsError(f"--intact {path}: genome of {intact.genome.size} weights, expected "
                           f"{cfg.controller.genome_size}")
   return intact, {"intact": {**summary["intact"], "loaded_from": str(path), "robot": ours}}
+
+
+def same_robot(summary: dict, cfg: Config, robot: Robot, what: str, instead: str) -> dict:
+  """``robot``'s fingerprint, once the folder of ``summary`` is shown to have evolved its
+  controllers for it, with the controller settings of ``cfg``; else one
+  :class:`ResultsError` naming ``what`` (the flag and folder) and what to do ``instead``."""
+  for key in INTACT_SETTINGS:
+    if summary["config"].get(key) != getattr(cfg, key):
+      raise rs.ResultsError(f"{what} was evolved with {key}={summary['config'].get(key)!r}, but this run "
+                            f"uses {getattr(cfg, key)!r}; pass the same setting or {instead}")
+  theirs = summary["intact"].get("robot") or _stored_fingerprint(summary["config"]["xml"])
+  ours = robot.fingerprint()
+  differ = [k for k in ours if theirs is None or theirs.get(k) != ours[k]]
+  if differ:
+    why = "its MJCF is not readable any more" if theirs is None else f"{', '.join(differ)} differ"
+    raise rs.ResultsError(f"{what} was evolved for another robot than {cfg.xml} ({why}); {instead} for this one")
+  return ours
 
 
 def _stored_fingerprint(xml: str) -> Optional[dict]:

@@ -1,7 +1,8 @@
 """The upper bound: each damaged body searched directly for distance along +X (the intact
 gait's fitness) by the GA, CMA-ES or MAP-Elites, from random genomes or seeded by a
-repertoire's elites that go farthest on that body: the most a recovery of that body could
-travel, as far as that search finds."""
+repertoire's elites that go farthest on that body and by the controllers earlier runs
+recovered for it: the most a recovery of that body could travel, as far as that search
+finds."""
 
 from __future__ import annotations
 
@@ -18,10 +19,15 @@ from mjx_recover.evolution.search import damaged_generations, search_batch, sear
 from mjx_recover.evolution.ga import run_keys
 from mjx_recover.evolution.starts import generation_starts, start_scenarios
 from mjx_recover.experiments.context import RunContext
-from mjx_recover.experiments.intact import Intact
+from mjx_recover.experiments.intact import Intact, same_robot
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import Robot
 from mjx_recover.storage import report
+from mjx_recover.storage import results as rs
+
+# The files of a results folder that hold controllers per damage (``damages``, ``genomes``
+# (S, R, G)): a recovery's and an upper bound's.
+CONTROLLER_FILES = ("recovery.npz", "upper_bound.npz")
 
 
 class UpperBoundResult(NamedTuple):
@@ -85,23 +91,61 @@ def upper_bound_rows(robot: Robot, ub: UpperBoundResult, intact_distance: float)
   return rows
 
 
+def seed_controllers(folders: str, damages: list, cfg: Config, robot: Robot) -> np.ndarray:
+  """(S, K, G) the controllers that the results folders ``folders`` (comma separated)
+  recovered or bounded for each of ``damages`` (every run of each, folder after folder),
+  for a bound that starts where they ended. One :class:`ResultsError` for a folder that is
+  not readable, was evolved for another robot or lacks one of the damages."""
+  names, found = [d.name for d in damages], []
+  for folder in folders.split(","):
+    path = pathlib.Path(folder)
+    what = f"--seed-runs {path}"
+    files = [path / f for f in CONTROLLER_FILES if (path / f).is_file()]
+    try:
+      summary = rs.read_json(path / rs.SUMMARY)
+      if not files:
+        raise OSError(f"none of {', '.join(CONTROLLER_FILES)}")
+      with np.load(files[0]) as saved:
+        have, genomes = [str(n) for n in saved["damages"]], np.asarray(saved["genomes"], np.float32)
+    except (OSError, KeyError, ValueError) as e:
+      raise rs.ResultsError(f"{what}: no readable controllers there ({e})") from None
+    same_robot(summary, cfg, robot, what, "seed from runs of this robot")
+    missing = [n for n in names if n not in have]
+    if missing:
+      raise rs.ResultsError(f"{what} holds no controllers for {', '.join(missing)} (it has {', '.join(have)})")
+    if genomes.shape[-1] != cfg.controller.genome_size:
+      raise rs.ResultsError(f"{what}: genomes of {genomes.shape[-1]} weights, expected {cfg.controller.genome_size}")
+    found.append(genomes[[have.index(n) for n in names]])
+  return np.concatenate(found, axis=1)
+
+
 LABEL = "upper bound"
 
 
 def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: list,
-        repertoire: str | None = None) -> dict:
-  """Evolves each damaged body for distance (seeded, with ``repertoire``, by the folder's
-  elites that go farthest on each body); writes upper_bound.md and its arrays."""
+        repertoire: str | None = None, seed_runs: str | None = None) -> dict:
+  """Evolves each damaged body for distance, seeded by the controllers of the folders in
+  ``seed_runs`` for that body and then, with ``repertoire``, by that folder's elites that
+  go farthest on it (as many as the search's seed slots hold); writes upper_bound.md and
+  its arrays."""
   with make_evaluator(robot, cfg, "distance_x", search_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
-    seeds, tried, seeded = None, 0, ""
-    if repertoire:
+    seeds, tried, seeded, slots = None, 0, "", seed_slots(cfg)
+    if seed_runs:
+      seeds = seed_controllers(seed_runs, damages, cfg, robot)
+      if seeds.shape[1] > slots:
+        raise ValueError(f"--seed-runs gives {seeds.shape[1]} controllers a body, more than the search's "
+                         f"{slots} seed slots")
+      seeded = f"; seeded with the {seeds.shape[1]} controllers the runs in {seed_runs} found for each body"
+      ctx.say(f"upper bound seeded with {seeds.shape[1]} controllers a damaged body from {seed_runs}")
+    if repertoire and slots > (0 if seeds is None else seeds.shape[1]):
       archive, _ = rp.load(pathlib.Path(repertoire) / "repertoire.npz")
       ranked = rp.ranked_by_distance(robot, archive, damages, ev)
       tried = int(ranked.shape[1])
-      seeds = rp.seeds(archive, ranked, min(seed_slots(cfg), tried))
-      seeded = (f"; seeded with the {seeds.shape[1]} elites of the repertoire in {repertoire} that go farthest "
-                f"on each body (all {tried} tried once on it first)")
-      ctx.say(f"upper bound seeded with the repertoire's {seeds.shape[1]} farthest elites on each damaged body "
+      elites = rp.seeds(archive, ranked, min(slots - (0 if seeds is None else seeds.shape[1]), tried))
+      seeds = elites if seeds is None else np.concatenate([seeds, elites], axis=1)
+      seeded += (f"{'; then' if seed_runs else '; seeded'} with the {elites.shape[1]} elites of the repertoire in "
+                 f"{repertoire} that go farthest on each body (all {tried} tried once on it first)")
+      ctx.say(f"upper bound seeded with the repertoire's {elites.shape[1]} farthest elites on each damaged body "
               f"({repertoire}; {tried} elites tried on each)")
     with ctx.progress(LABEL, damaged_generations(cfg)) as bar:
       ub = upper_bound(robot, cfg, damages, progress=bar, evaluator=ev, should_stop=ctx.stop, seeds=seeds,
@@ -114,4 +158,5 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   return {"upper_bound": rows,
           "upper_bound_timing": {"compile_s": ub.compile_s, "run_s": ub.run_s, "method": cfg.recovery_method,
                                  "init": cfg.recovery_init, "seed_rollouts_per_damage": tried,
+                                 "seed_runs": seed_runs,
                                  "env_steps": ub.env_steps, "resumed_from": ub.resumed_from}}

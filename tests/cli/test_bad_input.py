@@ -80,6 +80,11 @@ CASES = {
     "negative start noise": (lambda t: ["--start-noise", "-1"], "--start-noise must be a number of degrees"),
     "resampling one start": (lambda t: ["--resample-starts"], "it needs starts of 2 or more"),
     "lock noise on one start": (lambda t: ["--lock-noise", "0.2"], "it needs starts of 2 or more"),
+    "seed runs from a folder without controllers": (
+        lambda t: ["--experiment", "upper-bound", "--damage", "5", "--seed-runs", str(t)],
+        "no readable controllers there"),
+    "seed runs beside a recovery": (lambda t: ["--experiment", "table2", "--seed-runs", str(t)],
+                                    "--seed-runs goes with --experiment upper-bound"),
     "upright term on the upper bound": (lambda t: ["--experiment", "upper-bound", "--upright"],
                                         "--experiment upper-bound recovers nothing"),
     "deploy spread outside the closed loops": (lambda t: ["--deploy-spread", "0.1"],

@@ -15,6 +15,8 @@ from mjx_recover.sim import damage as dmg
 from mjx_recover.config import Config
 from mjx_recover import paper
 from mjx_recover.evolution import evaluators
+from mjx_recover.experiments import upper_bound
+from mjx_recover.sim.robot import load_robot
 
 
 @pytest.fixture(scope="module")
@@ -197,6 +199,33 @@ def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tm
   assert row["max_distance_x"] == pytest.approx(saved["best_fitness"][-1, 0, 0], abs=1e-4)
   assert row["upper_bound_ratio"] == pytest.approx(row["max_distance_x"] / summary["intact"]["distance_x"])
   assert "| 5 | knee_front_left | lower |" in (out / "upper_bound.md").read_text()
+
+
+def test_upper_bound_starts_from_the_controllers_of_earlier_runs(intact_run, robot, tmp_path):
+  """--seed-runs: the upper bound's GA starts from the controllers an earlier run holds for
+  the body (here the intact gait, twice, in a folder of this robot), so the bound goes at
+  least as far as they do, re-simulated in C MuJoCo; a folder of another damage set that
+  lacks the body, or a folder of another robot, is refused with one line before any work."""
+  seeded = tmp_path / "seeds"
+  seeded.mkdir()
+  (seeded / "summary.json").write_text((intact_run / "summary.json").read_text())
+  gait = np.load(intact_run / "intact.npz")["genome"]
+  np.savez(seeded / "recovery.npz", damages=np.array(["lost:5"]), genomes=np.stack([gait, -gait])[None])
+  out = tmp_path / "ub"
+  args = ["--experiment", "upper-bound", "--intact", str(intact_run), *TINY_ARGS, "--population", "4",
+          "--generations", "1", "--recovery-runs", "1", "--backend", "mujoco", "--processes", "1"]
+  assert cli.main([*args, "--damage", "5", "--seed-runs", str(seeded), "--out", str(out)]) == 0
+  summary = json.loads((out / "summary.json").read_text())
+  (row,) = summary["upper_bound"]
+  assert row["max_distance_x"] >= max(c_distance(robot, "5", gait), c_distance(robot, "5", -gait)) - 1e-4
+  assert summary["upper_bound_timing"]["seed_runs"] == str(seeded)
+  assert "seeded with the 2 controllers" in (out / "upper_bound.md").read_text()
+  with pytest.raises(ValueError, match="holds no controllers for lost:6"):
+    upper_bound.seed_controllers(str(seeded), [dmg.parse("6", robot)], Config(**TINY), robot)
+  corner = load_robot("xml/quadruped.xml")
+  with pytest.raises(ValueError, match="evolved for another robot"):
+    upper_bound.seed_controllers(str(seeded), [dmg.parse("5", corner)], Config(**TINY, xml="xml/quadruped.xml"),
+                                 corner)
 
 
 def test_recovery_by_map_elites_keeps_each_archives_farthest_elite(intact_run, robot, tmp_path):
