@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep meprep gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -137,10 +137,19 @@ for stage in $stages; do
                done ;;
     upperrep) # the upper bound by MAP-Elites seeded with the repertoire of rep (its elites that go
               # farthest on each body), 512 x 148 = 75,776 evaluations a run (10x the paper's), 2 runs;
-              # UPPERREP_FLAGS after (e.g. "--repertoire-variation iso-line"), into upper_rep
-              OUT=$out UPPER_TAG=_rep UPPER_S=${UPPERREP_S:-600} UPPER_FLAGS="--recovery map-elites --repertoire-batch 512 \
+              # UPPERREP_FLAGS after (e.g. "--repertoire-variation iso-line"), into upper_rep${UPPERREP_TAG}
+              OUT=$out UPPER_TAG=_rep${UPPERREP_TAG:-} UPPER_S=${UPPERREP_S:-600} UPPER_FLAGS="--recovery map-elites --repertoire-batch 512 \
 --repertoire-iterations 147 --recovery-init repertoire --repertoire ${REPDIR:-$out/rep} ${UPPERREP_FLAGS:-}" \
                 bash benchmarks/gpu_warp.sh upper ;;
+    upperseeded) # upperrep with Iso+LineDD 0.05/0.5 (half of each batch), each body's search starting
+                 # from the controllers every method found for it (--seed-runs: the committed methods'
+                 # folders carried in .whl/seeds_cross, and the upright MAP-Elites run of this chain,
+                 # mewrepiso with VARIATION=mixed ISO=0.05/0.5 MEWREPISO_FLAGS=--upright), then the
+                 # repertoire's farthest elites; SEED_RUNS another list; into upper_rep_seeded
+                 s=.whl/seeds_cross
+                 OUT=$out UPPERREP_TAG=_seeded UPPERREP_FLAGS="--repertoire-variation mixed --iso-sigma 0.05 --line-sigma 0.5 \
+--seed-runs ${SEED_RUNS:-$s/ga,$s/mixed,$s/mixed_upright,$s/upper_rep,$out/table2_map-elites_repertoire_ga_wall_mixed0.05_0.5_upright}" \
+                   bash benchmarks/gpu_warp.sh upperrep ;;
     meprep) # mep seeded by the repertoire of rep, into table2_map-elites_repertoire_paper_evals
             OUT=$out RECOVERY=map-elites TAG=_repertoire_paper_evals METHODS_S=${MEP_S:-300} \
               METHODS_FLAGS="--repertoire-batch 128 --repertoire-iterations 58 --recovery-init repertoire --repertoire ${REPDIR:-$out/rep}" \
