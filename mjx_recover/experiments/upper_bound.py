@@ -95,7 +95,8 @@ def seed_controllers(folders: str, damages: list, cfg: Config, robot: Robot) -> 
   """(S, K, G) the controllers that the results folders ``folders`` (comma separated)
   recovered or bounded for each of ``damages`` (every run of each, folder after folder),
   for a bound that starts where they ended. One :class:`ResultsError` for a folder that is
-  not readable, was evolved for another robot or lacks one of the damages."""
+  not readable, was evolved for another robot or lacks one of the damages, or for more
+  controllers a body than the search's seed slots (:func:`seed_slots`)."""
   names, found = [d.name for d in damages], []
   for folder in folders.split(","):
     path = pathlib.Path(folder)
@@ -116,7 +117,11 @@ def seed_controllers(folders: str, damages: list, cfg: Config, robot: Robot) -> 
     if genomes.shape[-1] != cfg.controller.genome_size:
       raise rs.ResultsError(f"{what}: genomes of {genomes.shape[-1]} weights, expected {cfg.controller.genome_size}")
     found.append(genomes[[have.index(n) for n in names]])
-  return np.concatenate(found, axis=1)
+  seeds = np.concatenate(found, axis=1)
+  if seeds.shape[1] > seed_slots(cfg):
+    raise rs.ResultsError(f"--seed-runs gives {seeds.shape[1]} controllers a body, more than the search's "
+                          f"{seed_slots(cfg)} seed slots")
+  return seeds
 
 
 LABEL = "upper bound"
@@ -129,19 +134,17 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   go farthest on it (as many as the search's seed slots hold); writes upper_bound.md and
   its arrays."""
   with make_evaluator(robot, cfg, "distance_x", search_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
-    seeds, tried, seeded, slots = None, 0, "", seed_slots(cfg)
+    seeds, tried, seeded = None, 0, ""
     if seed_runs:
       seeds = seed_controllers(seed_runs, damages, cfg, robot)
-      if seeds.shape[1] > slots:
-        raise ValueError(f"--seed-runs gives {seeds.shape[1]} controllers a body, more than the search's "
-                         f"{slots} seed slots")
       seeded = f"; seeded with the {seeds.shape[1]} controllers the runs in {seed_runs} found for each body"
       ctx.say(f"upper bound seeded with {seeds.shape[1]} controllers a damaged body from {seed_runs}")
-    if repertoire and slots > (0 if seeds is None else seeds.shape[1]):
+    free = seed_slots(cfg) - (0 if seeds is None else seeds.shape[1])  # slots left for the repertoire
+    if repertoire and free:
       archive, _ = rp.load(pathlib.Path(repertoire) / "repertoire.npz")
       ranked = rp.ranked_by_distance(robot, archive, damages, ev)
       tried = int(ranked.shape[1])
-      elites = rp.seeds(archive, ranked, min(slots - (0 if seeds is None else seeds.shape[1]), tried))
+      elites = rp.seeds(archive, ranked, min(free, tried))
       seeds = elites if seeds is None else np.concatenate([seeds, elites], axis=1)
       seeded += (f"{'; then' if seed_runs else '; seeded'} with the {elites.shape[1]} elites of the repertoire in "
                  f"{repertoire} that go farthest on each body (all {tried} tried once on it first)")

@@ -220,6 +220,8 @@ def test_upper_bound_starts_from_the_controllers_of_earlier_runs(intact_run, rob
   assert row["max_distance_x"] >= max(c_distance(robot, "5", gait), c_distance(robot, "5", -gait)) - 1e-4
   assert summary["upper_bound_timing"]["seed_runs"] == str(seeded)
   assert "seeded with the 2 controllers" in (out / "upper_bound.md").read_text()
+  with pytest.raises(ValueError, match="gives 4 controllers a body, more than the search's 2 seed slots"):
+    upper_bound.seed_controllers(f"{seeded},{seeded}", [dmg.parse("5", robot)], Config(**{**TINY, "population": 4}), robot)
   with pytest.raises(ValueError, match="holds no controllers for lost:6"):
     upper_bound.seed_controllers(str(seeded), [dmg.parse("6", robot)], Config(**TINY), robot)
   corner = load_robot("xml/quadruped.xml")
