@@ -204,8 +204,9 @@ def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tm
 def test_upper_bound_starts_from_the_controllers_of_earlier_runs(intact_run, robot, tmp_path):
   """--seed-runs: the upper bound's GA starts from the controllers an earlier run holds for
   the body (here the intact gait, twice, in a folder of this robot), so the bound goes at
-  least as far as they do, re-simulated in C MuJoCo; a folder of another damage set that
-  lacks the body, or a folder of another robot, is refused with one line before any work."""
+  least as far as they do, re-simulated in C MuJoCo. More controllers than seed slots, a
+  folder that lacks the body and a folder of another robot each raise one error (the CLI
+  checks them before it makes a results folder: test_bad_input.py)."""
   seeded = tmp_path / "seeds"
   seeded.mkdir()
   (seeded / "summary.json").write_text((intact_run / "summary.json").read_text())
