@@ -143,12 +143,17 @@ def load(folder: str, cfg: Config, robot: Robot) -> tuple[Intact, dict]:
 def same_robot(summary: dict, cfg: Config, robot: Robot, what: str, instead: str) -> dict:
   """``robot``'s fingerprint, once the folder of ``summary`` is shown to have evolved its
   controllers for it, with the controller settings of ``cfg``; else one
-  :class:`ResultsError` naming ``what`` (the flag and folder) and what to do ``instead``."""
+  :class:`ResultsError` naming ``what`` (the flag and folder) and what to do ``instead``
+  (one too for a summary without the settings and gait it reads)."""
+  try:
+    config, gait = dict(summary["config"]), dict(summary["intact"])
+    theirs = gait.get("robot") or _stored_fingerprint(config["xml"])
+  except (KeyError, TypeError, ValueError):
+    raise rs.ResultsError(f"{what}: its {rs.SUMMARY} holds no settings and intact gait of a run") from None
   for key in INTACT_SETTINGS:
-    if summary["config"].get(key) != getattr(cfg, key):
-      raise rs.ResultsError(f"{what} was evolved with {key}={summary['config'].get(key)!r}, but this run "
+    if config.get(key) != getattr(cfg, key):
+      raise rs.ResultsError(f"{what} was evolved with {key}={config.get(key)!r}, but this run "
                             f"uses {getattr(cfg, key)!r}; pass the same setting or {instead}")
-  theirs = summary["intact"].get("robot") or _stored_fingerprint(summary["config"]["xml"])
   ours = robot.fingerprint()
   differ = [k for k in ours if theirs is None or theirs.get(k) != ours[k]]
   if differ:

@@ -42,6 +42,16 @@ def without_description(tmp_path):
   return str(xml)
 
 
+def folder_of_controllers(tmp_path):
+  """A folder with controllers for lost:5 (recovery.npz) beside a summary.json that is no run's."""
+  import numpy as np
+  folder = tmp_path / "controllers"
+  folder.mkdir()
+  (folder / "summary.json").write_text("{}")
+  np.savez(folder / "recovery.npz", damages=np.array(["lost:5"]), genomes=np.zeros((1, 2, 32), np.float32))
+  return folder
+
+
 CASES = {
     "MJCF without a description": (lambda t: ["--xml", without_description(t)],
                                    f"the example is {DEFAULT_XML.with_suffix('.json')}"),
@@ -83,6 +93,9 @@ CASES = {
     "seed runs from a folder without controllers": (
         lambda t: ["--experiment", "upper-bound", "--damage", "5", "--seed-runs", str(t)],
         "no readable controllers there"),
+    "seed runs from a folder whose summary is not a run's": (
+        lambda t: ["--experiment", "upper-bound", "--damage", "5", "--seed-runs", str(folder_of_controllers(t))],
+        "holds no settings and intact gait of a run"),
     "seed runs beside a recovery": (lambda t: ["--experiment", "table2", "--seed-runs", str(t)],
                                     "--seed-runs goes with --experiment upper-bound"),
     "upright term on the upper bound": (lambda t: ["--experiment", "upper-bound", "--upright"],
