@@ -130,9 +130,10 @@ class DiagnosisConfig:
 
   Attributes:
     resync_every: control steps between re-synchronisations to the observed state.
-    torso_resync_every: the same for the detector with the torso and touch sensors only
-      (the bank keeps ``resync_every``): a longer prediction lets a fault's effect on the
-      torso grow above the noise before the next re-synchronisation.
+    torso_resync_every: the same with the torso and touch sensors only, while detecting
+      and while ranking hypotheses: a longer prediction lets a fault's effect on the torso
+      grow above the noise before the next re-synchronisation, and carries less of the
+      noise into the unseen velocities.
     torso_onset_s, torso_onset_step_s: how far before its alarm, and in what steps, the
       torso-only bank also starts its hypotheses (the fault's onset; 0 s: from the
       alarm only).

@@ -231,7 +231,7 @@ def diagnose(robot: Robot, cfg: Config, genome: np.ndarray, faults: list, *,
       if a >= log.fault_step - 1:
         jobs.append((t, sensors, min(a + 1, steps - window), cal[judged[level], sensors]))
     scores, angles, spread = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window, dcfg.bank_gain,
-                                           dcfg.lock_refinements, dg.onset_steps(dcfg, dt))
+                                           dcfg.lock_refinements, dg.onset_steps(dcfg, dt), dcfg.torso_resync_every)
     stops = dg.at_stop(robot, angles)
     for b, (t, *_) in enumerate(jobs):
       key = (t, sensors)

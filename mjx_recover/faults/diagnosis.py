@@ -117,8 +117,8 @@ def track_intact(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray
 
 
 def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
-               window: int, gain: float = 1.0, refinements: int = 1, torso_onsets: tuple = (0,)
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               window: int, gain: float = 1.0, refinements: int = 1, torso_onsets: tuple = (0,),
+               torso_every: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """:func:`_score_jobs`, a torso-only job from each of several starts.
 
   Without encoders a hypothesis' joints are the self-model's own from the window's start
@@ -134,9 +134,9 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
   expanded = [(b, (i, s, t, c)) for b, (i, s, t0, c) in enumerate(jobs)
               for t in (sorted({max(1, t0 - k) for k in torso_onsets}) if s == "torso" else [t0])]
   if len(expanded) == len(jobs):
-    return _score_jobs(tracker, bank, obs, ctrl, jobs, tracked, window, gain, refinements)
+    return _score_jobs(tracker, bank, obs, ctrl, jobs, tracked, window, gain, refinements, torso_every)
   scores, angles, spread = _score_jobs(tracker, bank, obs, ctrl, [job for _, job in expanded], tracked, window,
-                                       gain, refinements)
+                                       gain, refinements, torso_every)
   which = np.array([b for b, _ in expanded])
   first = np.array([np.flatnonzero(which == b)[0] for b in range(len(jobs))])
   out_scores, out_angles = scores[first], angles[first]  # a job of one start keeps its own
@@ -153,7 +153,8 @@ def score_bank(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, 
 
 
 def _score_jobs(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray, jobs: list, tracked: dict,
-                window: int, gain: float = 1.0, refinements: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                window: int, gain: float = 1.0, refinements: int = 1, torso_every: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """Every hypothesis over ``window`` control steps of each job, in one batched program.
 
   Args:
@@ -164,6 +165,11 @@ def _score_jobs(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray,
     gain: the observer's velocity correction while the hypotheses follow the window.
     refinements: how many times a locked hypothesis' angle is corrected by its own
       encoder's mean residual and the hypothesis run again (with encoders).
+    torso_every: control steps between the torso-only jobs' re-synchronisations (None:
+      the tracker's, as the jobs with every sensor): each one puts the torso where the
+      noisy observation says and kicks the unseen velocities by the observer's
+      correction, so re-synchronising less often carries less of the noise into the
+      prediction while the torso alone keeps the self-model on the plant.
 
   Returns:
     Scores (B, H), the summed statistic (lower is likelier); the joint angles (B, J)
@@ -185,6 +191,7 @@ def _score_jobs(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray,
   wobs = np.stack([obs[i, t0:t0 + window + 1] for i, _, t0, _ in jobs])
   wctrl = np.stack([ctrl[i, t0:t0 + window] for i, _, t0, _ in jobs])
   encoders = np.array([s == "all" for _, s, _, _ in jobs])
+  every = np.where(encoders, tracker.resync_every, torso_every or tracker.resync_every)
 
   def predict(hyp: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Residuals (len(rows), len(hyp), window, D) of the hypotheses ``hyp`` on the jobs
@@ -205,7 +212,7 @@ def _score_jobs(tracker: Tracker, bank: Bank, obs: np.ndarray, ctrl: np.ndarray,
     rep = functools.partial(np.repeat, repeats=n, axis=0)
     pred = tracker(fields, np.tile(bank.encoder_mask[hyp], (b, 1)), np.tile(bank.touch_mask[hyp], (b, 1)),
                    qh.reshape(b * n, -1), vh.reshape(b * n, -1), rep(wctrl[rows]), rep(wobs[rows]),
-                   sync.reshape(b * n, -1), gain)[0]
+                   sync.reshape(b * n, -1), gain, rep(every[rows]))[0]
     return residuals(rep(wobs[rows]), pred, ch).reshape(b, n, window, -1)
 
   r = predict(np.arange(h), np.arange(len(jobs)))

@@ -150,7 +150,7 @@ def diagnosis_markdown(rows: list[dict], summary: list[dict], false_alarms: dict
            f"{settings.get('torso_onset_s', 0):g} s before it)"
            + (f"; alarms looked for up to {settings['watch_s']:g} s after the fault" if "watch_s" in settings else "")
            + f"; re-synchronised every {settings['resync_every']} "
-           f"control steps ({settings.get('torso_resync_every', settings['resync_every'])} while detecting "
+           f"control steps ({settings.get('torso_resync_every', settings['resync_every'])} "
            f"with the torso only); alarm at {settings['margin']:g} x each component's calibration maximum of its "
            f"CUSUM" + (f" or of its {100 * settings['persist_quantile']:g}th percentile over "
                         f"{settings['persist_s']:g} s (not the touch sensors)" if settings["persist_s"] else "")

@@ -132,6 +132,36 @@ def test_a_torso_only_job_is_scored_from_its_likeliest_onset(robot):
   assert scores[0].argmin() == 1, scores
 
 
+def test_torso_only_jobs_re_synchronise_at_their_own_interval(robot):
+  """``torso_every`` sets how often the torso-only jobs' hypotheses are put back on the
+  observed torso: scored as a tracker of that interval scores them, and differently from
+  every step; the jobs with every sensor keep the tracker's interval."""
+  episode = EpisodeConfig(seconds=1.0, samples=1)
+  controller = ctl.ControllerConfig()
+  genome = np.random.default_rng(2).uniform(-1, 1, controller.genome_size)
+  log = pl.run(robot, genome, controller, episode, dmg.Fault("limp", 2), 0.2, pl.NOISE_FREE,
+               np.random.default_rng(0))
+  trackers = {k: observer.Tracker(robot, episode.control_substeps, resync_every=k,
+                                  touch_threshold=controller.touch_threshold, backend="mujoco") for k in (1, 5)}
+  bank = dg.Bank.of(robot, [dmg.INTACT, dmg.parse("limp:2", robot), dmg.parse("lost:2", robot)])
+  obs, ctrl = log.obs[None], log.ctrl[None]
+  tracked = dg.track_intact(trackers[1], bank, obs, ctrl, torso_every=5)
+  n = len(residuals.components(robot, "all"))
+
+  def cal(sensors):
+    use = residuals.components(robot, sensors)
+    return residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=use, reach=np.ones(n), persist_use=use,
+                                 persist_reach=np.ones(n), drift=1.0, persist_steps=0, persist_quantile=0.4,
+                                 lock_scale=0.005, offset=np.zeros(n))
+  start, window = log.fault_step + 2, 20
+  jobs = [(0, "torso", start, cal("torso")), (0, "all", start, cal("all"))]
+  every5 = dg.score_bank(trackers[1], bank, obs, ctrl, jobs, tracked, window, torso_every=5)[0]
+  np.testing.assert_allclose(every5[0], dg.score_bank(trackers[5], bank, obs, ctrl, jobs[:1], tracked, window)[0][0])
+  np.testing.assert_allclose(every5[1], dg.score_bank(trackers[1], bank, obs, ctrl, jobs[1:], tracked, window)[0][0])
+  every1 = dg.score_bank(trackers[1], bank, obs, ctrl, jobs[:1], tracked, window)[0][0]
+  assert np.abs(every5[0] - every1).max() > 1e-3 * np.abs(every1).max(), (every5[0], every1)
+
+
 def test_a_foot_that_stops_touching_raises_the_torso_only_alarm(robot):
   """A foot's silence counts the seconds since its last contact and restarts on a touch.
   The torso-only detector alarms at the first step where one foot's silence passes
