@@ -17,6 +17,16 @@ from mjx_recover.faults import plant as pl
 from mjx_recover.sim.rollout import EpisodeConfig
 
 
+def _even_calibration(robot, sensors: str) -> residuals.Calibration:
+  """A calibration of the sensor set ``sensors`` with every residual spread 1 cm (rad) and
+  no offsets: the bank's scores, without a calibration run."""
+  n = len(residuals.components(robot, "all"))
+  use = residuals.components(robot, sensors)
+  return residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=use, reach=np.ones(n), persist_use=use,
+                               persist_reach=np.ones(n), drift=1.0, persist_steps=0, persist_quantile=0.4,
+                               lock_scale=0.005, offset=np.zeros(n))
+
+
 @pytest.mark.slow
 def test_the_self_model_on_c_mujoco_is_the_plant_and_mjx_follows_it(robot):
   """Noise-free intact plant episode of 1 s. The C MuJoCo self-model, synchronised only at
@@ -77,13 +87,7 @@ def test_a_locked_hypothesis_corrects_its_angle_by_its_encoders_residual(robot):
   window = 20  # control steps; the intact tracking runs as long, so one compiled program
   assert log.fault_step + 1 <= window
   tracked = dg.track_intact(tracker, bank, obs[:, :window + 1], ctrl[:, :window])
-  n = len(residuals.components(robot, "all"))  # residual components
-  ones = np.ones(n)
-  every = residuals.components(robot, "all")
-  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=every, reach=ones, persist_use=every,
-                              persist_reach=ones, drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005,
-                              offset=np.zeros(n))
-  jobs = [(0, "all", log.fault_step + 1, cal)]
+  jobs = [(0, "all", log.fault_step + 1, _even_calibration(robot, "all"))]
   off, scores = {}, {}
   for refinements in (0, 1):
     scores[refinements], angles, _ = dg.score_bank(tracker, bank, obs, ctrl, jobs, tracked, window,
@@ -112,11 +116,7 @@ def test_a_torso_only_job_is_scored_from_its_likeliest_onset(robot):
                             dmg.Damage((dmg.Fault("locked", 5, 0.0),))])
   obs, ctrl = log.obs[None], log.ctrl[None]
   tracked = dg.track_intact(tracker, bank, obs, ctrl, torso_every=5)
-  use = residuals.components(robot, "torso")
-  n = len(residuals.components(robot, "all"))
-  cal = residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=use, reach=np.ones(n), persist_use=use,
-                              persist_reach=np.ones(n),
-                              drift=1.0, persist_steps=0, persist_quantile=0.4, lock_scale=0.005, offset=np.zeros(n))
+  cal = _even_calibration(robot, "torso")
   window, start, onsets = 25, log.fault_step + 15, (0, 5, 10, 15)
   scores, angles, _ = dg.score_bank(tracker, bank, obs, ctrl, [(0, "torso", start, cal)], tracked, window,
                                     torso_onsets=onsets)
@@ -146,15 +146,8 @@ def test_torso_only_jobs_re_synchronise_at_their_own_interval(robot):
   bank = dg.Bank.of(robot, [dmg.INTACT, dmg.parse("limp:2", robot), dmg.parse("lost:2", robot)])
   obs, ctrl = log.obs[None], log.ctrl[None]
   tracked = dg.track_intact(trackers[1], bank, obs, ctrl, torso_every=5)
-  n = len(residuals.components(robot, "all"))
-
-  def cal(sensors):
-    use = residuals.components(robot, sensors)
-    return residuals.Calibration(scale=np.full(n, 0.01), threshold=1.0, use=use, reach=np.ones(n), persist_use=use,
-                                 persist_reach=np.ones(n), drift=1.0, persist_steps=0, persist_quantile=0.4,
-                                 lock_scale=0.005, offset=np.zeros(n))
   start, window = log.fault_step + 2, 20
-  jobs = [(0, "torso", start, cal("torso")), (0, "all", start, cal("all"))]
+  jobs = [(0, "torso", start, _even_calibration(robot, "torso")), (0, "all", start, _even_calibration(robot, "all"))]
   every5 = dg.score_bank(trackers[1], bank, obs, ctrl, jobs, tracked, window, torso_every=5)[0]
   np.testing.assert_allclose(every5[0], dg.score_bank(trackers[5], bank, obs, ctrl, jobs[:1], tracked, window)[0][0])
   np.testing.assert_allclose(every5[1], dg.score_bank(trackers[1], bank, obs, ctrl, jobs[1:], tracked, window)[0][0])
