@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from mjx_recover import cli
@@ -44,7 +45,6 @@ def without_description(tmp_path):
 
 def folder_of_controllers(tmp_path):
   """A folder with controllers for lost:5 (recovery.npz) beside a summary.json that is no run's."""
-  import numpy as np
   folder = tmp_path / "controllers"
   folder.mkdir()
   (folder / "summary.json").write_text("{}")
