@@ -143,13 +143,13 @@ for stage in $stages; do
                 bash benchmarks/gpu_warp.sh upper ;;
     upperseeded) # upperrep with Iso+LineDD 0.05/0.5 (half of each batch), each body's search starting
                  # from the controllers every method found for it (--seed-runs: the committed methods'
-                 # folders carried in .whl/seeds_cross, and the upright MAP-Elites run of this chain,
-                 # mewrepiso with VARIATION=mixed ISO=0.05/0.5 MEWREPISO_FLAGS=--upright), then the
+                 # folders carried in .whl/seeds_cross, and the MAP-Elites run of this chain, mewrepiso
+                 # with VARIATION=mixed ISO=0.05/0.5 and its MEWREPISO_TAG), then the
                  # repertoire's farthest elites; SEED_RUNS another list, UPPERSEEDED_FLAGS after (e.g.
                  # "--recovery-runs 1"); into upper_rep_seeded
                  s=.whl/seeds_cross
                  OUT=$out UPPERREP_TAG=_seeded UPPERREP_FLAGS="--repertoire-variation mixed --iso-sigma 0.05 --line-sigma 0.5 \
---seed-runs ${SEED_RUNS:-$s/ga,$s/mixed,$s/mixed_upright,$s/upper_rep,$out/table2_map-elites_repertoire_ga_wall_mixed0.05_0.5_upright} ${UPPERSEEDED_FLAGS:-}" \
+--seed-runs ${SEED_RUNS:-$s/ga,$s/mixed,$s/mixed_upright,$s/upper_rep,$s/mewrep_upright,$out/table2_map-elites_repertoire_ga_wall_mixed0.05_0.5${MEWREPISO_TAG:-}} ${UPPERSEEDED_FLAGS:-}" \
                    bash benchmarks/gpu_warp.sh upperrep ;;
     meprep) # mep seeded by the repertoire of rep, into table2_map-elites_repertoire_paper_evals
             OUT=$out RECOVERY=map-elites TAG=_repertoire_paper_evals METHODS_S=${MEP_S:-300} \

@@ -10,7 +10,7 @@ folders' ``summary.json`` (``table2`` rows; a ``recover`` run has one) or
 first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
 the joints every method covers. ``--bound`` files (``upper-bound`` summaries, or
 ``recovery_methods.py --fitness distance_x`` JSON) give each body's bound: the farthest
-run of that search. A search seeded by a repertoire first ran every elite once on each
+run of that search, or of the seeds it started from (re-simulated with its runs). A search seeded by a repertoire first ran every elite once on each
 body (the ranking): its rollouts, shared by the runs, are named beside the evaluations. The
 table's last column is the farthest any search (bound or method)
 took that body, and each joint where a method's best run beats the bound is listed under
@@ -48,7 +48,9 @@ def _runs(path: str) -> tuple[float, dict]:
   out = {}
   for r in rows:
     name = r.get("damage") or r["name"]
-    out[name] = {"runs": np.asarray(r["run_distances_x"], float), "upright": r.get("upright_fraction"),
+    runs = np.asarray(r["run_distances_x"], float)
+    out[name] = {"runs": runs, "farthest": float(r.get("bound_distance_x") or runs.max()),  # a bound's seeds too
+                 "upright": r.get("upright_fraction"),
                  "upside_down": r.get("upside_down_runs"), "evaluations": evaluations, "wall_s": wall,
                  "ranking": ranking, "file": path}
   return intact, out
@@ -98,7 +100,7 @@ def main(argv=None) -> int:
                            "upside_down_runs": e["upside_down"], "runs": int(ratios.size),
                            "evaluations_per_run": e["evaluations"], "ranking_rollouts": e["ranking"],
                            "wall_s": e["wall_s"], "file": e["file"]}
-    bound = max((float(btable[b][d]["runs"].max()) for b in bounds if d in btable[b]), default=None)
+    bound = max((btable[b][d]["farthest"] for b in bounds if d in btable[b]), default=None)
     best_method = max(float(table[m][d]["runs"].max()) for m in methods)
     row["bound_ratio"] = None if bound is None else bound / intact
     row["best_found_ratio"] = max(best_method, bound or -np.inf) / intact

@@ -45,14 +45,15 @@ FLAGS = {
     "repertoire_bins": "config.repertoire.bins",
     "repertoire_batch": "config.repertoire.batch", "repertoire_iterations": "config.repertoire.iterations",
     "repertoire_variation": "config.repertoire.variation", "iso_sigma": "config.repertoire.iso_sigma",
-    "line_sigma": "config.repertoire.line_sigma",
+    "line_sigma": "config.repertoire.line_sigma", "final_elites": "config.repertoire.final_elites",
+    "final_starts": "config.repertoire.final_starts",
 }
 DETECT_FLAGS = ("scenarios", "fault_time", "intact_episodes", "diagnosis_window", "torso_window", "watch",
                 "silence_margin", "lock_refinements",
                 "noise_encoder", "noise_position", "noise_orientation", "noise_gyro", "noise_touch",
                 "plant_mismatch", "residual_offsets")
 REPERTOIRE_FLAGS = ("repertoire_bins", "repertoire_batch", "repertoire_iterations", "repertoire_variation",
-                    "iso_sigma", "line_sigma")
+                    "iso_sigma", "line_sigma", "final_elites", "final_starts")
 
 
 def _default(path: str):
@@ -205,6 +206,10 @@ def build_parser() -> argparse.ArgumentParser:
                                       "(Vassiliades and Mouret 2018), or half of each batch by each", choices=VARIATIONS)
   flag(rep, "--iso-sigma", "Iso+LineDD's isotropic spread, in genome units", type=float, metavar="S")
   flag(rep, "--line-sigma", "Iso+LineDD's spread along the line between the two elites", type=float, metavar="S")
+  flag(rep, "--final-elites", "with --recovery map-elites: of each archive's N best elites, keep the one that goes "
+                              "farthest on average from --final-starts starts, each simulated afresh", type=int, metavar="N")
+  flag(rep, "--final-starts", "the body's own start and N - 1 perturbed ones (within --start-noise) that "
+                              "--final-elites are simulated from", type=int, metavar="N")
 
   out = p.add_argument_group("output")
   flag(out, "--overwrite", "allow --out to hold earlier results", action="store_true")
@@ -271,7 +276,10 @@ def check(spec: RunSpec, flags: dict) -> None:
     raise ValueError("--scenarios goes with --experiment detect; Table 2 detects its own damages")
   if name != "repertoire" and cfg.recovery_method != "map-elites" and any(f in flags for f in REPERTOIRE_FLAGS):
     raise ValueError("--repertoire-bins, --repertoire-batch, --repertoire-iterations, --repertoire-variation, "
-                     "--iso-sigma and --line-sigma go with --experiment repertoire or --recovery map-elites")
+                     "--iso-sigma, --line-sigma, --final-elites and --final-starts go with --experiment repertoire "
+                     "or --recovery map-elites")
+  if name == "repertoire" and any(f in flags for f in ("final_elites", "final_starts")):
+    raise ValueError("--final-elites and --final-starts go with --recovery map-elites (a damaged body's search)")
   if cfg.repertoire.variation == "mutation" and any(f in flags for f in ("iso_sigma", "line_sigma")):
     raise ValueError("--iso-sigma and --line-sigma go with --repertoire-variation iso-line or mixed")
   if name in ("detect", "repertoire") and (cfg.starts != 1 or "start_noise" in flags or cfg.resample_starts

@@ -65,6 +65,12 @@ class RepertoireConfig:
       or "mixed": the first half of each batch by the mutation, the rest by Iso+LineDD (as
       QDax's ``MixingEmitter`` splits a batch between two operators).
     iso_sigma, line_sigma: Iso+LineDD's spreads, in genome units (the genome range is 2 wide).
+    final_elites, final_starts: a damaged body's MAP-Elites (recovery, upper bound) keeps,
+      of each archive's ``final_elites`` best elites, the one whose performance is best on
+      average from the body's own start and ``final_starts - 1`` perturbed ones, each
+      elite simulated afresh (1 and 1: the archive's best, as the search scored it).
+      On a chaotic gait the archive's best is partly luck (a start, or MJX-Warp's float
+      rounding, that the search will not see again).
   """
 
   bins: int = 5
@@ -73,9 +79,11 @@ class RepertoireConfig:
   variation: str = "mutation"
   iso_sigma: float = 0.02
   line_sigma: float = 0.2
+  final_elites: int = 1
+  final_starts: int = 1
 
   def __post_init__(self):
-    for name in ("bins", "batch", "iterations"):
+    for name in ("bins", "batch", "iterations", "final_elites", "final_starts"):
       value = getattr(self, name)
       if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise ValueError(f"repertoire {name} must be a positive integer, got {value!r}")

@@ -28,6 +28,7 @@ from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evolve import EvolveResult, Interrupted, Progress, chunk_length, evolve, generation_batch
 from mjx_recover.evolution.ga import Stats
 from mjx_recover.sim import damage as dmg
+from mjx_recover.sim import episode
 
 # CMA-ES's initial step size, in genome units (the genome range is [-1, 1]).
 CMAES_SIGMA0 = 0.5
@@ -59,6 +60,24 @@ def seed_slots(cfg: Config) -> int:
   return cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
 
 
+def reselect(ev, finals: dmg.Scenario, archive: rp.Archive, count: int, upright: bool = False) -> np.ndarray:
+  """(S, R, G): of each archive's ``count`` best elites (``archive`` (S, R, C, ...)), the
+  one with the best mean performance (distance along +X, ``upright`` as the search's)
+  over the scenarios ``finals`` (S x starts, damage-major), all simulated in one call; an
+  elite that leaves the finite state is worth -inf there, an empty cell is never kept."""
+  fitness, stored = np.asarray(archive.fitness), np.asarray(archive.genomes)
+  s, r, c = fitness.shape
+  k = min(count, c)
+  top = np.argsort(-fitness, axis=-1, kind="stable")[..., :k]  # (S, R, k), best first
+  candidates = np.take_along_axis(stored, top[..., None], -2)  # (S, R, k, G)
+  starts = jax.tree.leaves(finals)[0].shape[0] // s
+  traj = ev.simulate(finals, np.repeat(candidates.reshape(s, r * k, -1), starts, axis=0))
+  distance = np.where(traj.finite, episode.distance_x(traj, upright), -np.inf)
+  mean = distance.reshape(s, starts, r, k).mean(1)
+  mean = np.where(np.isfinite(np.take_along_axis(fitness, top, -1)), mean, -np.inf)
+  return np.take_along_axis(candidates, np.argmax(mean, -1)[..., None, None], -2)[..., 0, :]
+
+
 def search_evaluations(cfg: Config) -> int:
   """Genomes one run of a damaged body's search scores (MAP-Elites: one archive's build)."""
   r = cfg.repertoire
@@ -76,24 +95,29 @@ def search_text(cfg: Config) -> str:
     r = cfg.repertoire
     how = {"iso-line": f", Iso+LineDD {r.iso_sigma:g}/{r.line_sigma:g}",
            "mixed": f", half the GA's mutation and half Iso+LineDD {r.iso_sigma:g}/{r.line_sigma:g}"}.get(r.variation, "")
+    final = ""
+    if r.final_elites > 1 or r.final_starts > 1:
+      final = (f"; of each archive's {r.final_elites} best elites the one farthest on average from {r.final_starts} "
+               f"starts, simulated afresh")
     return (f"MAP-Elites on the damaged body over the feet's duty factors ({r.bins} bins each{how}), {r.batch} "
-            f"genomes x {r.iterations + 1} iterations ({search_evaluations(cfg):,} evaluations per run)")
+            f"genomes x {r.iterations + 1} iterations ({search_evaluations(cfg):,} evaluations per run{final})")
   return f"the paper's GA, population {cfg.population}, {cfg.generations} generations"
 
 
 def search_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, seed_genome=None,
-                   progress=None, checkpoints=None, should_stop=None, restarts=None
+                   progress=None, checkpoints=None, should_stop=None, restarts=None, finals=None
                    ) -> tuple[np.ndarray, EvolveResult]:
   """A damaged body's search by ``cfg.recovery_method``: every run's best controller
   (S, R, G) and the search's result. The paper's GA (:func:`evolve`), CMA-ES
   (:func:`evolve_cmaes`, each run's mean at the seed: the intact genome, or the
   ``r % K``-th of a damage's K repertoire elites for run r), both on ``ev``'s fitness; or
   MAP-Elites for distance (:func:`map_elites_damaged`, the seed in its first batch; no
-  baseline). ``restarts`` are the GA's resampled start poses (None otherwise)."""
+  baseline). ``restarts`` are the GA's resampled start poses (None otherwise); ``finals``
+  MAP-Elites' final scenarios (:func:`mjx_recover.evolution.starts.final_scenarios`)."""
   method = ev.cfg.recovery_method
   if method == "map-elites":
     return map_elites_damaged(ev, scenarios, keys, progress=progress, checkpoints=checkpoints,
-                              should_stop=should_stop, seeds=seed_genome)
+                              should_stop=should_stop, seeds=seed_genome, finals=finals)
   if method == "ga":
     res = evolve(ev, scenarios, keys, baseline=baseline, seed_genome=seed_genome, progress=progress,
                  checkpoints=checkpoints, should_stop=should_stop, restarts=restarts)
@@ -109,7 +133,7 @@ def search_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, baseline=None, 
 
 
 def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=None, checkpoints=None,
-                       should_stop=None, seeds=None) -> tuple[np.ndarray, EvolveResult]:
+                       should_stop=None, seeds=None, finals=None) -> tuple[np.ndarray, EvolveResult]:
   """MAP-Elites for distance along +X on each damaged body (``ev.cfg.repertoire``'s
   settings), one archive per run (``keys`` (S, R)), each genome scored by its mean over
   the ``cfg.starts`` start poses of ``scenarios`` (S x starts, damage-major); every
@@ -117,7 +141,10 @@ def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=No
   :class:`EvolveResult` without GA states: history ``best`` the best distance after each
   iteration, ``mean`` the share of the cells filled. ``progress`` gets
   :class:`Progress` (fitness "archive"); stop and checkpoints as the GA's. ``seeds``
-  (G,) or (S, K, G) take the first slots of the first batch (:func:`repertoire.build_many`)."""
+  (G,) or (S, K, G) take the first slots of the first batch (:func:`repertoire.build_many`).
+  ``finals`` (S x final_starts, damage-major): each archive keeps, of its
+  ``cfg.repertoire.final_elites`` best elites, the one that goes farthest on average from
+  them (:func:`reselect`); None: the archive's best."""
   cfg = ev.cfg
   per_iteration = cfg.repertoire.batch * int(np.prod(keys.shape)) * cfg.starts * ev.physics_steps
   t0, restored = time.perf_counter(), []
@@ -134,8 +161,11 @@ def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=No
 
   built = rp.build_many(ev.robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
                         check_stop=check_stop, checkpoints=checkpoints, seeds=seeds, upright=cfg.upright)
-  fitness = built.archive.fitness  # (S, R, C)
-  genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
+  if finals is None:
+    fitness = built.archive.fitness  # (S, R, C)
+    genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
+  else:
+    genomes = reselect(ev, finals, built.archive, cfg.repertoire.final_elites, cfg.upright)
   history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),
                   diverged=np.zeros(built.best.shape[-1:] + built.best.shape[:-1], np.int32))
   steps = (cfg.repertoire.iterations + 1) * per_iteration

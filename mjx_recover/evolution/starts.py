@@ -100,6 +100,21 @@ def generation_starts(robot: Robot, cfg: Config, damages: list):
   return at
 
 
+def final_scenarios(robot: Robot, cfg: Config, damages: list) -> dmg.Scenario | None:
+  """The (S x final_starts) scenarios, damage-major, that a damaged body's MAP-Elites
+  simulates its best elites from afresh before it keeps one
+  (``cfg.repertoire.final_elites``): each damage's own start, then ``final_starts - 1``
+  with every hinge and the torso yaw within ``start_noise_deg`` (their own stream of the
+  seed: not the search's starts, nor the fresh ones a robustness check draws). None when
+  the search keeps the archive's best as scored."""
+  rc = cfg.repertoire
+  if rc.final_elites == 1 and rc.final_starts == 1:
+    return None
+  poses = np.concatenate([robot.mj_model.qpos0[None],
+                          perturbed_poses(robot, rc.final_starts - 1, cfg.start_noise_deg, [cfg.seed, 0xF1AA])])
+  return dmg.stack([dmg.scenario(robot, d, qpos=pose, fields=_fields(cfg)) for d in damages for pose in poses])
+
+
 def by_start(tree, starts: int):
   """Arrays (S x starts, ...) of :func:`start_scenarios` as (S, starts, ...)."""
   return jax.tree.map(lambda a: a.reshape((-1, starts) + a.shape[1:]), tree)

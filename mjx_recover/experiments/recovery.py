@@ -20,7 +20,7 @@ from mjx_recover.evolution.evaluators import make_evaluator
 from mjx_recover.evolution.evolve import EvolveResult
 from mjx_recover.evolution.search import damaged_generations, search_batch, search_damaged, search_text, seed_slots
 from mjx_recover.evolution.ga import run_keys
-from mjx_recover.evolution.starts import by_start, generation_starts, start_scenarios
+from mjx_recover.evolution.starts import by_start, final_scenarios, generation_starts, start_scenarios
 from mjx_recover.experiments import videos
 from mjx_recover.experiments.detect import on_the_plant
 from mjx_recover.experiments.context import RunContext
@@ -101,7 +101,8 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
     keys = run_keys(cfg.seed, s, cfg.recovery_runs, stream=1)
     genomes, res = search_damaged(ev, sc, keys, baseline=baseline, seed_genome=seed, progress=progress,
                                   checkpoints=checkpoints, should_stop=should_stop,
-                                  restarts=generation_starts(robot, cfg, damages))
+                                  restarts=generation_starts(robot, cfg, damages),
+                                  finals=final_scenarios(robot, cfg, damages))
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
     # ones as one more run: one program (one compilation) instead of two shapes. Every
     # start pose is re-simulated; the damage's own (the first) is the reported one.

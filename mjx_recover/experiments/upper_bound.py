@@ -17,7 +17,7 @@ from mjx_recover.evolution.evaluators import make_evaluator
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.search import damaged_generations, search_batch, search_damaged, search_text, seed_slots
 from mjx_recover.evolution.ga import run_keys
-from mjx_recover.evolution.starts import generation_starts, start_scenarios
+from mjx_recover.evolution.starts import final_scenarios, generation_starts, start_scenarios
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.experiments.intact import Intact, same_robot
 from mjx_recover.sim import damage as dmg
@@ -37,6 +37,8 @@ class UpperBoundResult(NamedTuple):
     damages: the S scenarios.
     genomes: (S, R, G) best controller of every run.
     distance_x: (S, R) its re-simulated distance along +X on its damaged body.
+    seed_distance_x: (S, K) the search's seeds re-simulated in the same program (None
+      unseeded): a seed that the search's best does not pass still bounds the body.
     best_fitness: (generations, S, R) the search's best distance after each generation
       (MAP-Elites: iteration).
     run_s: the search's wall time.
@@ -48,6 +50,7 @@ class UpperBoundResult(NamedTuple):
   damages: list
   genomes: np.ndarray
   distance_x: np.ndarray
+  seed_distance_x: np.ndarray | None
   best_fitness: np.ndarray
   run_s: float
   env_steps: int
@@ -71,23 +74,31 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
     sc = start_scenarios(robot, cfg, damages)
     own = jax.tree.map(lambda a: a[::cfg.starts], sc)  # each damage's own start
     genomes, res = search_damaged(ev, sc, keys, progress=progress, checkpoints=checkpoints, should_stop=should_stop,
-                                  restarts=generation_starts(robot, cfg, damages), seed_genome=seeds)
-    distance = ev.simulate(own, genomes).displacement[..., 0]
+                                  restarts=generation_starts(robot, cfg, damages), seed_genome=seeds,
+                                  finals=final_scenarios(robot, cfg, damages))
+    found = np.asarray(genomes, np.float32)
+    r = found.shape[1]
+    both = found if seeds is None else np.concatenate([found, np.asarray(seeds, np.float32)], 1)
+    distance = np.asarray(ev.simulate(own, both).displacement[..., 0])  # one program: runs, then seeds
   finally:
     if evaluator is None:
       ev.close()
-  return UpperBoundResult(damages, np.asarray(genomes), np.asarray(distance), np.asarray(res.history.best),
-                          res.run_s, res.env_steps, res.resumed_from, ev.compile_s - compile_before)
+  return UpperBoundResult(damages, found, distance[:, :r], None if seeds is None else distance[:, r:],
+                          np.asarray(res.history.best), res.run_s, res.env_steps, res.resumed_from,
+                          ev.compile_s - compile_before)
 
 
 def upper_bound_rows(robot: Robot, ub: UpperBoundResult, intact_distance: float) -> list[dict]:
-  """One row per scenario: the best distance its body reached when evolved for distance."""
+  """One row per scenario: the best distance its body reached when evolved for distance,
+  and the bound: the farthest of the runs and of the seeds they started from."""
   rows = []
   for i, damage in enumerate(ub.damages):
     d = ub.distance_x[i]
+    seed = None if ub.seed_distance_x is None else float(np.max(ub.seed_distance_x[i]))
+    bound = max(float(np.max(d)), -np.inf if seed is None else seed)
     rows.append({**dmg.scenario_columns(robot, damage), "mean_distance_x": float(np.mean(d)), "std_distance_x": float(np.std(d)),
-                 "max_distance_x": float(np.max(d)), "run_distances_x": d.tolist(),
-                 "upper_bound_ratio": float(np.max(d) / intact_distance)})
+                 "max_distance_x": float(np.max(d)), "run_distances_x": d.tolist(), "seed_max_distance_x": seed,
+                 "bound_distance_x": bound, "upper_bound_ratio": bound / intact_distance})
   return rows
 
 
@@ -156,8 +167,9 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   rows = upper_bound_rows(robot, ub, intact.distance_x)
   ctx.table("upper_bound.md", report.upper_bound_markdown(rows, intact.distance_x, cfg.recovery_runs,
                                                           search_text(cfg) + seeded))
+  seeded_arrays = {} if ub.seed_distance_x is None else {"seed_distance_x": ub.seed_distance_x}
   ctx.write_npz("upper_bound.npz", genomes=ub.genomes, distance_x=ub.distance_x,
-                best_fitness=ub.best_fitness, damages=np.array([d.name for d in damages]))
+                best_fitness=ub.best_fitness, damages=np.array([d.name for d in damages]), **seeded_arrays)
   return {"upper_bound": rows,
           "upper_bound_timing": {"compile_s": ub.compile_s, "run_s": ub.run_s, "method": cfg.recovery_method,
                                  "init": cfg.recovery_init, "seed_rollouts_per_damage": tried,

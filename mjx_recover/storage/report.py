@@ -52,16 +52,18 @@ def upper_bound_markdown(rows: list[dict], intact_distance: float, runs: int, se
   """The upper bound's table; ``search`` names the search and its budget."""
   lines = [
       f"Each damaged body evolved for distance along +X ({search}, {runs} runs): the most any "
-      f"recovery of it could travel. Intact gait: "
+      f"recovery of it could travel, the farthest of the runs and of the seeds they started from, all "
+      f"simulated afresh in one program. Intact gait: "
       f"{intact_distance:.3f} m.",
       "",
-      "| joint | name | segment | best of runs (m) | mean of runs (m) | upper bound / intact |",
-      "| --- | --- | --- | --- | --- | --- |",
+      "| joint | name | segment | best of runs (m) | mean of runs (m) | best seed (m) | upper bound / intact |",
+      "| --- | --- | --- | --- | --- | --- | --- |",
   ]
   for r in rows:
+    seed = r.get("seed_max_distance_x")
     lines.append(f"| {_num(r['joint'], '{}')} | {r['name']} | {r['segment'] or '-'} "
                  f"| {r['max_distance_x']:.3f} | {r['mean_distance_x']:.3f} ± {r['std_distance_x']:.3f} "
-                 f"| {100 * r['upper_bound_ratio']:.1f} % |")
+                 f"| {'-' if seed is None else f'{seed:.3f}'} | {100 * r['upper_bound_ratio']:.1f} % |")
   return "\n".join(lines) + "\n"
 
 

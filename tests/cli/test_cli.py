@@ -218,7 +218,11 @@ def test_upper_bound_starts_from_the_controllers_of_earlier_runs(intact_run, rob
   assert cli.main([*args, "--damage", "5", "--seed-runs", str(seeded), "--out", str(out)]) == 0
   summary = json.loads((out / "summary.json").read_text())
   (row,) = summary["upper_bound"]
-  assert row["max_distance_x"] >= max(c_distance(robot, "5", gait), c_distance(robot, "5", -gait)) - 1e-4
+  seeds = max(c_distance(robot, "5", gait), c_distance(robot, "5", -gait))
+  assert row["max_distance_x"] >= seeds - 1e-4
+  assert row["seed_max_distance_x"] == pytest.approx(seeds, abs=1e-4)  # the seeds simulated afresh: a bound too
+  assert row["bound_distance_x"] == max(row["max_distance_x"], row["seed_max_distance_x"])
+  assert row["upper_bound_ratio"] == pytest.approx(row["bound_distance_x"] / summary["intact"]["distance_x"])
   assert summary["upper_bound_timing"]["seed_runs"] == str(seeded)
   assert "seeded with the 2 controllers" in (out / "upper_bound.md").read_text()
   with pytest.raises(ValueError, match="gives 4 controllers a body, more than the search's 2 seed slots"):

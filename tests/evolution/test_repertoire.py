@@ -122,6 +122,32 @@ class FlipsOnWeightFive(ByFirstWeight):
                       min_height=np.zeros(g.shape[:-1]), finite=base.finite, up=up)
 
 
+class LuckyFromItsOwnStart(ByFirstWeight):
+  """ByFirstWeight's rollout, except that a genome whose weight 6 is positive goes 2 m from
+  each body's own start (scenario s * 3, of 3 starts a body) and 0 m from the others."""
+
+  def simulate(self, scenarios, genomes):
+    base, g = super().simulate(scenarios, genomes), np.asarray(genomes)
+    own = (np.asarray(scenarios) % 3 == 0)[:, None]
+    x = np.where(g[..., 6] > 0, np.where(own, 2.0, 0.0), g[..., 0])
+    return types.SimpleNamespace(**{**vars(base), "displacement": np.stack([x, 0 * x, 0 * x], -1)})
+
+
+def test_the_final_choice_keeps_the_elite_that_goes_far_from_every_start():
+  """``reselect``: of each archive's best elites, the one farthest on average over the final
+  starts, every body its own; the archive's best when it may look at one elite or one
+  start only; an empty cell never, whatever its genome."""
+  from mjx_recover.evolution.search import reselect
+  lucky, steady, empty = np.zeros((3, 32), np.float32)
+  lucky[6], lucky[0], steady[0], empty[0] = 1.0, 0.1, 0.8, 9.0  # lucky: 2 m once, 0 m from the other starts
+  genomes = np.stack([np.stack([lucky, steady, empty]), np.stack([empty, steady, lucky])])[:, None]  # (S=2, R=1, 3, G)
+  fitness = np.array([[[2.0, 0.8, -np.inf]], [[-np.inf, 0.8, 2.0]]], np.float32)  # as the search scored them
+  archive = rp.Archive(genomes, fitness, np.zeros((2, 1, 3, 4), np.float32))
+  ev = LuckyFromItsOwnStart()
+  for count, finals, want in ((3, np.arange(6), steady), (1, np.arange(6), lucky), (3, np.arange(2) * 3, lucky)):
+    np.testing.assert_array_equal(reselect(ev, finals, archive, count), np.broadcast_to(want, (2, 1, 32)))
+
+
 def test_upright_map_elites_counts_the_distance_until_the_torso_turns_over(robot, tiny_cfg):
   """``upright``: an elite's performance is its distance until its first upside-down
   sample, less 100 m if it turns over; without it, its whole distance."""
@@ -217,6 +243,12 @@ def test_repertoire_flags_are_checked(tmp_path, capsys):
   assert "--experiment upper-bound does not take it" in capsys.readouterr().err
   assert cli.main(["--iso-sigma", "0.1", "--experiment", "repertoire", "--out", str(tmp_path / "i")]) == 2
   assert "--iso-sigma and --line-sigma go with --repertoire-variation iso-line or mixed" in capsys.readouterr().err
+  assert cli.main(["--experiment", "repertoire", "--final-elites", "4", "--out", str(tmp_path / "f")]) == 2
+  assert "--final-elites and --final-starts go with --recovery map-elites" in capsys.readouterr().err
+  assert cli.main(["--experiment", "recover", "--damage", "5", "--recovery", "map-elites", "--final-starts", "0",
+                   "--out", str(tmp_path / "z")]) == 2
+  assert "repertoire final_starts must be a positive integer, got 0" in capsys.readouterr().err
+  assert not (tmp_path / "z").exists()
   assert cli.main(["--experiment", "repertoire", "--repertoire-variation", "iso-line", "--line-sigma", "-1",
                    "--out", str(tmp_path / "n")]) == 2
   assert "--line-sigma must be a finite number at least 0, got -1.0" in capsys.readouterr().err
