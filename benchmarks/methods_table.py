@@ -48,8 +48,8 @@ def _runs(path: str) -> tuple[float, dict]:
   out = {}
   for r in rows:
     name = r.get("damage") or r["name"]
-    runs = np.asarray(r["run_distances_x"], float)
-    out[name] = {"runs": runs, "farthest": float(r.get("bound_distance_x") or runs.max()),  # a bound's seeds too
+    runs, bound = np.asarray(r["run_distances_x"], float), r.get("bound_distance_x")  # a bound's: its seeds too
+    out[name] = {"runs": runs, "farthest": float(runs.max() if bound is None else bound),
                  "upright": r.get("upright_fraction"),
                  "upside_down": r.get("upside_down_runs"), "evaluations": evaluations, "wall_s": wall,
                  "ranking": ranking, "file": path}
