@@ -148,6 +148,23 @@ def test_the_final_choice_keeps_the_elite_that_goes_far_from_every_start():
     np.testing.assert_array_equal(reselect(ev, finals, archive, count), np.broadcast_to(want, (2, 1, 32)))
 
 
+def test_the_final_starts_are_each_bodys_own_and_then_perturbed_ones(robot, tiny_cfg):
+  """``final_scenarios``: none while the search keeps the archive's best; otherwise, body
+  after body, the body's own start (the search's first) and ``final_starts - 1`` poses
+  within ``start_noise_deg`` of it."""
+  import dataclasses
+  from mjx_recover.config.parts import RepertoireConfig
+  from mjx_recover.evolution.starts import final_scenarios, start_scenarios
+  from mjx_recover.sim import damage as dmg
+  damages = [dmg.parse("1", robot), dmg.parse("5", robot)]
+  assert final_scenarios(robot, tiny_cfg, damages) is None
+  cfg = dataclasses.replace(tiny_cfg, repertoire=RepertoireConfig(final_elites=4, final_starts=3))
+  qpos = np.asarray(final_scenarios(robot, cfg, damages).data0.qpos)  # (2 x 3, nq)
+  np.testing.assert_array_equal(qpos[::3], np.asarray(start_scenarios(robot, tiny_cfg, damages).data0.qpos))
+  off = np.abs(qpos.reshape(2, 3, -1)[:, 1:] - qpos.reshape(2, 3, -1)[:, :1])
+  assert off.max() <= np.radians(cfg.start_noise_deg) + 1e-6 and (off.max(-1) > 1e-4).all()
+
+
 def test_upright_map_elites_counts_the_distance_until_the_torso_turns_over(robot, tiny_cfg):
   """``upright``: an elite's performance is its distance until its first upside-down
   sample, less 100 m if it turns over; without it, its whole distance."""
