@@ -161,16 +161,20 @@ def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=No
 
   built = rp.build_many(ev.robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
                         check_stop=check_stop, checkpoints=checkpoints, seeds=seeds, upright=cfg.upright)
+  fitness = built.archive.fitness  # (S, R, C)
+  t_final, final_steps = time.perf_counter(), 0
   if finals is None:
-    fitness = built.archive.fitness  # (S, R, C)
     genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
   else:
     genomes = reselect(ev, finals, built.archive, cfg.repertoire.final_elites, cfg.upright)
+    elites = min(cfg.repertoire.final_elites, fitness.shape[-1])
+    final_steps = jax.tree.leaves(finals)[0].shape[0] * keys.shape[1] * elites * ev.physics_steps
   history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),
                   diverged=np.zeros(built.best.shape[-1:] + built.best.shape[:-1], np.int32))
-  steps = (cfg.repertoire.iterations + 1) * per_iteration
+  steps = (cfg.repertoire.iterations + 1) * per_iteration + final_steps
   return genomes, EvolveResult(states=None, initial_fitness=None, history=history, compile_s=0.0,
-                               run_s=built.wall_s, env_steps=steps, resumed_from=built.resumed_from)
+                               run_s=built.wall_s + time.perf_counter() - t_final, env_steps=steps,
+                               resumed_from=built.resumed_from)
 
 
 _STATE = ("mean", "sigma", "cov", "path_c", "path_s", "best", "best_fitness")
