@@ -10,8 +10,9 @@ folders' ``summary.json`` (``table2`` rows; a ``recover`` run has one) or
 first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
 the joints every method covers. ``--bound`` files (``upper-bound`` summaries, or
 ``recovery_methods.py --fitness distance_x`` JSON) give each body's bound: the farthest
-run of that search, or of the seeds it started from (re-simulated with its runs). A search seeded by a repertoire first ran every elite once on each
-body (the ranking): its rollouts, shared by the runs, are named beside the evaluations. The
+run of that search, or of the seeds it started from (re-simulated with its runs). A search
+seeded by a repertoire first ran every elite once on each body (the ranking): its
+rollouts, shared by the runs, are named beside the evaluations. The
 table's last column is the farthest any search (bound or method)
 took that body, and each joint where a method's best run beats the bound is listed under
 ``bound_beaten``: that bound is not one.

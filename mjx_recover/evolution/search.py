@@ -60,11 +60,13 @@ def seed_slots(cfg: Config) -> int:
   return cfg.repertoire.batch if cfg.recovery_method == "map-elites" else cfg.population // 2
 
 
-def reselect(ev, finals: dmg.Scenario, archive: rp.Archive, count: int, upright: bool = False) -> np.ndarray:
+def reselect(ev, finals: dmg.Scenario, archive: rp.Archive, count: int,
+             upright: bool = False) -> tuple[np.ndarray, int]:
   """(S, R, G): of each archive's ``count`` best elites (``archive`` (S, R, C, ...)), the
   one with the best mean performance (distance along +X, ``upright`` as the search's)
   over the scenarios ``finals`` (S x starts, damage-major), all simulated in one call; an
-  elite that leaves the finite state is worth -inf there, an empty cell is never kept."""
+  elite that leaves the finite state is worth -inf there, an empty cell is never kept.
+  Also returns how many rollouts that call simulated."""
   fitness, stored = np.asarray(archive.fitness), np.asarray(archive.genomes)
   s, r, c = fitness.shape
   k = min(count, c)
@@ -75,7 +77,8 @@ def reselect(ev, finals: dmg.Scenario, archive: rp.Archive, count: int, upright:
   distance = np.where(traj.finite, episode.distance_x(traj, upright), -np.inf)
   mean = distance.reshape(s, starts, r, k).mean(1)
   mean = np.where(np.isfinite(np.take_along_axis(fitness, top, -1)), mean, -np.inf)
-  return np.take_along_axis(candidates, np.argmax(mean, -1)[..., None, None], -2)[..., 0, :]
+  picked = np.take_along_axis(candidates, np.argmax(mean, -1)[..., None, None], -2)[..., 0, :]
+  return picked, s * starts * r * k
 
 
 def search_evaluations(cfg: Config) -> int:
@@ -166,9 +169,8 @@ def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=No
   if finals is None:
     genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
   else:
-    genomes = reselect(ev, finals, built.archive, cfg.repertoire.final_elites, cfg.upright)
-    elites = min(cfg.repertoire.final_elites, fitness.shape[-1])
-    final_steps = jax.tree.leaves(finals)[0].shape[0] * keys.shape[1] * elites * ev.physics_steps
+    genomes, rollouts = reselect(ev, finals, built.archive, cfg.repertoire.final_elites, cfg.upright)
+    final_steps = rollouts * ev.physics_steps
   history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),
                   diverged=np.zeros(built.best.shape[-1:] + built.best.shape[:-1], np.int32))
   steps = (cfg.repertoire.iterations + 1) * per_iteration + final_steps

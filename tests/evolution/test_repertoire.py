@@ -145,7 +145,9 @@ def test_the_final_choice_keeps_the_elite_that_goes_far_from_every_start():
   archive = rp.Archive(genomes, fitness, np.zeros((2, 1, 3, 4), np.float32))
   ev = LuckyFromItsOwnStart()
   for count, finals, want in ((3, np.arange(6), steady), (1, np.arange(6), lucky), (3, np.arange(2) * 3, lucky)):
-    np.testing.assert_array_equal(reselect(ev, finals, archive, count), np.broadcast_to(want, (2, 1, 32)))
+    picked, rollouts = reselect(ev, finals, archive, count)
+    np.testing.assert_array_equal(picked, np.broadcast_to(want, (2, 1, 32)))
+    assert rollouts == len(finals) * count  # every start of both bodies, for each of the elites looked at
 
 
 def test_the_final_starts_are_each_bodys_own_and_then_perturbed_ones(robot, tiny_cfg):
