@@ -9,6 +9,8 @@ its controller is simulated in C MuJoCo (float64):
 
 * ``exact``: on the self-model (lost segments as massless ghosts) from the damage's own
   start: the number the folder reports;
+* ``upside_down_exact`` and ``upside_down_starts``: how many of those episodes on the
+  self-model end with the torso upside down (of the runs, and of runs x starts);
 * ``starts``: the same from ``--starts`` randomised starts no search saw (every hinge and
   the torso yaw within 1 deg; :func:`mjx_recover.evolution.starts.fresh_poses`), the mean;
 * ``plant`` and ``plant_starts``: on the plant of fault diagnosis, the body amputated with
@@ -67,10 +69,13 @@ def measure(robot, folder: pathlib.Path, starts: int) -> dict:
       (fault,) = damage.faults
       sc = dmg.stack([dmg.scenario(robot, damage)] + [dmg.scenario(robot, damage, qpos=q) for q in poses])
       runs = genomes[i]  # (R, G)
-      d = np.asarray(ev.simulate(sc, np.broadcast_to(runs, (starts + 1,) + runs.shape)).displacement[..., 0])
+      traj = ev.simulate(sc, np.broadcast_to(runs, (starts + 1,) + runs.shape))
+      d, flipped = np.asarray(traj.displacement[..., 0]), np.asarray(traj.upside_down)  # (starts + 1, R)
       amputated = np.array([[plant_distance(robot, cfg, g, fault, q) for q in [None, *poses]] for g in runs])
       rows.append({"damage": name, "exact": d[0].tolist(), "starts": d[1:].mean(0).tolist(),
-                   "plant": amputated[:, 0].tolist(), "plant_starts": amputated[:, 1:].mean(1).tolist()})
+                   "plant": amputated[:, 0].tolist(), "plant_starts": amputated[:, 1:].mean(1).tolist(),
+                   "upside_down_exact": int(flipped[0].sum()), "upside_down_starts": int(flipped[1:].sum()),
+                   "runs": len(runs)})
   method = summary.get("recovery", {}).get("method") or summary.get("upper_bound_timing", {}).get("method", "ga")
   return {"folder": str(folder), "method": method, "upright": cfg.upright, "intact_distance_x": intact,
           "starts": starts, "rows": rows}
@@ -84,14 +89,16 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   robot = load_robot()
   results = [measure(robot, pathlib.Path(f), args.starts) for f in args.folders]
-  print("| folder | method | damage | exact start | from fresh starts | amputated plant | plant, fresh starts |")
-  print("| --- | --- | --- | --- | --- | --- | --- |")
+  print("| folder | method | damage | exact start | from fresh starts | amputated plant | plant, fresh starts "
+        "| upside down: exact / fresh starts |")
+  print("| --- | --- | --- | --- | --- | --- | --- | --- |")
   for res in results:
     for r in res["rows"]:
       cells = [f"{100 * np.mean(r[k]) / res['intact_distance_x']:.1f} %" for k in ("exact", "starts", "plant",
                                                                                "plant_starts")]
       print(f"| {res['folder']} | {res['method']}{' upright' if res['upright'] else ''} | {r['damage']} | "
-            + " | ".join(cells) + " |")
+            + " | ".join(cells) + f" | {r['upside_down_exact']} of {r['runs']} / "
+            f"{r['upside_down_starts']} of {r['runs'] * res['starts']} |")
   if args.json:
     pathlib.Path(args.json).write_text(json.dumps(results, indent=1))
   return 0
