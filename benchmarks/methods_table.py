@@ -8,7 +8,8 @@ Each ``--method NAME=FILE,...`` names a method and the runs that measured it: re
 folders' ``summary.json`` (``table2`` rows; a ``recover`` run has one) or
 ``benchmarks/recovery_methods.py`` JSON files (``rows``), on the same intact gait. The
 first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
-the joints every method covers. ``--bound`` files (``upper-bound`` summaries, or
+the joints every method covers, of those with no run ended upside down when there is one
+(a gait on its back is not a recovery). ``--bound`` files (``upper-bound`` summaries, or
 ``recovery_methods.py --fitness distance_x`` JSON) give each body's bound: the farthest
 run of that search, or of the seeds it started from (re-simulated with its runs). A search
 seeded by a repertoire first ran every elite once on each body (the ranking): its
@@ -109,13 +110,14 @@ def main(argv=None) -> int:
       beaten.append(d)
     rows.append(row)
   means = {m: float(np.mean([r["methods"][m]["ratio_mean"] for r in rows])) for m in methods}
+  flipped = {m: int(sum(r["methods"][m]["upside_down_runs"] or 0 for r in rows)) for m in methods}
   others = methods[1:] or methods
-  best = max(others, key=means.get)
+  best = max([m for m in others if not flipped[m]] or others, key=means.get)
   result = {"budget": args.budget, "where": args.where, "intact_distance_x": intact, "damages": damages,
             "rows": rows, "reproduction": {"method": methods[0], "mean_ratio": means[methods[0]]},
             "beyond": {"method": best, "mean_ratio": means[best],
                        "min_ratio": float(min(r["methods"][best]["ratio_mean"] for r in rows)),
-                       "upside_down_runs": int(sum(r["methods"][best]["upside_down_runs"] or 0 for r in rows))},
+                       "upside_down_runs": flipped[best]},
             "mean_ratio": means, "bound_beaten": beaten}
   lines = [f"Recovery methods at {args.budget} ({args.where}); intact gait {intact:.3f} m; ratio = mean "
            "recovered distance along +X over the intact gait's, +- std over runs; upright share / runs "
