@@ -9,10 +9,10 @@ its controller is simulated in C MuJoCo (float64):
 
 * ``exact``: on the self-model (lost segments as massless ghosts) from the damage's own
   start: the number the folder reports;
-* ``upside_down_exact`` and ``upside_down_starts``: how many of those episodes on the
-  self-model end with the torso upside down (of the runs, and of runs x starts);
 * ``starts``: the same from ``--starts`` randomised starts no search saw (every hinge and
   the torso yaw within 1 deg; :func:`mjx_recover.evolution.starts.fresh_poses`), the mean;
+* ``upside_down_exact`` and ``upside_down_starts``: how many of those episodes on the
+  self-model end with the torso upside down (of the runs, and of runs x starts);
 * ``plant`` and ``plant_starts``: on the plant of fault diagnosis, the body amputated with
   MjSpec (the fault from t = 0, no sensor noise), from the own start and from those starts.
 
