@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 repeat closed (default: setup test bench).
+# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 gaits repeat closed (default: setup test bench).
 # closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
 # on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
 # that mjx-warp runs, so plant, self-model and recovery simulate one physics).
@@ -175,6 +175,13 @@ for stage in $stages; do
             # UPPER2_TAG=_ga1024 UPPER2_FLAGS="--population 1024 --generations 101 --recovery-runs 2")
             OUT=$out UPPER_TAG=${UPPER2_TAG:-_2} UPPER_FLAGS=${UPPER2_FLAGS:-} UPPER_S=${UPPER2_S:-900} \
               bash benchmarks/gpu_warp.sh upper ;;
+    gaits) # the reproduction on other intact gaits: the paper's GA's Table 2 (the methods stage,
+           # RECOVERY=ga) from each gait folder in GAITS (default .whl/gait1 .whl/gait2 .whl/gait3, the
+           # default robot's CPU gaits of seeds 1-3), into table2_ga_gait1 ...; does which leg's loss
+           # costs most follow the gait on a robot whose four legs are alike?
+           for g in ${GAITS:-.whl/gait1 .whl/gait2 .whl/gait3}; do
+             OUT=$out RECOVERY=ga TAG=_$(basename $g) INTACT=$g METHODS_S=${GAITS_S:-560} bash benchmarks/gpu_warp.sh methods
+           done ;;
     repeat) # MJX-Warp's run-to-run spread: a short Table 2 by the paper's GA twice from one seed
             # (the methods stage, into table2_ga_repeat1 and 2; REPEAT_FLAGS, default 30
             # generations), then how many runs' recovered errors and distances differ
