@@ -3,9 +3,6 @@
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
 # with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 gaits repeat closed (default: setup test bench).
-# closed: --experiment closed-loop (faults $CLOSED, default the 8 amputations as closed-loop-table)
-# on the 8-iteration MJCF and gait carried in .whl/q8 and .whl/intact8 (the converged solver
-# that mjx-warp runs, so plant, self-model and recovery simulate one physics).
 set -o pipefail
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 stages=${*:-setup test bench}
@@ -210,12 +207,17 @@ for k in ('compile_s', 'run_s', 'env_steps_per_s')}) for s in ('old', 'new')]" "
     gaup) # the paper's GA with --upright (table2_ga_upright)
           OUT=$out RECOVERY=ga TAG=_upright METHODS_FLAGS=--upright METHODS_S=${GAUP_S:-500} \
             bash benchmarks/gpu_warp.sh methods ;;
-    closed) mkdir -p /tmp/q8 && cp .whl/q8/* /tmp/q8/  # the gait's summary names /tmp/q8/quadruped.xml
-            what=${CLOSED:+--experiment closed-loop --damage $CLOSED}
-            timeout ${CLOSED_S:-580} python3 -m mjx_recover.run ${what:---experiment closed-loop-table} \
-              --backend mjx-warp --xml /tmp/q8/quadruped.xml --intact .whl/intact8 --out "$out/closed${TAG:-}" \
-              ${CLOSED_EXTRA:-} 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/closed${TAG:-}.txt" | tail -40
-            rm -rf "$out/closed${TAG:-}/checkpoints" ;;
+    closed) # the closed loop (--experiment closed-loop: detect and diagnose on the C MuJoCo plant, recover
+            # in the self-model here, run the recoveries on the plant) at the paper's settings from the gait
+            # in $INTACT, the plant CLOSED_MISMATCH (default 0.1) off its model, once per SEED:DAMAGE in
+            # CLOSED (default three seeds no closed loop has run on), into closed_SEED; CLOSED_EXTRA after
+            for sd in ${CLOSED:-4181:lost:6 6765:lost:5 10946:lost:7}; do
+              seed=${sd%%:*}
+              timeout ${CLOSED_S:-580} python3 -m mjx_recover.run --experiment closed-loop --damage ${sd#*:} --seed $seed \
+                --plant-mismatch ${CLOSED_MISMATCH:-0.1} --backend mjx-warp $(gait) --out "$out/closed_$seed" ${CLOSED_EXTRA:-} \
+                2>&1 | tr '\r' '\n' | grep -v "gen/s\]$\|s/gen\]$" | tee "$out/closed_$seed.txt" | tail -12
+              rm -rf "$out/closed_$seed/checkpoints"
+            done ;;
   esac
   echo "stage $stage: $(( $(date +%s) - t0 )) s"
 done
