@@ -6,7 +6,8 @@
 Each ``--gait NAME=FILE,...`` names one intact gait and the ``table2`` summaries recovered from it
 (several files when its joints were run apart). For every gait and for the mean over the gaits
 the table gives each joint's recovery ratio beside the paper's, how many joints are within 10
-points of the paper's, the mean ratio, and the paper's two qualitative claims: a lower-segment
+points of the paper's, the mean ratio (and, per gait, the mean recovered distance it divides
+by the gait's), and the paper's two qualitative claims: a lower-segment
 loss recovers more than a whole leg, and the rear legs' losses cost more than the front legs'
 (their ratios are lower). A claim is judged over the joints that gait covers.
 
@@ -85,6 +86,7 @@ def table(gaits: dict[str, list[str]]) -> dict:
     upside = int(sum(r.get("upside_down_runs") or 0 for r in rows.values()))
     some = next(iter(rows.values()))
     out["gaits"][name] = dict(summary(ratio, upside, rows, se2), files=gaits[name],
+                              mean_distance_x=float(np.mean([r["mean_distance_x"] for r in rows.values()])),
                               intact_distance_x=some["intact_distance_x"],
                               where=sorted({f"{r['device']}, {r['backend']}" for r in rows.values()}))
   full = [j for j in joints if all(j in rows for rows in per.values())]
@@ -111,6 +113,7 @@ def markdown(t: dict) -> str:
                  + f" | {pct(t['paper'][j])} |")
   paper_mean = np.mean([v for v in t["paper"].values() if v is not None])
   rows = [("mean", lambda s: pct(s["mean_ratio"]), pct(paper_mean)),
+          ("mean recovered distance", lambda s: f"{s['mean_distance_x']:.3f} m" if "mean_distance_x" in s else "-", ""),
           ("joints within 10 points", lambda s: f"{len(s['within_10_points'])} of {len(s['ratio'])}", ""),
           ("joints within 2 standard errors", lambda s: f"{len(s['consistent'])} of {len(s['z'])}"
            if "z" in s else "-", ""),
