@@ -72,12 +72,12 @@ def table(gaits: dict[str, list[str]]) -> dict:
 
   def summary(ratio, upside, rows, se2=None):
     near = [j for j in ratio if paper[j] is not None and abs(ratio[j] - paper[j]) <= WITHIN]
-    out = {"ratio": ratio, "mean_ratio": float(np.mean(list(ratio.values()))),
+    row = {"ratio": ratio, "mean_ratio": float(np.mean(list(ratio.values()))),
            "within_10_points": near, "upside_down_runs": upside, **_claims(ratio, rows)}
     if se2 is not None:
       z = {j: float((ratio[j] - paper[j]) / np.sqrt(se2[j] + paper_se2(j))) for j in ratio if paper[j] is not None}
-      out.update(z=z, consistent=[j for j, v in z.items() if abs(v) < 2])
-    return out
+      row.update(z=z, consistent=[j for j, v in z.items() if abs(v) < 2])
+    return row
 
   for name, rows in per.items():
     ratio = {j: float(r["recovery_ratio"]) for j, r in sorted(rows.items())}
@@ -92,7 +92,7 @@ def table(gaits: dict[str, list[str]]) -> dict:
   full = [j for j in joints if all(j in rows for rows in per.values())]
   if full:  # the mean over the gaits, on the joints every gait covers
     ratio = {j: float(np.mean([per[g][j]["recovery_ratio"] for g in per])) for j in full}
-    upside = int(sum(out["gaits"][g]["upside_down_runs"] for g in per))
+    upside = int(sum(per[g][j].get("upside_down_runs") or 0 for g in per for j in full))
     out["over_gaits"] = summary(ratio, upside, first)
   return out
 
