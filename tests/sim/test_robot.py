@@ -13,14 +13,16 @@ from mujoco import mjx
 from mjx_recover.sim import damage as dmg
 from mjx_recover.sim.robot import CORNER_XML, DEFAULT_XML, RobotError, description_for, load_robot
 
-# Float32 MJX against float64 C MuJoCo, same model and open-loop controls, 2 s. Both solve
-# to convergence; MJX-JAX's float32 Newton steps end 1.2e-4 m from C's after 2 s on the
-# corner robot and 4.0e-4 m on the default one (1.2e-5 m until a contact event at 1.2 s
-# amplifies the rounding; in float64 MJX ends 4.7e-6 m from C), while the torso travels
-# centimetres and the corner robot's old 4-iteration solve left 0.15 m (and 0.17 rad in a
-# joint with pyramidal cones); the joints then end 2.8e-3 rad apart on the default robot.
+# MJX against float64 C MuJoCo, same model and open-loop controls. In float64 MJX is the same
+# physics to 4e-6 m and 1.1e-5 rad after 2 s on both robots, while the torso travels
+# centimetres and the corner robot's old 4-iteration solve left 0.15 m (0.17 rad in a joint
+# with pyramidal cones). In float32 (how the package runs it) the rounding stays near 1e-5 m
+# for the first second; after it, contact events amplify it by a machine-dependent amount
+# (4.0e-4 m at 2 s on one 2-core CPU, 1.1e-2 m on another), so float32 is held for 1 s.
 TORSO_TOL_M = 1e-3
 JOINT_TOL_RAD = 5e-3
+X64_TORSO_TOL_M = 1e-4
+X64_JOINT_TOL_RAD = 1e-3
 
 
 def test_description_resolves_to_the_right_elements(robot):
@@ -94,6 +96,24 @@ def test_the_sky_and_floor_textures_are_visual_only(robot):
   np.testing.assert_array_equal(*traces)
 
 
+def _mjx_open_loop(robot, ctrl: np.ndarray, x64: bool) -> np.ndarray:
+  """(T, nq) MJX-JAX's qpos after each step of ``ctrl`` (T, nu) from the intact start, in
+  float64 when ``x64``, else float32."""
+  with jax.enable_x64(x64):
+    mx = mjx.put_model(robot.mj_model)
+    d0 = dmg.scenario(robot, dmg.INTACT).data0
+    if x64:  # the scenario's arrays are float32 / int32; the float64 step returns 64-bit ones
+      wide = {jnp.dtype("float32"): jnp.float64, jnp.dtype("int32"): jnp.int64}
+      d0 = jax.tree.map(lambda a: a.astype(wide.get(a.dtype, a.dtype)), d0)
+
+    def step(dx, c):
+      dx = mjx.step(mx, dx.replace(ctrl=c))
+      return dx, dx.qpos
+
+    _, q = jax.jit(lambda dx, c: jax.lax.scan(step, dx, c))(d0, jnp.asarray(ctrl, d0.qpos.dtype))
+    return np.asarray(q)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("xml", [DEFAULT_XML, CORNER_XML], ids=["default", "corner"])
 def test_mjx_matches_c_mujoco_open_loop(xml):
@@ -103,23 +123,18 @@ def test_mjx_matches_c_mujoco_open_loop(xml):
   rng = np.random.default_rng(3)
   ctrl = np.repeat(rng.uniform(-0.8, 0.8, (steps // 10, m.nu)), 10, axis=0)
   ref = c_open_loop(m, ctrl)
+  joints = robot.joint_qpos
 
-  mx = mjx.put_model(m)
-  d0 = dmg.scenario(robot, dmg.INTACT).data0
-
-  def step(dx, c):
-    dx = mjx.step(mx, dx.replace(ctrl=c))
-    return dx, dx.qpos
-
-  _, q = jax.jit(lambda dx, c: jax.lax.scan(step, dx, c))(d0, jnp.asarray(ctrl, jnp.float32))
-  q = np.asarray(q)
-  torso_err = np.abs(q[:, :3] - ref[:, :3]).max()
-  joint_err = np.abs(q[:, robot.joint_qpos] - ref[:, robot.joint_qpos]).max()
-  assert torso_err < TORSO_TOL_M, torso_err
-  assert joint_err < JOINT_TOL_RAD, joint_err
-  # The comparison is not vacuous: the robot moved and its joints swung.
-  assert np.abs(ref[:, robot.joint_qpos]).max() > 0.3
-  assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * TORSO_TOL_M
+  q = _mjx_open_loop(robot, ctrl, x64=True)  # the same physics: 2 s
+  assert np.abs(q[:, :3] - ref[:, :3]).max() < X64_TORSO_TOL_M
+  assert np.abs(q[:, joints] - ref[:, joints]).max() < X64_JOINT_TOL_RAD
+  q = _mjx_open_loop(robot, ctrl, x64=False)[:100]  # float32's rounding: the first second
+  assert np.abs(q[:, :3] - ref[:100, :3]).max() < TORSO_TOL_M
+  assert np.abs(q[:, joints] - ref[:100, joints]).max() < JOINT_TOL_RAD
+  # The comparison is not vacuous: the robot moved and its joints swung, within the first second too.
+  assert np.abs(ref[:100, joints]).max() > 0.3
+  assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * X64_TORSO_TOL_M
+  assert np.abs(ref[99, :2] - ref[0, :2]).max() > 10 * TORSO_TOL_M
 
 
 def test_missing_mjcf_is_a_clear_error(tmp_path):
