@@ -126,11 +126,13 @@ def test_mjx_matches_c_mujoco_open_loop(xml):
   joints = robot.joint_qpos
 
   q = _mjx_open_loop(robot, ctrl, x64=True)  # the same physics: 2 s
-  assert np.abs(q[:, :3] - ref[:, :3]).max() < X64_TORSO_TOL_M
-  assert np.abs(q[:, joints] - ref[:, joints]).max() < X64_JOINT_TOL_RAD
-  q = _mjx_open_loop(robot, ctrl, x64=False)[:100]  # float32's rounding: the first second
-  assert np.abs(q[:, :3] - ref[:100, :3]).max() < TORSO_TOL_M
-  assert np.abs(q[:, joints] - ref[:100, joints]).max() < JOINT_TOL_RAD
+  torso_err, joint_err = np.abs(q[:, :3] - ref[:, :3]).max(), np.abs(q[:, joints] - ref[:, joints]).max()
+  assert torso_err < X64_TORSO_TOL_M, torso_err
+  assert joint_err < X64_JOINT_TOL_RAD, joint_err
+  q = _mjx_open_loop(robot, ctrl[:100], x64=False)  # float32's rounding: the first second
+  torso_err, joint_err = np.abs(q[:, :3] - ref[:100, :3]).max(), np.abs(q[:, joints] - ref[:100, joints]).max()
+  assert torso_err < TORSO_TOL_M, torso_err
+  assert joint_err < JOINT_TOL_RAD, joint_err
   # The comparison is not vacuous: the robot moved and its joints swung, within the first second too.
   assert np.abs(ref[:100, joints]).max() > 0.3
   assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * X64_TORSO_TOL_M
