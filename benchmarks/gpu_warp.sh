@@ -46,8 +46,8 @@ for stage in $stages; do
            --results-md "$out/row_e2e.md" 2>&1 | tee "$out/e2e.txt" | grep -v "^Module" | tail -8 ;;
     launch) # benchmarks/gpu_paper.sh in the background (setsid: it outlives this call while the
             # machine stays warm); `wait` stages collect what it has written so far. LAUNCH=STAGES
-            # runs those stages of this script instead (e.g. LAUNCH=closed CLOSED_S=1500: a closed
-            # loop longer than one call), their output under /tmp/paper.
+            # runs those stages of this script instead (e.g. LAUNCH=closed: closed loops longer
+            # than one call), their output under /tmp/paper.
             rm -rf /tmp/paper; mkdir -p /tmp/paper
             if [ -n "${LAUNCH:-}" ]; then
               OUT=/tmp/paper setsid nohup bash -c "bash benchmarks/gpu_warp.sh $LAUNCH; echo finished >> /tmp/paper/done" \
@@ -210,10 +210,11 @@ for k in ('compile_s', 'run_s', 'env_steps_per_s')}) for s in ('old', 'new')]" "
     closed) # the closed loop (--experiment closed-loop: detect and diagnose on the C MuJoCo plant, recover
             # in the self-model here, run the recoveries on the plant) at the paper's settings from the gait
             # in $INTACT, the plant CLOSED_MISMATCH (default 0.1) off its model, once per SEED:DAMAGE in
-            # CLOSED (default three seeds no closed loop has run on), into closed_SEED; CLOSED_EXTRA after
+            # CLOSED (default three seeds no closed loop has run on), into closed_SEED; CLOSED_EXTRA after.
+            # One seed takes 560-640 s on an H200, longer than one call: run it under launch and wait
             for sd in ${CLOSED:-4181:lost:6 6765:lost:5 10946:lost:7}; do
               seed=${sd%%:*}
-              timeout ${CLOSED_S:-580} python3 -m mjx_recover.run --experiment closed-loop --damage ${sd#*:} --seed $seed \
+              timeout ${CLOSED_S:-900} python3 -m mjx_recover.run --experiment closed-loop --damage ${sd#*:} --seed $seed \
                 --plant-mismatch ${CLOSED_MISMATCH:-0.1} --backend mjx-warp $(gait) --out "$out/closed_$seed" ${CLOSED_EXTRA:-} \
                 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$\|s/gen\]$" | tee "$out/closed_$seed.txt" | tail -12
               rm -rf "$out/closed_$seed/checkpoints"
