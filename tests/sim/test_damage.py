@@ -9,11 +9,12 @@ from mujoco import mjx
 from mjx_recover.sim import damage as dmg
 
 # Batched MJX "lost segment" (float32) against the MjSpec-amputated model in C MuJoCo,
-# over 1 s. (Typically 1e-5 m at 0.75 s; a contact event can then amplify float32 rounding:
-# the default robot's lost:2 jumps to 1.4e-3 m at 0.9 s. A lost-segment model without the
-# recomputed constants drifts about 1 cm/s, which this still catches; in C MuJoCo the lost
-# segment tracks the amputation to 3e-5 m over 1 s. Past that, differences grow chaotically:
-# benchmarks/validate_damage.py for 1-3 s.)
+# over 1 s. (Typically 1e-5 m; a contact event can then amplify MJX's own difference from C
+# MuJoCo: the default robot's lost:2 is 1.6e-7 m off C MuJoCo's lost segment until 0.9 s
+# and jumps to 1.4e-3 m by 1 s, in float64 as in float32, so the margin is not rounding's.
+# A lost-segment model without the recomputed constants drifts about 1 cm/s, which this
+# still catches; in C MuJoCo the lost segment tracks the amputation to 3e-5 m over 1 s. Past
+# that, differences grow chaotically: benchmarks/validate_damage.py for 1-3 s.)
 AMPUTATION_TOL_M = 3e-3
 STEPS = 100  # 1 s at 10 ms
 
