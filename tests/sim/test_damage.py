@@ -10,8 +10,8 @@ from mjx_recover.sim import damage as dmg
 
 # Batched MJX "lost segment" (float32) against the MjSpec-amputated model in C MuJoCo,
 # over 1 s. (Typically 1e-5 m; a contact event can then amplify MJX's own difference from C
-# MuJoCo: the default robot's lost:2 is 1.6e-7 m off C MuJoCo's lost segment until 0.9 s
-# and jumps to 1.4e-3 m by 1 s, in float64 as in float32, so the margin is not rounding's.
+# MuJoCo: on the default robot's lost:2, MJX in float64 is 1.6e-7 m off C MuJoCo's lost
+# segment until 0.9 s and 1.4e-3 m off the amputation by 1 s, as float32 is: not rounding.
 # A lost-segment model without the recomputed constants drifts about 1 cm/s, which this
 # still catches; in C MuJoCo the lost segment tracks the amputation to 3e-5 m over 1 s. Past
 # that, differences grow chaotically: benchmarks/validate_damage.py for 1-3 s.)
