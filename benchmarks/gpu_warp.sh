@@ -211,7 +211,7 @@ for k in ('compile_s', 'run_s', 'env_steps_per_s')}) for s in ('old', 'new')]" "
             # in the self-model here, run the recoveries on the plant) at the paper's settings from the gait
             # in $INTACT, the plant CLOSED_MISMATCH (default 0.1) off its model, once per SEED:DAMAGE in
             # CLOSED (default three seeds no closed loop has run on), into closed_SEED; CLOSED_EXTRA after.
-            # One seed takes 560-640 s on an H200, longer than one call: run it under launch and wait
+            # A seed at the paper's settings outlasts one device call: run the stage under launch and wait
             for sd in ${CLOSED:-4181:lost:6 6765:lost:5 10946:lost:7}; do
               seed=${sd%%:*}
               timeout ${CLOSED_S:-900} python3 -m mjx_recover.run --experiment closed-loop --damage ${sd#*:} --seed $seed \
