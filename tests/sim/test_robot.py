@@ -135,7 +135,7 @@ def test_mjx_matches_c_mujoco_open_loop(xml):
   assert joint_err < JOINT_TOL_RAD, joint_err
   # The comparison is not vacuous: the robot moved and its joints swung, within the first second too.
   assert np.abs(ref[:100, joints]).max() > 0.3
-  assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * X64_TORSO_TOL_M
+  assert np.abs(ref[-1, :2] - ref[0, :2]).max() > 100 * TORSO_TOL_M
   assert np.abs(ref[99, :2] - ref[0, :2]).max() > 10 * TORSO_TOL_M
 
 
