@@ -14,7 +14,9 @@ a tanh hidden layer, or signed touch (+1 down, -1 up).
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
 
 if TYPE_CHECKING:
   import jax
@@ -127,3 +129,17 @@ def targets(outputs: jax.Array, ctrl_range: jax.Array) -> jax.Array:
   """Scales outputs (J,) in [-1, 1] onto control ranges (J, 2): -1 -> low, +1 -> high."""
   low, high = ctrl_range[:, 0], ctrl_range[:, 1]
   return low + 0.5 * (outputs + 1.0) * (high - low)
+
+
+def move_legs(genome: np.ndarray, feet: Sequence[int], joints: Sequence[int], cfg: ControllerConfig
+              ) -> np.ndarray:
+  """The single-layer controller relabelled: foot i's touch input becomes foot
+  ``feet[i]``'s and joint j's motor joint ``joints[j]``'s (a bias or oscillator input keeps
+  its row); with :meth:`Robot.turn`'s labels, the same controller on the turned body.
+  (G,) -> (G,)."""
+  if cfg.hidden or len(feet) != cfg.num_inputs or len(joints) != cfg.num_outputs:
+    raise ValueError(f"move_legs needs one touch input a foot, one motor a joint and no hidden layer, got {cfg}")
+  (w,) = decode(np.asarray(genome), cfg)
+  out = np.empty_like(w)
+  out[np.ix_([*feet, *range(len(feet), cfg.network_inputs)], list(joints))] = w
+  return out.reshape(-1)

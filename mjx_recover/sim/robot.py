@@ -16,7 +16,7 @@ import importlib.resources
 import json
 import os
 import pathlib
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import mujoco
 import numpy as np
@@ -117,6 +117,20 @@ class RobotSpec:
     raise RobotError(f"unknown joint {key!r}; known joints: {known}")
 
 
+class Turn(NamedTuple):
+  """Where a turn about Z carries the robot onto itself (:meth:`Robot.turn`).
+
+  Attributes:
+    feet: (F,) foot i lands where foot ``feet[i]`` was.
+    joints: (J,) joint index j (0-based, paper order) lands where joint ``joints[j]`` was.
+    matrix: (2, 2) the turn of a horizontal displacement.
+  """
+
+  feet: tuple[int, ...]
+  joints: tuple[int, ...]
+  matrix: np.ndarray
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Robot:
   """A loaded robot: the C MuJoCo model and the index arrays the simulation gathers with.
@@ -178,6 +192,36 @@ class Robot:
 
   def foot_index(self, site: str) -> int:
     return [f.site for f in self.spec.feet].index(site)
+
+  def turn(self, degrees: float) -> Turn:
+    """The turn by ``degrees`` about the torso's vertical axis, at rest, as a relabelling of
+    feet and joints: every foot lands on a foot and every hinge on the hinge of the same
+    segment there, about the same axis, or RobotError says which does not. On a robot that
+    is its own image, a controller relabelled so (:func:`controller.move_legs`) walks the
+    turned path."""
+    m = self.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    a = np.radians(degrees)
+    matrix = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    centre = d.xpos[m.body(self.spec.torso).id][:2]
+    feet = d.site_xpos[self.foot_sites][:, :2] - centre
+    where = []
+    for i, foot in enumerate(feet @ matrix.T):
+      hit = np.flatnonzero(np.linalg.norm(feet - foot, axis=1) < 1e-6)
+      if len(hit) != 1:
+        raise RobotError(f"turned {degrees} deg, foot {self.spec.feet[i].site} lands on no foot")
+      where.append(int(hit[0]))
+    joints = []
+    for j in self.spec.joints:
+      leg = where[self.foot_index(j.foot)]
+      (k,) = [k for k, o in enumerate(self.spec.joints) if o.foot == self.spec.feet[leg].site
+              and o.segment == j.segment]
+      axis, other = (d.xaxis[m.joint(n).id] for n in (j.name, self.spec.joints[k].name))
+      if np.abs(matrix @ axis[:2] - other[:2]).max() > 1e-6 or abs(axis[2] - other[2]) > 1e-6:
+        raise RobotError(f"turned {degrees} deg, joint {j.name}'s axis is not {self.spec.joints[k].name}'s")
+      joints.append(k)
+    return Turn(tuple(where), tuple(joints), matrix)
 
 
 def _sha256(path: Optional[pathlib.Path]) -> Optional[str]:
