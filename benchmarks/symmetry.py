@@ -1,0 +1,81 @@
+"""Does a recovered controller, relabelled by a turn of the robot, walk the turned path on
+the body missing the turned leg, over whole episodes?
+
+    python benchmarks/symmetry.py DIR [DIR...] [--json OUT]
+
+Each DIR is a results folder of ``recover``/``table2`` (``recovery.npz``) on the default
+robot. Every run's controller is simulated in C MuJoCo (float64) on its own damaged body
+and, relabelled by the turns of 90 and 180 deg about Z (:meth:`Robot.turn`,
+:func:`controller.move_legs`), on the body missing the turned leg. Prints, per damage and
+turn, the largest gap between the turned path and the image's (m) and the runs whose paths
+part by more than 1 mm, with the first second at which they do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from mjx_recover.config import Config  # noqa: E402
+from mjx_recover.evolution import evaluators  # noqa: E402
+from mjx_recover.sim import controller as ctl  # noqa: E402
+from mjx_recover.sim import damage as dmg  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
+
+PART_M = 1e-3
+
+
+def measure(robot, folder: pathlib.Path) -> list[dict]:
+  summary = json.loads((folder / "summary.json").read_text())
+  cfg = Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
+  with np.load(folder / "recovery.npz") as a:
+    names, genomes = [str(d) for d in a["damages"]], np.asarray(a["genomes"])  # (S,), (S, R, G)
+  seconds_per_sample = cfg.episode_seconds / cfg.episode.samples
+  rows = []
+  with evaluators.PoolEvaluator(robot, cfg, "distance_x") as ev:
+    def paths(damage: str, runs: np.ndarray) -> np.ndarray:
+      t = ev.simulate(dmg.stack([dmg.scenario(robot, dmg.parse(damage, robot))]), runs[None])
+      return np.asarray(t.xy[0], np.float64) - np.asarray(t.start_xy[0], np.float64)[:, None, :]  # (R, samples, 2)
+    for name, runs in zip(names, genomes):
+      (fault,) = dmg.parse(name, robot).faults
+      own = paths(name, runs)
+      for degrees in (90, 180):
+        turn = robot.turn(degrees)
+        image = f"lost:{turn.joints[fault.joint - 1] + 1}"
+        moved = np.stack([ctl.move_legs(g, turn.feet, turn.joints, cfg.controller) for g in runs])
+        gap = np.abs(paths(image, moved) - own @ turn.matrix.T).max(axis=-1)  # (R, samples)
+        parted = [(r, float((np.argmax(g > PART_M) + 1) * seconds_per_sample)) for r, g in enumerate(gap)
+                  if (g > PART_M).any()]
+        rows.append({"folder": str(folder), "damage": name, "image": image, "degrees": degrees,
+                     "max_gap_m": float(gap.max()), "runs": len(runs),
+                     "parted": [{"run": r, "after_s": s} for r, s in parted]})
+  return rows
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  ap.add_argument("folders", nargs="+")
+  ap.add_argument("--json", default=None)
+  args = ap.parse_args(argv)
+  robot = load_robot()
+  rows = [r for f in args.folders for r in measure(robot, pathlib.Path(f))]
+  print("| folder | damage | turned | image | largest gap (m) | runs parted by > 1 mm (after s) |")
+  print("| --- | --- | --- | --- | --- | --- |")
+  for r in rows:
+    parted = ", ".join(f"run {p['run']} ({p['after_s']:.1f} s)" for p in r["parted"]) or "none"
+    print(f"| {r['folder']} | {r['damage']} | {r['degrees']} deg | {r['image']} | {r['max_gap_m']:.2e} | "
+          f"{len(r['parted'])} of {r['runs']}: {parted} |")
+  total = sum(r["runs"] for r in rows)
+  print(f"{total - sum(len(r['parted']) for r in rows)} of {total} turned episodes within {PART_M} m of the turned path")
+  if args.json:
+    pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
