@@ -215,8 +215,11 @@ class Robot:
     joints = []
     for j in self.spec.joints:
       leg = where[self.foot_index(j.foot)]
-      (k,) = [k for k, o in enumerate(self.spec.joints) if o.foot == self.spec.feet[leg].site
-              and o.segment == j.segment]
+      there = [k for k, o in enumerate(self.spec.joints) if o.foot == self.spec.feet[leg].site
+               and o.segment == j.segment]
+      if len(there) != 1:
+        raise RobotError(f"turned {degrees} deg, joint {j.name} lands on {len(there)} {j.segment} joints")
+      k = there[0]
       axis, other = (d.xaxis[m.joint(n).id] for n in (j.name, self.spec.joints[k].name))
       if np.abs(matrix @ axis[:2] - other[:2]).max() > 1e-6 or abs(axis[2] - other[2]) > 1e-6:
         raise RobotError(f"turned {degrees} deg, joint {j.name}'s axis is not {self.spec.joints[k].name}'s")
