@@ -118,7 +118,8 @@ class RobotSpec:
 
 
 class Turn(NamedTuple):
-  """Where a turn about Z carries the robot onto itself (:meth:`Robot.turn`).
+  """Where a turn about Z, or a mirror and a turn, carries the robot onto itself
+  (:meth:`Robot.turn`).
 
   Attributes:
     feet: (F,) foot i lands where foot ``feet[i]`` was.
@@ -193,36 +194,39 @@ class Robot:
   def foot_index(self, site: str) -> int:
     return [f.site for f in self.spec.feet].index(site)
 
-  def turn(self, degrees: float) -> Turn:
-    """The turn by ``degrees`` about the torso's vertical axis, at rest, as a relabelling of
-    feet and joints: every foot lands on a foot and every hinge on the hinge of the same
-    segment there, about the same axis, or RobotError says which does not. On a robot that
-    is its own image, a controller relabelled so (:func:`controller.move_legs`) walks the
-    turned path."""
+  def turn(self, degrees: float, mirror: bool = False) -> Turn:
+    """The turn by ``degrees`` about the torso's vertical axis (after a mirror across its
+    XZ plane, y -> -y, with ``mirror``), at rest, as a relabelling of feet and joints: every
+    foot lands on a foot and every hinge on the hinge of the same segment there, about the
+    same axis, or RobotError says which does not. On a robot that is its own image, a
+    controller relabelled so (:func:`controller.move_legs`) walks the turned path."""
     m = self.mj_model
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     a = np.radians(degrees)
-    matrix = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    matrix = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ np.diag([1.0, -1.0 if mirror else 1.0])
+    what = f"turned {degrees} deg{' after a mirror' if mirror else ''}"
     centre = d.xpos[m.body(self.spec.torso).id][:2]
     feet = d.site_xpos[self.foot_sites][:, :2] - centre
     where = []
     for i, foot in enumerate(feet @ matrix.T):
       hit = np.flatnonzero(np.linalg.norm(feet - foot, axis=1) < 1e-6)
       if len(hit) != 1:
-        raise RobotError(f"turned {degrees} deg, foot {self.spec.feet[i].site} lands on no foot")
+        raise RobotError(f"{what}, foot {self.spec.feet[i].site} lands on no foot")
       where.append(int(hit[0]))
+    # A hinge axis turns as an axial vector: a mirror turns it and flips it.
+    axial = np.linalg.det(matrix) * np.block([[matrix, np.zeros((2, 1))], [np.zeros((1, 2)), np.ones((1, 1))]])
     joints = []
     for j in self.spec.joints:
       leg = where[self.foot_index(j.foot)]
       there = [k for k, o in enumerate(self.spec.joints) if o.foot == self.spec.feet[leg].site
                and o.segment == j.segment]
       if len(there) != 1:
-        raise RobotError(f"turned {degrees} deg, joint {j.name} lands on {len(there)} {j.segment} joints")
+        raise RobotError(f"{what}, joint {j.name} lands on {len(there)} {j.segment} joints")
       k = there[0]
       axis, other = (d.xaxis[m.joint(n).id] for n in (j.name, self.spec.joints[k].name))
-      if np.abs(matrix @ axis[:2] - other[:2]).max() > 1e-6 or abs(axis[2] - other[2]) > 1e-6:
-        raise RobotError(f"turned {degrees} deg, joint {j.name}'s axis is not {self.spec.joints[k].name}'s")
+      if np.abs(axial @ axis - other).max() > 1e-6:
+        raise RobotError(f"{what}, joint {j.name}'s axis is not {self.spec.joints[k].name}'s")
       joints.append(k)
     return Turn(tuple(where), tuple(joints), matrix)
 

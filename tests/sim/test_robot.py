@@ -69,12 +69,13 @@ def test_the_default_robot_has_one_leg_out_of_each_face_swinging_across_it(robot
 
 
 def test_the_default_robot_has_no_front_or_back(robot):
-  """Turned 90 or 180 deg about Z the default robot is itself ("the robot don't have front,
-  back, right and left", the paper says): a controller with its legs relabelled by the
-  turn, on the body missing the turned leg, walks the turned path in C MuJoCo. So losing a
-  front leg and walking +X is losing the opposite rear leg and walking -X, and Table 2's
-  front/rear difference is how far a three-legged body walks with its gap ahead against
-  behind. The corner robot (every hinge about Y) is no turn's image."""
+  """Turned 90 or 180 deg about Z, or mirrored left to right, the default robot is itself
+  ("the robot don't have front, back, right and left", the paper says): a controller with
+  its legs relabelled so, on the body missing the relabelled leg, walks the turned path in
+  C MuJoCo. So losing a front leg and walking +X is losing the opposite rear leg and walking
+  -X, Table 2's front/rear difference is how far a three-legged body walks with its gap
+  ahead against behind, and its left and right losses are one problem each. The corner
+  robot (every hinge about Y) is its own mirror image and no turn's."""
   from mjx_recover.config import Config
   from mjx_recover.sim import mujoco_backend as mb
   from mjx_recover.sim.episode import EpisodeConfig, Layout
@@ -82,31 +83,33 @@ def test_the_default_robot_has_no_front_or_back(robot):
   # Feet in the description's order: front-left +45 deg, front-right -45, rear-right -135, rear-left +135.
   assert robot.turn(90).feet == (3, 0, 1, 2) and robot.turn(180).feet == (2, 3, 0, 1)
   assert robot.turn(90).joints == (3, 0, 1, 2, 7, 4, 5, 6)
+  assert robot.turn(0, mirror=True).joints == (1, 0, 3, 2, 5, 4, 7, 6)
   corner = load_robot(CORNER_XML)
   for degrees in (90, 180):
     with pytest.raises(RobotError, match=f"turned {degrees} deg"):
       corner.turn(degrees)
   cfg = Config()
-  layout, episode = Layout.of(robot), EpisodeConfig(seconds=2.0)
+  episode = EpisodeConfig(seconds=2.0)
 
-  def path(damage: str, genome: np.ndarray) -> np.ndarray:
-    sc = dmg.scenario(robot, dmg.parse(damage, robot))
-    model = mb.scenario_model(robot.mj_model, {k: np.asarray(v) for k, v in sc.fields.items()})
-    t = mb.rollout(model, genome, layout=layout, controller=cfg.controller, episode=episode,
+  def path(body, damage: str, genome: np.ndarray) -> np.ndarray:
+    sc = dmg.scenario(body, dmg.parse(damage, body))
+    model = mb.scenario_model(body.mj_model, {k: np.asarray(v) for k, v in sc.fields.items()})
+    t = mb.rollout(model, genome, layout=Layout.of(body), controller=cfg.controller, episode=episode,
                    touch_mask=np.asarray(sc.touch_mask), qpos=np.asarray(sc.data0.qpos))
     return t.xy - t.start_xy
 
   genomes = np.random.default_rng(7).uniform(cfg.ga.init_low, cfg.ga.init_high, (2, 32))
-  for joint in (1, 5):  # a whole leg, a lower segment
-    for degrees in (90, 180):
-      turn = robot.turn(degrees)
-      image = f"lost:{turn.joints[joint - 1] + 1}"
-      for g in genomes:
-        own = path(f"lost:{joint}", g) @ turn.matrix.T
-        assert np.abs(own[-1]).max() > 0.02  # it walks
-        np.testing.assert_allclose(path(image, ctl.move_legs(g, turn.feet, turn.joints, cfg.controller)), own,
-                                   atol=1e-9)
-        assert np.abs(path(image, g) - own).max() > 0.01  # the relabelling is what matches
+  for body, images in ((robot, ((90, False), (180, False), (0, True))), (corner, ((0, True),))):
+    for joint in (1, 5):  # a whole leg, a lower segment
+      for degrees, mirror in images:
+        turn = body.turn(degrees, mirror)
+        image = f"lost:{turn.joints[joint - 1] + 1}"
+        for g in genomes:
+          own = path(body, f"lost:{joint}", g) @ turn.matrix.T
+          assert np.abs(own[-1]).max() > 0.02  # it walks
+          np.testing.assert_allclose(path(body, image, ctl.move_legs(g, turn.feet, turn.joints, cfg.controller)),
+                                     own, atol=1e-9)
+          assert np.abs(path(body, image, g) - own).max() > 0.01  # the relabelling is what matches
 
 
 def test_upper_joints_carry_the_whole_leg(robot):
