@@ -1,14 +1,15 @@
-"""Does a recovered controller, relabelled by a turn of the robot, walk the turned path on
-the body missing the turned leg, over whole episodes?
+"""Does a recovered controller, relabelled by a turn or a mirror of the robot, walk the
+turned path on the body missing the relabelled leg, over whole episodes?
 
     python benchmarks/symmetry.py DIR [DIR...] [--json OUT]
 
 Each DIR is a results folder of ``recover``/``table2`` (``recovery.npz``) on the default
 robot. Every run's controller is simulated in C MuJoCo (float64) on its own damaged body
-and, relabelled by the turns of 90 and 180 deg about Z (:meth:`Robot.turn`,
-:func:`controller.move_legs`), on the body missing the turned leg. Prints, per damage and
-turn, the largest gap between the turned path and the image's (m) and the runs whose paths
-part by more than 1 mm, with the first second at which they do.
+and, relabelled by the turns of 90 and 180 deg about Z and by the left-right mirror
+(:meth:`Robot.turn`, :func:`controller.move_legs`), on the body missing the relabelled leg.
+Prints, per damage and image, the largest gap between the turned path and the image's (m),
+the runs whose paths part by more than 1 mm, with the first second at which they do, and
+the image's distance along +X beside the run's own (the mirror keeps it).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 PART_M = 1e-3
+IMAGES = ((90, False), (180, False), (0, True))  # (degrees, mirror)
 
 
 def measure(robot, folder: pathlib.Path) -> list[dict]:
@@ -44,16 +46,17 @@ def measure(robot, folder: pathlib.Path) -> list[dict]:
     for name, runs in zip(names, genomes):
       (fault,) = dmg.parse(name, robot).faults
       own = paths(name, runs)
-      for degrees in (90, 180):
-        turn = robot.turn(degrees)
+      for degrees, mirror in IMAGES:
+        turn = robot.turn(degrees, mirror)
         image = f"lost:{turn.joints[fault.joint - 1] + 1}"
-        moved = np.stack([ctl.move_legs(g, turn.feet, turn.joints, cfg.controller) for g in runs])
-        gap = np.abs(paths(image, moved) - own @ turn.matrix.T).max(axis=-1)  # (R, samples)
+        moved = paths(image, np.stack([ctl.move_legs(g, turn.feet, turn.joints, cfg.controller) for g in runs]))
+        gap = np.abs(moved - own @ turn.matrix.T).max(axis=-1)  # (R, samples)
         parted = [(r, float((np.argmax(g > PART_M) + 1) * seconds_per_sample)) for r, g in enumerate(gap)
                   if (g > PART_M).any()]
-        rows.append({"folder": str(folder), "damage": name, "image": image, "degrees": degrees,
+        rows.append({"folder": str(folder), "damage": name, "image": image, "degrees": degrees, "mirror": mirror,
                      "max_gap_m": float(gap.max()), "runs": len(runs),
-                     "parted": [{"run": r, "after_s": s} for r, s in parted]})
+                     "parted": [{"run": r, "after_s": s} for r, s in parted],
+                     "distance_x": own[:, -1, 0].tolist(), "image_distance_x": moved[:, -1, 0].tolist()})
   return rows
 
 
@@ -64,12 +67,15 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   robot = load_robot()
   rows = [r for f in args.folders for r in measure(robot, pathlib.Path(f))]
-  print("| folder | damage | turned | image | largest gap (m) | runs parted by > 1 mm (after s) |")
-  print("| --- | --- | --- | --- | --- | --- |")
+  print("| folder | damage | image of | image | largest gap (m) | runs parted by > 1 mm (after s) "
+        "| distance along +X, own / image's, mean of runs (m) |")
+  print("| --- | --- | --- | --- | --- | --- | --- |")
   for r in rows:
     parted = ", ".join(f"run {p['run']} ({p['after_s']:.1f} s)" for p in r["parted"]) or "none"
-    print(f"| {r['folder']} | {r['damage']} | {r['degrees']} deg | {r['image']} | {r['max_gap_m']:.2e} | "
-          f"{len(r['parted'])} of {r['runs']}: {parted} |")
+    how = "the mirror" if r["mirror"] else f"{r['degrees']} deg"
+    print(f"| {r['folder']} | {r['damage']} | {how} | {r['image']} | {r['max_gap_m']:.2e} | "
+          f"{len(r['parted'])} of {r['runs']}: {parted} | {np.mean(r['distance_x']):.3f} / "
+          f"{np.mean(r['image_distance_x']):.3f} |")
   total = sum(r["runs"] for r in rows)
   print(f"{total - sum(len(r['parted']) for r in rows)} of {total} turned episodes within {PART_M} m of the turned path")
   if args.json:
