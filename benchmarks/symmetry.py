@@ -4,8 +4,8 @@ turned path on the body missing the relabelled leg, over whole episodes?
     python benchmarks/symmetry.py DIR [DIR...] [--json OUT]
 
 Each DIR is a results folder of ``recover``/``table2`` (``recovery.npz``) or ``upper-bound``
-(``upper_bound.npz``) on the default robot. Every run's controller is simulated in C MuJoCo (float64) on its own damaged body
-and, relabelled by the turns of 90 and 180 deg about Z and by the left-right mirror
+(``upper_bound.npz``) on the default robot, read as ``robustness.py`` reads it. Every run's
+controller is simulated in C MuJoCo (float64) on its own damaged body and, relabelled by the turns of 90 and 180 deg about Z and by the left-right mirror
 (:meth:`Robot.turn`, :func:`controller.move_legs`), on the body missing the relabelled leg.
 Prints, per damage and image, the largest gap between the turned path and the image's (m),
 the runs whose paths part by more than 1 mm, with the first second at which they do, and
@@ -24,20 +24,18 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 from mjx_recover.config import Config  # noqa: E402
 from mjx_recover.evolution import evaluators  # noqa: E402
-from mjx_recover.experiments.upper_bound import CONTROLLER_FILES  # noqa: E402
 from mjx_recover.sim import controller as ctl  # noqa: E402
 from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.sim.robot import load_robot  # noqa: E402
+from robustness import folder_genomes  # noqa: E402  (this script's folder is on sys.path)
 
 PART_M = 1e-3
 IMAGES = ((90, False), (180, False), (0, True))  # (degrees, mirror)
 
 
 def measure(robot, folder: pathlib.Path) -> list[dict]:
-  summary = json.loads((folder / "summary.json").read_text())
+  summary, names, genomes = folder_genomes(folder)  # genomes (S, R, G)
   cfg = Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
-  with np.load(next(folder / f for f in CONTROLLER_FILES if (folder / f).is_file())) as a:
-    names, genomes = [str(d) for d in a["damages"]], np.asarray(a["genomes"])  # (S,), (S, R, G)
   seconds_per_sample = cfg.episode_seconds / cfg.episode.samples
   rows = []
   with evaluators.PoolEvaluator(robot, cfg, "distance_x") as ev:
