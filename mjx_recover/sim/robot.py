@@ -124,7 +124,7 @@ class Turn(NamedTuple):
   Attributes:
     feet: (F,) foot i lands where foot ``feet[i]`` was.
     joints: (J,) joint index j (0-based, paper order) lands where joint ``joints[j]`` was.
-    matrix: (2, 2) the turn of a horizontal displacement.
+    matrix: (2, 2) what the turn (and mirror) does to a horizontal displacement.
   """
 
   feet: tuple[int, ...]

@@ -98,7 +98,8 @@ def test_the_default_robot_has_no_front_or_back(robot):
                    touch_mask=np.asarray(sc.touch_mask), qpos=np.asarray(sc.data0.qpos))
     return t.xy - t.start_xy
 
-  genomes = np.random.default_rng(7).uniform(cfg.ga.init_low, cfg.ga.init_high, (2, 32))
+  genomes = np.random.default_rng(7).uniform(cfg.ga.init_low, cfg.ga.init_high,
+                                                (2, cfg.controller.genome_size))
   for body, images in ((robot, ((90, False), (180, False), (0, True))), (corner, ((0, True),))):
     for joint in (1, 5):  # a whole leg, a lower segment
       for degrees, mirror in images:
