@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 gaits repeat par closed (default: setup test bench).
+# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 gaits repeat closed (default: setup test bench).
 set -o pipefail
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 stages=${*:-setup test bench}
@@ -207,15 +207,6 @@ for k in ('compile_s', 'run_s', 'env_steps_per_s')}) for s in ('old', 'new')]" "
     gaup) # the paper's GA with --upright (table2_ga_upright)
           OUT=$out RECOVERY=ga TAG=_upright METHODS_FLAGS=--upright METHODS_S=${GAUP_S:-500} \
             bash benchmarks/gpu_warp.sh methods ;;
-    par) # stages at once on one GPU, each in its own process, JAX allocating as it goes (their
-         # walls then do not compare with a stage run alone): PAR lists them, '|' between, each
-         # "[NAME=VALUE ...] STAGE", e.g. PAR="reprec|REPREC_TAG=_upright REPREC_FLAGS=--upright reprec"
-         IFS='|' read -ra specs <<< "${PAR:?PAR names the stages}"
-         for k in "${!specs[@]}"; do
-           spec=${specs[$k]}; st=${spec##* }; vars=${spec% *}; [ "$vars" = "$spec" ] && vars=
-           OUT=$out XLA_PYTHON_CLIENT_PREALLOCATE=false bash -c "${vars:+export $vars;} exec bash benchmarks/gpu_warp.sh $st" > "$out/par$k.log" 2>&1 &
-         done
-         wait ;;
     closed) # the closed loop (--experiment closed-loop: detect and diagnose on the C MuJoCo plant, recover
             # in the self-model here, run the recoveries on the plant) at the paper's settings from the gait
             # in $INTACT, the plant CLOSED_MISMATCH (default 0.1) off its model, once per SEED:DAMAGE in
