@@ -38,8 +38,7 @@ def mirrored(src: pathlib.Path, out: pathlib.Path) -> int:
   archive, bins = rp.load(src / "repertoire.npz")
   genomes, fitness, descriptors = (np.asarray(a) for a in (archive.genomes, archive.fitness, archive.descriptors))
   filled = np.isfinite(fitness)
-  images = np.where(filled[:, None], 0.0, genomes)
-  images[filled] = np.stack([ctl.move_legs(g, turn.feet, turn.joints, cfg.controller) for g in genomes[filled]])
+  images = ctl.move_legs(genomes, turn.feet, turn.joints, cfg.controller)  # empty cells stay empty by their fitness
   moved = np.empty_like(descriptors)
   moved[:, list(turn.feet)] = descriptors  # foot i's duty factor is foot feet[i]'s in the image
   out.mkdir(parents=True, exist_ok=False)

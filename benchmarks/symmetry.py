@@ -48,7 +48,7 @@ def measure(robot, folder: pathlib.Path) -> list[dict]:
       for degrees, mirror in IMAGES:
         turn = robot.turn(degrees, mirror)
         image = f"lost:{turn.joints[fault.joint - 1] + 1}"
-        moved = paths(image, np.stack([ctl.move_legs(g, turn.feet, turn.joints, cfg.controller) for g in runs]))
+        moved = paths(image, ctl.move_legs(runs, turn.feet, turn.joints, cfg.controller))
         gap = np.abs(moved - own @ turn.matrix.T).max(axis=-1)  # (R, samples)
         parted = [(r, float((np.argmax(g > PART_M) + 1) * seconds_per_sample)) for r, g in enumerate(gap)
                   if (g > PART_M).any()]

@@ -136,10 +136,12 @@ def move_legs(genome: np.ndarray, feet: Sequence[int], joints: Sequence[int], cf
   """The single-layer controller relabelled: foot i's touch input becomes foot
   ``feet[i]``'s and joint j's motor joint ``joints[j]``'s (a bias or oscillator input keeps
   its row); with :meth:`Robot.turn`'s labels, the same controller on the turned body.
-  (G,) -> (G,)."""
+  (..., G) -> (..., G)."""
   if cfg.hidden or len(feet) != cfg.num_inputs or len(joints) != cfg.num_outputs:
     raise ValueError(f"move_legs needs one touch input a foot, one motor a joint and no hidden layer, got {cfg}")
-  (w,) = decode(np.asarray(genome), cfg)
+  genome = np.asarray(genome)
+  w = genome.reshape(genome.shape[:-1] + (cfg.network_inputs, cfg.num_outputs))
+  rows = np.array([*feet, *range(len(feet), cfg.network_inputs)])
   out = np.empty_like(w)
-  out[np.ix_([*feet, *range(len(feet), cfg.network_inputs)], list(joints))] = w
-  return out.reshape(-1)
+  out[..., rows[:, None], np.array(joints)[None, :]] = w
+  return out.reshape(genome.shape)

@@ -105,11 +105,11 @@ def test_the_default_robot_has_no_front_or_back(robot):
       for degrees, mirror in images:
         turn = body.turn(degrees, mirror)
         image = f"lost:{turn.joints[joint - 1] + 1}"
-        for g in genomes:
+        moved = ctl.move_legs(genomes, turn.feet, turn.joints, cfg.controller)  # the whole batch at once
+        for g, m in zip(genomes, moved):
           own = path(body, f"lost:{joint}", g) @ turn.matrix.T
           assert np.abs(own[-1]).max() > 0.02  # it walks
-          np.testing.assert_allclose(path(body, image, ctl.move_legs(g, turn.feet, turn.joints, cfg.controller)),
-                                     own, atol=1e-9)
+          np.testing.assert_allclose(path(body, image, m), own, atol=1e-9)
           assert np.abs(path(body, image, g) - own).max() > 0.01  # the relabelling is what matches
 
 
