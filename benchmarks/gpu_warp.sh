@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 gaits repeat closed (default: setup test bench).
+# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup warm test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup upper2 gaits repeat closed (default: setup test bench).
 set -o pipefail
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 stages=${*:-setup test bench}
@@ -62,6 +62,10 @@ for stage in $stages; do
           for f in /tmp/paper/*.log /tmp/paper/*.txt; do echo "== $f"; tr '\r' '\n' < $f | grep -v "gen/s\]$\|it/s\]$" | tail -n 3; done
           (cd /tmp/paper && tar czf "$out/paper.tgz" --exclude=checkpoints --exclude=cache --exclude='*.gif' \
              $(ls -d */ 2>/dev/null) *.log *.txt *.tgz done 2>/dev/null); ls -la "$out" ;;
+    warm) # a tiny Table 2 of one joint (16 x 2, 2 runs), thrown away: the fresh machine's first runs (Warp's
+          # kernels, the compilation caches) paid before the stages whose walls are compared
+          timeout ${WARM_S:-240} python3 -m mjx_recover.run --experiment table2 --joints 1 --population 16 \
+            --generations 2 --recovery-runs 2 --backend mjx-warp $(gait) --out /tmp/warm 2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tail -3; rm -rf /tmp/warm ;;
     intact) timeout 560 python3 -m mjx_recover.run --experiment intact --backend mjx-warp ${XML:+--xml $XML} --out "$out/intact" \
               2>&1 | tr '\r' '\n' | grep -v "gen/s\]$" | tee "$out/intact.txt" | tail -8
             rm -rf "$out/intact/checkpoints" ;;
