@@ -42,7 +42,7 @@ def mirrored(src: pathlib.Path, out: pathlib.Path) -> int:
   moved = np.empty_like(descriptors)
   moved[:, list(turn.feet)] = descriptors  # foot i's duty factor is foot feet[i]'s in the image
   out.mkdir(parents=True, exist_ok=False)
-  rs.write_npz(out / "repertoire.npz", genomes=np.concatenate([genomes, images]).astype(genomes.dtype),
+  rs.write_npz(out / "repertoire.npz", genomes=np.concatenate([genomes, images]),
                fitness=np.concatenate([fitness, fitness]), descriptors=np.concatenate([descriptors, moved]),
                coverage=np.zeros(1), best=np.zeros(1), bins=np.int32(bins))
   for name in ("summary.json", "run.json"):
@@ -54,5 +54,8 @@ def mirrored(src: pathlib.Path, out: pathlib.Path) -> int:
 if __name__ == "__main__":
   if len(sys.argv) != 3:
     sys.exit(__doc__.split("\n\n")[1])
-  n = mirrored(pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]))
+  try:
+    n = mirrored(pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]))
+  except (OSError, ValueError) as e:  # a missing SRC, an OUT that exists, a robot that is not its own image
+    sys.exit(f"error: {e}")
   print(f"wrote {sys.argv[2]}/repertoire.npz: {n} elites (the source's and their mirror images)")
