@@ -102,13 +102,14 @@ def test_the_default_robot_has_no_front_or_back(robot):
                                                 (2, cfg.controller.genome_size))
   for body, images in ((robot, ((90, False), (180, False), (0, True))), (corner, ((0, True),))):
     for joint in (1, 5):  # a whole leg, a lower segment
+      paths = [path(body, f"lost:{joint}", g) for g in genomes]  # each genome's own path, once
+      assert all(np.abs(p[-1]).max() > 0.02 for p in paths)  # they walk
       for degrees, mirror in images:
         turn = body.turn(degrees, mirror)
         image = f"lost:{turn.joints[joint - 1] + 1}"
         moved = ctl.move_legs(genomes, turn.feet, turn.joints, cfg.controller)  # the whole batch at once
-        for g, m in zip(genomes, moved):
-          own = path(body, f"lost:{joint}", g) @ turn.matrix.T
-          assert np.abs(own[-1]).max() > 0.02  # it walks
+        for g, m, p in zip(genomes, moved, paths):
+          own = p @ turn.matrix.T
           np.testing.assert_allclose(path(body, image, m), own, atol=1e-9)
           assert np.abs(path(body, image, g) - own).max() > 0.01  # the relabelling is what matches
 
