@@ -6,8 +6,10 @@
 
 Each ``--method NAME=FILE,...`` names a method and the runs that measured it: results
 folders' ``summary.json`` (``table2`` rows; a ``recover`` run has one) or
-``benchmarks/recovery_methods.py`` JSON files (``rows``), on the same intact gait. The
-first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
+``benchmarks/recovery_methods.py`` JSON files (``rows``), on the same intact gait. Its files
+may split the joints (a CPU study of one joint a file: their wall times add up) or repeat
+them (the same search in another device lease: a joint's runs are pooled, and the wall is
+the files' mean). The first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
 the joints every method covers, of those with no run ended upside down when there is one
 (a gait on its back is not a recovery). ``--bound`` files (``upper-bound`` summaries, or
 ``recovery_methods.py --fitness distance_x`` JSON) give each body's bound: the farthest
@@ -58,6 +60,21 @@ def _runs(path: str) -> tuple[float, dict]:
   return intact, out
 
 
+def _pool(a: dict, b: dict) -> dict:
+  """One damage's runs from two files of a method (the same search repeated, e.g. in another
+  device lease): runs pooled, the upright share weighted by runs, the wall times kept apart."""
+  if a["evaluations"] != b["evaluations"]:
+    raise SystemExit(f"error: {a['file']} and {b['file']} searched with other evaluations per run "
+                     f"({a['evaluations']:,} and {b['evaluations']:,}); pool only repeats of one search")
+  na, nb = a["runs"].size, b["runs"].size
+  upright = None if None in (a["upright"], b["upright"]) else (na * a["upright"] + nb * b["upright"]) / (na + nb)
+  flipped = None if None in (a["upside_down"], b["upside_down"]) else a["upside_down"] + b["upside_down"]
+  return {**a, "runs": np.concatenate([a["runs"], b["runs"]]), "farthest": max(a["farthest"], b["farthest"]),
+          "upright": upright, "upside_down": flipped, "file": a["file"] + "," + b["file"],
+          "wall_s": None if None in (a["wall_s"], b["wall_s"]) else (a["wall_s"] if isinstance(a["wall_s"], list)
+                                                                    else [a["wall_s"]]) + [b["wall_s"]]}
+
+
 def _collect(specs: list[str]) -> tuple[list[str], dict, float]:
   """Methods in order, {method: {damage: row}}, and the intact distance they share."""
   names, table, intacts = [], {}, set()
@@ -70,10 +87,23 @@ def _collect(specs: list[str]) -> tuple[list[str], dict, float]:
     for path in files.split(","):
       intact, rows = _runs(path)
       intacts.add(round(intact, 6))
-      table[name].update(rows)
+      for d, row in rows.items():
+        table[name][d] = _pool(table[name][d], row) if d in table[name] else row
   if len(intacts) > 1:
     raise SystemExit(f"error: the runs were made on different intact gaits ({sorted(intacts)} m)")
   return names, table, intacts.pop()
+
+
+def _wall_text(walls) -> str:
+  """A method's wall time: the sum over files that split the joints; pooled repeats of the
+  whole table (a list a pool) give their mean and range."""
+  pooled = [w for w in walls if isinstance(w, list)]
+  if not pooled:
+    return f"{sum(walls):,.0f}"
+  if len(pooled) > 1 or len(walls) > 1:
+    return "-"  # repeats that do not each cover every joint: no one table's wall
+  w = pooled[0]
+  return f"{np.mean(w):,.0f} (mean of {len(w)}: {min(w):,.0f}-{max(w):,.0f})"
 
 
 def main(argv=None) -> int:
@@ -130,8 +160,8 @@ def main(argv=None) -> int:
       e = r["methods"][m]
       up = "" if e["upright_fraction"] is None else f" ({100 * e['upright_fraction']:.0f} % / {e['upside_down_runs']} of {e['runs']})"
       cells.append(f"{100 * e['ratio_mean']:.1f} +- {100 * e['ratio_std']:.1f} %{up}")
-    walls = {e["file"]: e["wall_s"] for e in (r["methods"][m] for r in rows)}  # one wall time a file
-    wall = "-" if None in walls.values() else f"{sum(walls.values()):,.0f}"
+    walls = {e["file"]: e["wall_s"] for e in (r["methods"][m] for r in rows)}  # one wall time a file (or pool)
+    wall = "-" if None in walls.values() else _wall_text(walls.values())
     evaluations = sorted({r["methods"][m]["evaluations_per_run"] for r in rows})
     ranking = sorted({r["methods"][m]["ranking_rollouts"] for r in rows} - {None}, key=str)
     shared = (" + the ranking (" + ", ".join("uncounted" if k == "?" else f"{k:,}" for k in ranking)
