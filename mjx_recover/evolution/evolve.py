@@ -82,6 +82,7 @@ class EvolveResult(NamedTuple):
   run_s: float
   env_steps: int
   resumed_from: int = 0  # generation restored from a checkpoint (0: none)
+  final: Optional[dict] = None  # MAP-Elites' final choice (search.reselect): final_genomes, final_distance_x
 
 
 def _snapshot(generation, states, f0, history, env_steps, baseline, generations):

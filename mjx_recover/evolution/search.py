@@ -61,12 +61,15 @@ def seed_slots(cfg: Config) -> int:
 
 
 def reselect(ev, finals: dmg.Scenario, archive: rp.Archive, count: int,
-             upright: bool = False) -> tuple[np.ndarray, int]:
+             upright: bool = False) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
   """(S, R, G): of each archive's ``count`` best elites (``archive`` (S, R, C, ...)), the
   one with the best mean performance (distance along +X, ``upright`` as the search's)
   over the scenarios ``finals`` (S x starts, damage-major), all simulated in one call; an
   elite that leaves the finite state is worth -inf there, an empty cell is never kept.
-  Also returns how many rollouts that call simulated."""
+  Also returns how many rollouts that call simulated, and what the choice was made from:
+  the candidates (S, R, k, G), best by the search's fitness first, and each one's
+  performance from every start (S, R, k, starts), the body's own start first (-inf
+  throughout for an empty cell)."""
   fitness, stored = np.asarray(archive.fitness), np.asarray(archive.genomes)
   s, r, c = fitness.shape
   k = min(count, c)
@@ -75,10 +78,10 @@ def reselect(ev, finals: dmg.Scenario, archive: rp.Archive, count: int,
   starts = jax.tree.leaves(finals)[0].shape[0] // s
   traj = ev.simulate(finals, np.repeat(candidates.reshape(s, r * k, -1), starts, axis=0))
   distance = np.where(traj.finite, episode.distance_x(traj, upright), -np.inf)
-  mean = distance.reshape(s, starts, r, k).mean(1)
-  mean = np.where(np.isfinite(np.take_along_axis(fitness, top, -1)), mean, -np.inf)
-  picked = np.take_along_axis(candidates, np.argmax(mean, -1)[..., None, None], -2)[..., 0, :]
-  return picked, s * starts * r * k
+  per_start = np.moveaxis(distance.reshape(s, starts, r, k), 1, -1)  # (S, R, k, starts)
+  per_start = np.where(np.isfinite(np.take_along_axis(fitness, top, -1))[..., None], per_start, -np.inf)
+  picked = np.take_along_axis(candidates, np.argmax(per_start.mean(-1), -1)[..., None, None], -2)[..., 0, :]
+  return picked, s * starts * r * k, candidates, per_start.astype(np.float32)
 
 
 def search_evaluations(cfg: Config) -> int:
@@ -165,18 +168,19 @@ def map_elites_damaged(ev, scenarios: dmg.Scenario, keys: jax.Array, progress=No
   built = rp.build_many(ev.robot, cfg, cfg.repertoire, ev, scenarios, keys, starts=cfg.starts, progress=report,
                         check_stop=check_stop, checkpoints=checkpoints, seeds=seeds, upright=cfg.upright)
   fitness = built.archive.fitness  # (S, R, C)
-  t_final, final_steps = time.perf_counter(), 0
+  t_final, final_steps, final = time.perf_counter(), 0, None
   if finals is None:
     genomes = np.take_along_axis(built.archive.genomes, np.argmax(fitness, -1)[..., None, None], -2)[..., 0, :]
   else:
-    genomes, rollouts = reselect(ev, finals, built.archive, cfg.repertoire.final_elites, cfg.upright)
-    final_steps = rollouts * ev.physics_steps
+    genomes, rollouts, candidates, per_start = reselect(ev, finals, built.archive, cfg.repertoire.final_elites,
+                                                        cfg.upright)
+    final_steps, final = rollouts * ev.physics_steps, {"final_genomes": candidates, "final_distance_x": per_start}
   history = Stats(best=np.moveaxis(built.best, -1, 0), mean=np.moveaxis(built.coverage, -1, 0),
                   diverged=np.zeros(built.best.shape[-1:] + built.best.shape[:-1], np.int32))
   steps = (cfg.repertoire.iterations + 1) * per_iteration + final_steps
   return genomes, EvolveResult(states=None, initial_fitness=None, history=history, compile_s=0.0,
                                run_s=built.wall_s + time.perf_counter() - t_final, env_steps=steps,
-                               resumed_from=built.resumed_from)
+                               resumed_from=built.resumed_from, final=final)
 
 
 _STATE = ("mean", "sigma", "cov", "path_c", "path_s", "best", "best_fitness")

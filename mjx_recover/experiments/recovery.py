@@ -255,7 +255,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
                 unadapted_xy=rec.unadapted.xy, unadapted_start_xy=rec.unadapted.start_xy,
                 unadapted_touch=rec.unadapted.touch, damages=np.array([d.name for d in damages]),
                 **({"best_distance_x": rec.evolve.history.best} if cfg.recovery_method == "map-elites"
-                   else {"best_error": -rec.evolve.history.best}))
+                   else {"best_error": -rec.evolve.history.best}), **(rec.evolve.final or {}))
   _figures(ctx, robot, cfg, intact, rec, rows)
   if video and ctx.primary:
     videos.write(ctx, robot, cfg, intact, rec)

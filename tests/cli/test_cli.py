@@ -254,6 +254,25 @@ def test_recovery_by_map_elites_keeps_each_archives_farthest_elite(intact_run, r
   assert summary["recovery"]["method"] == "map-elites" and "MAP-Elites" in (out / "table2.md").read_text()
 
 
+def test_map_elites_keeps_what_its_final_choice_was_made_from(intact_run, tmp_path):
+  """--final-elites K --final-starts N: recovery.npz holds each archive's K candidates and
+  their distance from every start; each run's controller is the candidate with the best
+  mean, and its distance from the own start (the first) is the one Table 2 reports."""
+  out = tmp_path / "final"
+  assert cli.main(["--experiment", "recover", "--damage", "5", "--intact", str(intact_run), "--out", str(out),
+                   *TINY_ARGS, "--recovery", "map-elites", "--repertoire-batch", "8", "--repertoire-iterations", "1",
+                   "--repertoire-bins", "2", "--final-elites", "3", "--final-starts", "2", "--processes", "1"]) == 0
+  saved = np.load(out / "recovery.npz")
+  candidates, per_start = saved["final_genomes"], saved["final_distance_x"]
+  assert candidates.shape == (1, 2, 3, 32) and per_start.shape == (1, 2, 3, 2)  # S, R, K (, G or starts)
+  picked = np.take_along_axis(candidates, np.argmax(per_start.mean(-1), -1)[..., None, None], -2)[..., 0, :]
+  np.testing.assert_array_equal(saved["genomes"], picked)
+  (row,) = json.loads((out / "summary.json").read_text())["table2"]
+  own = np.take_along_axis(per_start[..., 0], np.argmax(per_start.mean(-1), -1)[..., None], -1)[0, :, 0]
+  np.testing.assert_allclose(row["run_distances_x"], own, atol=1e-4)
+  assert len({round(float(d), 4) for d in per_start[0, :, :, 1].ravel()}) > 1  # the second start is simulated
+
+
 def test_recovery_with_the_upright_term(intact_run, robot, tmp_path):
   """--upright reaches the GA: of the same controllers, those on a robot sliding on its back
   score worse with the term, those on the upright robot the same; the CLI stores the choice."""

@@ -136,7 +136,8 @@ class LuckyFromItsOwnStart(ByFirstWeight):
 def test_the_final_choice_keeps_the_elite_that_goes_far_from_every_start():
   """``reselect``: of each archive's best elites, the one farthest on average over the final
   starts, every body its own; the archive's best when it may look at one elite or one
-  start only; an empty cell never, whatever its genome."""
+  start only; an empty cell never, whatever its genome. What it chose from comes back:
+  the candidates best first and each one's distance from every start, the own start first."""
   from mjx_recover.evolution.search import reselect
   lucky, steady, empty = np.zeros((3, 32), np.float32)
   lucky[6], lucky[0], steady[0], empty[0] = 1.0, 0.1, 0.8, 9.0  # lucky: 2 m once, 0 m from the other starts
@@ -145,9 +146,14 @@ def test_the_final_choice_keeps_the_elite_that_goes_far_from_every_start():
   archive = rp.Archive(genomes, fitness, np.zeros((2, 1, 3, 4), np.float32))
   ev = LuckyFromItsOwnStart()
   for count, finals, want in ((3, np.arange(6), steady), (1, np.arange(6), lucky), (3, np.arange(2) * 3, lucky)):
-    picked, rollouts = reselect(ev, finals, archive, count)
+    picked, rollouts, candidates, per_start = reselect(ev, finals, archive, count)
     np.testing.assert_array_equal(picked, np.broadcast_to(want, (2, 1, 32)))
     assert rollouts == len(finals) * count  # every start of both bodies, for each of the elites looked at
+    np.testing.assert_array_equal(candidates, np.stack([[lucky, steady, empty][:count]] * 2)[:, None])
+    starts = len(finals) // 2
+    lucky_x = [2.0] + [0.0] * (starts - 1)  # 2 m from its own start only
+    want_x = np.array([lucky_x, [0.8] * starts, [-np.inf] * starts], np.float32)[:count]
+    np.testing.assert_allclose(per_start, np.broadcast_to(want_x, (2, 1, count, starts)), rtol=1e-6)
 
 
 def test_the_final_starts_are_each_bodys_own_and_then_perturbed_ones(robot, tiny_cfg):
