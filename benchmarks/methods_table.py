@@ -94,6 +94,15 @@ def _collect(specs: list[str]) -> tuple[list[str], dict, float]:
   return names, table, intacts.pop()
 
 
+def _interval(runs: list, resamples: int = 4000) -> list:
+  """A 95 % percentile bootstrap interval of the mean ratio over the joints: each joint's
+  runs resampled with replacement, within the joint (seeded: the same table, the same
+  interval)."""
+  rng = np.random.default_rng(0)
+  draws = np.mean([rng.choice(r, (resamples, r.size)).mean(-1) for r in runs], axis=0)
+  return [float(v) for v in np.percentile(draws, [2.5, 97.5])]
+
+
 def _wall_text(walls) -> str:
   """A method's wall time: the sum over files that split the joints; pooled repeats of the
   whole table (a list a pool) give their mean and range."""
@@ -140,6 +149,7 @@ def main(argv=None) -> int:
       beaten.append(d)
     rows.append(row)
   means = {m: float(np.mean([r["methods"][m]["ratio_mean"] for r in rows])) for m in methods}
+  intervals = {m: _interval([table[m][d]["runs"] / intact for d in damages]) for m in methods}
   flipped = {m: int(sum(r["methods"][m]["upside_down_runs"] or 0 for r in rows)) for m in methods}
   others = methods[1:] or methods
   best = max([m for m in others if not flipped[m]] or others, key=means.get)
@@ -148,10 +158,10 @@ def main(argv=None) -> int:
             "beyond": {"method": best, "mean_ratio": means[best],
                        "min_ratio": float(min(r["methods"][best]["ratio_mean"] for r in rows)),
                        "upside_down_runs": flipped[best]},
-            "mean_ratio": means, "bound_beaten": beaten}
+            "mean_ratio": means, "mean_ratio_ci95": intervals, "bound_beaten": beaten}
   lines = [f"Recovery methods at {args.budget} ({args.where}); intact gait {intact:.3f} m; ratio = mean "
            "recovered distance along +X over the intact gait's, +- std over runs; upright share / runs "
-           "ended upside down.", "",
+           "ended upside down; the mean's 95 % bootstrap interval over runs in brackets.", "",
            "| method | " + " | ".join(damages) + " | mean | evaluations per run | wall (s) |",
            "| --- |" + " --- |" * (len(damages) + 3)]
   for m in methods:
@@ -166,7 +176,8 @@ def main(argv=None) -> int:
     ranking = sorted({r["methods"][m]["ranking_rollouts"] for r in rows} - {None}, key=str)
     shared = (" + the ranking (" + ", ".join("uncounted" if k == "?" else f"{k:,}" for k in ranking)
               + " rollouts a joint, shared by its runs)") if ranking else ""
-    lines.append(f"| {m} | " + " | ".join(cells) + f" | {100 * means[m]:.1f} % | "
+    lo, hi = intervals[m]
+    lines.append(f"| {m} | " + " | ".join(cells) + f" | {100 * means[m]:.1f} % ({100 * lo:.1f}-{100 * hi:.1f}) | "
                  + ", ".join(f"{e:,}" for e in evaluations) + shared + f" | {wall} |")
   lines.append("| best run of any search | " + " | ".join(f"{100 * r['best_found_ratio']:.1f} %" for r in rows)
                + " | | | |")
