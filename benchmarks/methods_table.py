@@ -9,7 +9,8 @@ folders' ``summary.json`` (``table2`` rows; a ``recover`` run has one) or
 ``benchmarks/recovery_methods.py`` JSON files (``rows``), on the same intact gait. Its files
 may split the joints (a CPU study of one joint a file: their wall times add up) or repeat
 them (the same search in another device lease: a joint's runs are pooled, and the wall is
-the files' mean). The first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
+the files' mean). Each method's mean over the joints comes with a 95 % bootstrap interval
+over its runs. The first method is the reproduction; ``beyond`` is the best of the others by mean ratio over
 the joints every method covers, of those with no run ended upside down when there is one
 (a gait on its back is not a recovery). ``--bound`` files (``upper-bound`` summaries, or
 ``recovery_methods.py --fitness distance_x`` JSON) give each body's bound: the farthest
