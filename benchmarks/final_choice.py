@@ -5,7 +5,8 @@
 DIR is a ``recover``/``table2`` folder made with ``--recovery map-elites --final-elites K
 --final-starts N``: its ``recovery.npz`` holds each archive's K best elites
 (``final_genomes``) and their distance from the body's own start and N - 1 perturbed ones
-(``final_distance_x``). Per damage, as ratios over the folder's intact gait (mean over
+(``final_distance_x``; with ``--upright`` the distance as the search scored it, until the
+torso first turns over, less 100 m if it does). Per damage, as ratios over the folder's intact gait (mean over
 runs), three ways to choose among the K:
 
 * ``archive best``: the elite the search ranked first (its fitness, from the own start);
