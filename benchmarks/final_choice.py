@@ -14,8 +14,9 @@ runs), three ways to choose among the K:
   simulation from the own start, what a table read from the exact start rewards;
 * ``the choice``: the candidate farthest on average over the N starts (what the run kept).
 
-Each is shown from the own start and on average over the N starts; ``rank correlation`` is
-Spearman's between the K candidates' own-start distance and their mean (mean over runs).
+Each is shown from the own start and on average over the N starts, and with ``--upright``
+how many of its runs x N episodes turned over; ``rank correlation`` is Spearman's between
+the K candidates' own-start distance and their mean (mean over runs).
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ import pathlib
 import sys
 
 import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from mjx_recover.sim.episode import TURNED_OVER_M  # noqa: E402
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -39,7 +43,8 @@ def choices(folder: pathlib.Path) -> dict:
       raise SystemExit(f"error: {folder} has no final choice (made without --final-elites/--final-starts, "
                        "or before recovery.npz kept it)")
     per_start, damages = z["final_distance_x"], [str(d) for d in z["damages"]]  # (S, R, K, N)
-  intact = json.loads((folder / "summary.json").read_text())["intact"]["distance_x"]
+  summary = json.loads((folder / "summary.json").read_text())
+  intact, upright = summary["intact"]["distance_x"], summary["config"].get("upright", False)
   own, mean = per_start[..., 0], per_start.mean(-1)  # (S, R, K)
   filled = np.isfinite(mean)
   picks = {"archive best": np.zeros(own.shape[:2], int),
@@ -50,7 +55,10 @@ def choices(folder: pathlib.Path) -> dict:
     row = {}
     for way, k in picks.items():
       at = lambda a: np.take_along_axis(a[i], k[i][:, None], -1)[:, 0] / intact  # noqa: E731
-      row[way] = {"own_start": float(at(own).mean()), "mean_over_starts": float(at(mean).mean())}
+      chosen = np.take_along_axis(per_start[i], k[i][:, None, None], 1)[:, 0]  # (R, N)
+      row[way] = {"own_start": float(at(own).mean()), "mean_over_starts": float(at(mean).mean()),
+                  "turned_over": int((chosen < -TURNED_OVER_M / 2).sum()) if upright else None,
+                  "episodes": int(chosen.size)}
     rho = [np.corrcoef(_ranks(own[i, r][filled[i, r]]), _ranks(mean[i, r][filled[i, r]]))[0, 1]
            for r in range(own.shape[1]) if filled[i, r].sum() > 2]
     row["rank_correlation"] = float(np.mean(rho)) if rho else None
@@ -76,6 +84,7 @@ def main(argv=None) -> int:
   for folder, rows in result.items():
     for d, row in rows.items():
       cells = [f"{100 * row[w]['own_start']:.1f} / {100 * row[w]['mean_over_starts']:.1f} %"
+               + ("" if row[w]["turned_over"] is None else f" ({row[w]['turned_over']} of {row[w]['episodes']} over)")
                for w in ("archive best", "farthest from the own start", "the choice")]
       rho = "-" if row["rank_correlation"] is None else f"{row['rank_correlation']:.2f}"
       print(f"| {pathlib.Path(folder).name} | {d} | " + " | ".join(cells) + f" | {rho} |")
