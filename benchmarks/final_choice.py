@@ -17,6 +17,14 @@ runs), three ways to choose among the K:
 Each is shown from the own start and on average over the N starts, and with ``--upright``
 how many of its runs x N episodes turned over; ``rank correlation`` is Spearman's between
 the K candidates' own-start distance and their mean (mean over runs).
+
+``--grid S`` then replays every candidate in C MuJoCo (float64) from the own start and from
+S starts no search saw (``fresh_poses``, as ``benchmarks/robustness.py``), and gives, for
+every smaller choice k <= K, n <= N that the run could have made (the best of its k first
+candidates by the mean over its n first final starts: exactly what ``--final-elites k
+--final-starts n`` keeps from the same archive, the final starts being drawn in sequence),
+the replayed distance from the own start (Table 2's number) and from the unseen starts,
+and how many of those episodes end upside down; mean and lowest over the damages.
 """
 
 from __future__ import annotations
@@ -29,7 +37,12 @@ import sys
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from mjx_recover.config import Config  # noqa: E402
+from mjx_recover.evolution import evaluators  # noqa: E402
+from mjx_recover.evolution.starts import fresh_poses  # noqa: E402
+from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.sim.episode import TURNED_OVER_M  # noqa: E402
+from mjx_recover.sim.robot import load_robot  # noqa: E402
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -67,27 +80,73 @@ def choices(folder: pathlib.Path) -> dict:
   return out
 
 
+def grid(folder: pathlib.Path, starts: int) -> dict:
+  """Every (k, n) choice of one folder replayed from the own start and ``starts`` unseen
+  ones: {"k,n": {"own_start", "unseen_starts" (ratios, mean over damages and runs),
+  "lowest_own_start", "lowest_unseen_starts" (the lowest damage's), "upside_down_unseen"}}."""
+  summary = json.loads((folder / "summary.json").read_text())
+  cfg = Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
+  robot, intact = load_robot(cfg.xml), summary["intact"]["distance_x"]
+  with np.load(folder / "recovery.npz") as z:
+    candidates, per_start, names = z["final_genomes"], z["final_distance_x"], [str(d) for d in z["damages"]]
+  s, r, k_max, n_max = per_start.shape
+  poses = fresh_poses(robot, starts, seed=cfg.seed)
+  own, unseen, over = (np.zeros((s, r, k_max)) for _ in range(3))
+  with evaluators.PoolEvaluator(robot, cfg, "distance_x") as ev:
+    for i, name in enumerate(names):
+      damage = dmg.parse(name, robot)
+      sc = dmg.stack([dmg.scenario(robot, damage)] + [dmg.scenario(robot, damage, qpos=q) for q in poses])
+      flat = candidates[i].reshape(r * k_max, -1)
+      traj = ev.simulate(sc, np.broadcast_to(flat, (starts + 1,) + flat.shape))
+      d = np.asarray(traj.displacement[..., 0]).reshape(starts + 1, r, k_max)
+      flipped = np.asarray(traj.upside_down).reshape(starts + 1, r, k_max)
+      own[i], unseen[i], over[i] = d[0], d[1:].mean(0), flipped[1:].sum(0)
+  out = {}
+  for k in [v for v in (1, 2, 4, 8, 16, 32, 64) if v < k_max] + [k_max]:
+    for n in [v for v in (1, 2, 4, 8, 16) if v < n_max] + [n_max]:
+      pick = np.argmax(per_start[:, :, :k, :n].mean(-1), -1)[..., None]  # (S, R, 1)
+      at = lambda a: np.take_along_axis(a, pick, -1)[..., 0]  # noqa: E731  (S, R)
+      by_damage_own, by_damage_unseen = at(own).mean(1) / intact, at(unseen).mean(1) / intact
+      out[f"{k},{n}"] = {"own_start": float(by_damage_own.mean()), "unseen_starts": float(by_damage_unseen.mean()),
+                         "lowest_own_start": float(by_damage_own.min()),
+                         "lowest_unseen_starts": float(by_damage_unseen.min()),
+                         "upside_down_unseen": int(at(over).sum()), "episodes_unseen": s * r * starts}
+  return out
+
+
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   ap.add_argument("folders", nargs="+", type=pathlib.Path)
   ap.add_argument("--json", default=None)
+  ap.add_argument("--grid", type=int, default=0, metavar="S",
+                  help="replay every smaller choice from the own start and S unseen starts (C MuJoCo)")
   args = ap.parse_args(argv)
   result = {}
   for folder in args.folders:
     if not (folder / "recovery.npz").exists():
       print(f"error: {folder}: no recovery.npz (not a recover or table2 folder)", file=sys.stderr)
       return 2
-    result[str(folder)] = choices(folder)
+    result[str(folder)] = {"choices": choices(folder)}
   print("| folder | damage | archive best: own / mean | farthest from the own start: own / mean | "
         "the choice: own / mean | rank correlation |")
   print("| --- | --- | --- | --- | --- | --- |")
-  for folder, rows in result.items():
-    for d, row in rows.items():
+  for folder, part in result.items():
+    for d, row in part["choices"].items():
       cells = [f"{100 * row[w]['own_start']:.1f} / {100 * row[w]['mean_over_starts']:.1f} %"
                + ("" if row[w]["turned_over"] is None else f" ({row[w]['turned_over']} of {row[w]['episodes']} over)")
                for w in ("archive best", "farthest from the own start", "the choice")]
       rho = "-" if row["rank_correlation"] is None else f"{row['rank_correlation']:.2f}"
       print(f"| {pathlib.Path(folder).name} | {d} | " + " | ".join(cells) + f" | {rho} |")
+  if args.grid:
+    print("\n| folder | final elites, starts | own start: mean, lowest damage | unseen starts: mean, lowest "
+          "damage | unseen episodes upside down |")
+    print("| --- | --- | --- | --- | --- |")
+    for folder in args.folders:
+      cells = result[str(folder)]["grid"] = grid(folder, args.grid)
+      for kn, c in cells.items():
+        print(f"| {folder.name} | {kn.replace(',', ' x ')} | {100 * c['own_start']:.1f}, {100 * c['lowest_own_start']:.1f} % "
+              f"| {100 * c['unseen_starts']:.1f}, {100 * c['lowest_unseen_starts']:.1f} % "
+              f"| {c['upside_down_unseen']} of {c['episodes_unseen']} |")
   if args.json:
     with open(args.json, "w") as f:
       json.dump(result, f, indent=1)
