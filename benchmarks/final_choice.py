@@ -24,7 +24,7 @@ every smaller choice k <= K, n <= N that the run could have made (the best of it
 candidates by the mean over its n first final starts: exactly what ``--final-elites k
 --final-starts n`` keeps from the same archive, the final starts being drawn in sequence),
 the replayed distance from the own start (Table 2's number) and from the unseen starts,
-and how many of those episodes end upside down; mean and lowest over the damages.
+and how many episodes end upside down; mean and lowest over the damages.
 """
 
 from __future__ import annotations
@@ -83,7 +83,8 @@ def choices(folder: pathlib.Path) -> dict:
 def grid(folder: pathlib.Path, starts: int) -> dict:
   """Every (k, n) choice of one folder replayed from the own start and ``starts`` unseen
   ones: {"k,n": {"own_start", "unseen_starts" (ratios, mean over damages and runs),
-  "lowest_own_start", "lowest_unseen_starts" (the lowest damage's), "upside_down_unseen"}}."""
+  "lowest_own_start", "lowest_unseen_starts" (the lowest damage's), "upside_down_own" (of
+  "runs"), "upside_down_unseen" (of "episodes_unseen")}}."""
   summary = json.loads((folder / "summary.json").read_text())
   cfg = Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
   robot, intact = load_robot(cfg.xml), summary["intact"]["distance_x"]
@@ -91,7 +92,7 @@ def grid(folder: pathlib.Path, starts: int) -> dict:
     candidates, per_start, names = z["final_genomes"], z["final_distance_x"], [str(d) for d in z["damages"]]
   s, r, k_max, n_max = per_start.shape
   poses = fresh_poses(robot, starts, seed=cfg.seed)
-  own, unseen, over = (np.zeros((s, r, k_max)) for _ in range(3))
+  own, unseen, over, own_over = (np.zeros((s, r, k_max)) for _ in range(4))
   with evaluators.PoolEvaluator(robot, cfg, "distance_x") as ev:
     for i, name in enumerate(names):
       damage = dmg.parse(name, robot)
@@ -100,7 +101,7 @@ def grid(folder: pathlib.Path, starts: int) -> dict:
       traj = ev.simulate(sc, np.broadcast_to(flat, (starts + 1,) + flat.shape))
       d = np.asarray(traj.displacement[..., 0]).reshape(starts + 1, r, k_max)
       flipped = np.asarray(traj.upside_down).reshape(starts + 1, r, k_max)
-      own[i], unseen[i], over[i] = d[0], d[1:].mean(0), flipped[1:].sum(0)
+      own[i], unseen[i], over[i], own_over[i] = d[0], d[1:].mean(0), flipped[1:].sum(0), flipped[0]
   out = {}
   for k in [v for v in (1, 2, 4, 8, 16, 32, 64) if v < k_max] + [k_max]:
     for n in [v for v in (1, 2, 4, 8, 16) if v < n_max] + [n_max]:
@@ -110,6 +111,7 @@ def grid(folder: pathlib.Path, starts: int) -> dict:
       out[f"{k},{n}"] = {"own_start": float(by_damage_own.mean()), "unseen_starts": float(by_damage_unseen.mean()),
                          "lowest_own_start": float(by_damage_own.min()),
                          "lowest_unseen_starts": float(by_damage_unseen.min()),
+                         "upside_down_own": int(at(own_over).sum()), "runs": s * r,
                          "upside_down_unseen": int(at(over).sum()), "episodes_unseen": s * r * starts}
   return out
 
@@ -139,14 +141,14 @@ def main(argv=None) -> int:
       print(f"| {pathlib.Path(folder).name} | {d} | " + " | ".join(cells) + f" | {rho} |")
   if args.grid:
     print("\n| folder | final elites, starts | own start: mean, lowest damage | unseen starts: mean, lowest "
-          "damage | unseen episodes upside down |")
+          "damage | upside down: own start / unseen |")
     print("| --- | --- | --- | --- | --- |")
     for folder in args.folders:
       cells = result[str(folder)]["grid"] = grid(folder, args.grid)
       for kn, c in cells.items():
         print(f"| {folder.name} | {kn.replace(',', ' x ')} | {100 * c['own_start']:.1f}, {100 * c['lowest_own_start']:.1f} % "
               f"| {100 * c['unseen_starts']:.1f}, {100 * c['lowest_unseen_starts']:.1f} % "
-              f"| {c['upside_down_unseen']} of {c['episodes_unseen']} |")
+              f"| {c['upside_down_own']} of {c['runs']} / {c['upside_down_unseen']} of {c['episodes_unseen']} |")
   if args.json:
     with open(args.json, "w") as f:
       json.dump(result, f, indent=1)
