@@ -70,10 +70,11 @@ def _pool(a: dict, b: dict) -> dict:
   na, nb = a["runs"].size, b["runs"].size
   upright = None if None in (a["upright"], b["upright"]) else (na * a["upright"] + nb * b["upright"]) / (na + nb)
   flipped = None if None in (a["upside_down"], b["upside_down"]) else a["upside_down"] + b["upside_down"]
+  walls = None
+  if a["wall_s"] is not None and b["wall_s"] is not None:
+    walls = (a["wall_s"] if isinstance(a["wall_s"], list) else [a["wall_s"]]) + [b["wall_s"]]  # a list: a pool
   return {**a, "runs": np.concatenate([a["runs"], b["runs"]]), "farthest": max(a["farthest"], b["farthest"]),
-          "upright": upright, "upside_down": flipped, "file": a["file"] + "," + b["file"],
-          "wall_s": None if None in (a["wall_s"], b["wall_s"]) else (a["wall_s"] if isinstance(a["wall_s"], list)
-                                                                    else [a["wall_s"]]) + [b["wall_s"]]}
+          "upright": upright, "upside_down": flipped, "file": a["file"] + "," + b["file"], "wall_s": walls}
 
 
 def _collect(specs: list[str]) -> tuple[list[str], dict, float]:
