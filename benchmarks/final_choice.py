@@ -37,12 +37,12 @@ import sys
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from mjx_recover.config import Config  # noqa: E402
 from mjx_recover.evolution import evaluators  # noqa: E402
 from mjx_recover.evolution.starts import fresh_poses  # noqa: E402
 from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.sim.episode import TURNED_OVER_M  # noqa: E402
 from mjx_recover.sim.robot import load_robot  # noqa: E402
+from robustness import replay, replay_config  # noqa: E402  (benchmarks/, this script's folder)
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -86,7 +86,7 @@ def grid(folder: pathlib.Path, starts: int) -> dict:
   "lowest_own_start", "lowest_unseen_starts" (the lowest damage's), "upside_down_own" (of
   "runs"), "upside_down_unseen" (of "episodes_unseen")}}."""
   summary = json.loads((folder / "summary.json").read_text())
-  cfg = Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
+  cfg = replay_config(summary)
   robot, intact = load_robot(cfg.xml), summary["intact"]["distance_x"]
   with np.load(folder / "recovery.npz") as z:
     candidates, per_start, names = z["final_genomes"], z["final_distance_x"], [str(d) for d in z["damages"]]
@@ -95,12 +95,7 @@ def grid(folder: pathlib.Path, starts: int) -> dict:
   own, unseen, over, own_over = (np.zeros((s, r, k_max)) for _ in range(4))
   with evaluators.PoolEvaluator(robot, cfg, "distance_x") as ev:
     for i, name in enumerate(names):
-      damage = dmg.parse(name, robot)
-      sc = dmg.stack([dmg.scenario(robot, damage)] + [dmg.scenario(robot, damage, qpos=q) for q in poses])
-      flat = candidates[i].reshape(r * k_max, -1)
-      traj = ev.simulate(sc, np.broadcast_to(flat, (starts + 1,) + flat.shape))
-      d = np.asarray(traj.displacement[..., 0]).reshape(starts + 1, r, k_max)
-      flipped = np.asarray(traj.upside_down).reshape(starts + 1, r, k_max)
+      d, flipped = replay(ev, robot, dmg.parse(name, robot), candidates[i], poses)  # (1 + starts, R, K)
       own[i], unseen[i], over[i], own_over[i] = d[0], d[1:].mean(0), flipped[1:].sum(0), flipped[0]
   out = {}
   for k in [v for v in (1, 2, 4, 8, 16, 32, 64) if v < k_max] + [k_max]:

@@ -57,9 +57,26 @@ def plant_distance(robot, cfg: Config, genome: np.ndarray, fault: dmg.Fault, qpo
   return float(x[-1] - x[0])
 
 
-def measure(robot, folder: pathlib.Path, starts: int) -> dict:
+def replay_config(summary: dict) -> Config:
+  """A folder's settings, on C MuJoCo from one start at a time."""
+  return Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
+
+
+def replay(ev, robot, damage: dmg.Damage, genomes: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """``genomes`` (..., G) on the self-model of ``damage``, from its own start and then from
+  each of ``poses`` (P, nq), all in one call of ``ev``: the distance along +X and whether
+  the episode ends upside down, each (1 + P, ...)."""
+  sc = dmg.stack([dmg.scenario(robot, damage)] + [dmg.scenario(robot, damage, qpos=q) for q in poses])
+  flat = genomes.reshape(-1, genomes.shape[-1])
+  traj = ev.simulate(sc, np.broadcast_to(flat, (len(poses) + 1,) + flat.shape))
+  shape = (len(poses) + 1,) + genomes.shape[:-1]
+  return np.asarray(traj.displacement[..., 0]).reshape(shape), np.asarray(traj.upside_down).reshape(shape)
+
+
+def measure(folder: pathlib.Path, starts: int) -> dict:
   summary, names, genomes = folder_genomes(folder)
-  cfg = Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
+  cfg = replay_config(summary)
+  robot = load_robot(cfg.xml)  # the folder's robot
   intact = summary["intact"]["distance_x"]
   poses = fresh_poses(robot, starts, seed=cfg.seed)
   rows = []
@@ -67,10 +84,8 @@ def measure(robot, folder: pathlib.Path, starts: int) -> dict:
     for i, name in enumerate(names):
       damage = dmg.parse(name, robot)
       (fault,) = damage.faults
-      sc = dmg.stack([dmg.scenario(robot, damage)] + [dmg.scenario(robot, damage, qpos=q) for q in poses])
       runs = genomes[i]  # (R, G)
-      traj = ev.simulate(sc, np.broadcast_to(runs, (starts + 1,) + runs.shape))
-      d, flipped = np.asarray(traj.displacement[..., 0]), np.asarray(traj.upside_down)  # (starts + 1, R)
+      d, flipped = replay(ev, robot, damage, runs, poses)  # (starts + 1, R)
       amputated = np.array([[plant_distance(robot, cfg, g, fault, q) for q in [None, *poses]] for g in runs])
       rows.append({"damage": name, "exact": d[0].tolist(), "starts": d[1:].mean(0).tolist(),
                    "plant": amputated[:, 0].tolist(), "plant_starts": amputated[:, 1:].mean(1).tolist(),
@@ -87,8 +102,7 @@ def main(argv=None) -> int:
   ap.add_argument("--starts", type=int, default=8)
   ap.add_argument("--json", default=None)
   args = ap.parse_args(argv)
-  robot = load_robot()
-  results = [measure(robot, pathlib.Path(f), args.starts) for f in args.folders]
+  results = [measure(pathlib.Path(f), args.starts) for f in args.folders]
   print("| folder | method | damage | exact start | from fresh starts | amputated plant | plant, fresh starts "
         "| upside down: exact / fresh starts |")
   print("| --- | --- | --- | --- | --- | --- | --- | --- |")
