@@ -1,13 +1,13 @@
 """What MAP-Elites' final choice gives up, and what it buys, in a results folder.
 
-    python benchmarks/final_choice.py DIR [DIR...] [--json OUT]
+    python benchmarks/final_choice.py DIR [DIR...] [--grid S] [--json OUT]
 
 DIR is a ``recover``/``table2`` folder made with ``--recovery map-elites --final-elites K
 --final-starts N``: its ``recovery.npz`` holds each archive's K best elites
 (``final_genomes``) and their distance from the body's own start and N - 1 perturbed ones
 (``final_distance_x``; with ``--upright`` the distance as the search scored it, until the
-torso first turns over, less 100 m if it does). Per damage, as ratios over the folder's intact gait (mean over
-runs), three ways to choose among the K:
+torso first turns over, less 100 m if it does). Per damage, as ratios over the folder's
+intact gait (mean over runs), three ways to choose among the K:
 
 * ``archive best``: the elite the search ranked first (its fitness, from the own start);
 * ``farthest from the own start``: the candidate that goes farthest in the final
@@ -23,8 +23,9 @@ S starts no search saw (``fresh_poses``, as ``benchmarks/robustness.py``), and g
 every smaller choice k <= K, n <= N that the run could have made (the best of its k first
 candidates by the mean over its n first final starts: exactly what ``--final-elites k
 --final-starts n`` keeps from the same archive, the final starts being drawn in sequence),
-the replayed distance from the own start (Table 2's number) and from the unseen starts,
-and how many episodes end upside down; mean and lowest over the damages.
+the replayed distance from the own start (Table 2's number when the folder was made on C
+MuJoCo) and from the unseen starts, and how many episodes end upside down; mean and lowest
+over the damages.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def _ranks(x: np.ndarray) -> np.ndarray:
 
 
 def choices(folder: pathlib.Path) -> dict:
-  """{damage: {way: (own-start ratio, mean ratio)}, ...} of one folder, and its rank correlations."""
+  """{damage: {way: {own_start, mean_over_starts (ratios), turned_over, episodes}, rank_correlation,
+  candidates, starts}} of one folder, from its record alone (nothing simulated)."""
   with np.load(folder / "recovery.npz") as z:
     if "final_distance_x" not in z.files:
       raise SystemExit(f"error: {folder} has no final choice (made without --final-elites/--final-starts, "
