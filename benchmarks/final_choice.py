@@ -50,15 +50,22 @@ def _ranks(x: np.ndarray) -> np.ndarray:
   return np.argsort(np.argsort(x, -1, kind="stable"), -1, kind="stable").astype(float)
 
 
-def choices(folder: pathlib.Path) -> dict:
-  """{damage: {way: {own_start, mean_over_starts (ratios), turned_over, episodes}, rank_correlation,
-  candidates, starts}} of one folder, from its record alone (nothing simulated)."""
+def record(folder: pathlib.Path) -> tuple[dict, dict]:
+  """A folder's summary and its final choice's record: ``final_genomes`` (S, R, K, G),
+  ``final_distance_x`` (S, R, K, N) and the ``damages`` (S,) names."""
   with np.load(folder / "recovery.npz") as z:
     if "final_distance_x" not in z.files:
       raise SystemExit(f"error: {folder} has no final choice (made without --final-elites/--final-starts, "
                        "or before recovery.npz kept it)")
-    per_start, damages = z["final_distance_x"], [str(d) for d in z["damages"]]  # (S, R, K, N)
-  summary = json.loads((folder / "summary.json").read_text())
+    rec = {"final_genomes": z["final_genomes"], "final_distance_x": z["final_distance_x"],
+           "damages": [str(d) for d in z["damages"]]}
+  return json.loads((folder / "summary.json").read_text()), rec
+
+
+def choices(summary: dict, rec: dict) -> dict:
+  """{damage: {way: {own_start, mean_over_starts (ratios), turned_over, episodes}, rank_correlation,
+  candidates, starts}} of one folder (:func:`record`), from its record alone (nothing simulated)."""
+  per_start, damages = rec["final_distance_x"], rec["damages"]  # (S, R, K, N)
   intact, upright = summary["intact"]["distance_x"], summary["config"].get("upright", False)
   own, mean = per_start[..., 0], per_start.mean(-1)  # (S, R, K)
   filled = np.isfinite(mean)
@@ -82,16 +89,14 @@ def choices(folder: pathlib.Path) -> dict:
   return out
 
 
-def grid(folder: pathlib.Path, starts: int) -> dict:
-  """Every (k, n) choice of one folder replayed from the own start and ``starts`` unseen
+def grid(summary: dict, rec: dict, starts: int) -> dict:
+  """Every (k, n) choice of one folder (:func:`record`) replayed from the own start and ``starts`` unseen
   ones: {"k,n": {"own_start", "unseen_starts" (ratios, mean over damages and runs),
   "lowest_own_start", "lowest_unseen_starts" (the lowest damage's), "upside_down_own" (of
   "runs"), "upside_down_unseen" (of "episodes_unseen")}}."""
-  summary = json.loads((folder / "summary.json").read_text())
   cfg = replay_config(summary)
   robot, intact = load_robot(cfg.xml), summary["intact"]["distance_x"]
-  with np.load(folder / "recovery.npz") as z:
-    candidates, per_start, names = z["final_genomes"], z["final_distance_x"], [str(d) for d in z["damages"]]
+  candidates, per_start, names = rec["final_genomes"], rec["final_distance_x"], rec["damages"]
   s, r, k_max, n_max = per_start.shape
   poses = fresh_poses(robot, starts, seed=cfg.seed)
   own, unseen, over, own_over = (np.zeros((s, r, k_max)) for _ in range(4))
@@ -120,12 +125,13 @@ def main(argv=None) -> int:
   ap.add_argument("--grid", type=int, default=0, metavar="S",
                   help="replay every smaller choice from the own start and S unseen starts (C MuJoCo)")
   args = ap.parse_args(argv)
-  result = {}
+  result, records = {}, {}
   for folder in args.folders:
     if not (folder / "recovery.npz").exists():
       print(f"error: {folder}: no recovery.npz (not a recover or table2 folder)", file=sys.stderr)
       return 2
-    result[str(folder)] = {"choices": choices(folder)}
+    records[folder] = record(folder)
+    result[str(folder)] = {"choices": choices(*records[folder])}
   print("| folder | damage | archive best: own / mean | farthest from the own start: own / mean | "
         "the choice: own / mean | rank correlation |")
   print("| --- | --- | --- | --- | --- | --- |")
@@ -141,7 +147,7 @@ def main(argv=None) -> int:
           "damage | upside down: own start / unseen |")
     print("| --- | --- | --- | --- | --- |")
     for folder in args.folders:
-      cells = result[str(folder)]["grid"] = grid(folder, args.grid)
+      cells = result[str(folder)]["grid"] = grid(*records[folder], args.grid)
       for kn, c in cells.items():
         print(f"| {folder.name} | {kn.replace(',', ' x ')} | {100 * c['own_start']:.1f}, {100 * c['lowest_own_start']:.1f} % "
               f"| {100 * c['unseen_starts']:.1f}, {100 * c['lowest_unseen_starts']:.1f} % "

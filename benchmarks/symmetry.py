@@ -22,20 +22,20 @@ import sys
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
-from mjx_recover.config import Config  # noqa: E402
 from mjx_recover.evolution import evaluators  # noqa: E402
 from mjx_recover.sim import controller as ctl  # noqa: E402
 from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.sim.robot import load_robot  # noqa: E402
-from robustness import folder_genomes  # noqa: E402  (this script's folder is on sys.path)
+from robustness import folder_genomes, replay_config  # noqa: E402  (this script's folder is on sys.path)
 
 PART_M = 1e-3
 IMAGES = ((90, False), (180, False), (0, True))  # (degrees, mirror)
 
 
-def measure(robot, folder: pathlib.Path) -> list[dict]:
+def measure(folder: pathlib.Path) -> list[dict]:
   summary, names, genomes = folder_genomes(folder)  # genomes (S, R, G)
-  cfg = Config.from_dict(summary["config"]).replace(backend="mujoco", starts=1, resample_starts=False)
+  cfg = replay_config(summary)
+  robot = load_robot(cfg.xml)  # the folder's robot
   seconds_per_sample = cfg.episode_seconds / cfg.episode.samples
   rows = []
   with evaluators.PoolEvaluator(robot, cfg, "distance_x") as ev:
@@ -64,8 +64,7 @@ def main(argv=None) -> int:
   ap.add_argument("folders", nargs="+")
   ap.add_argument("--json", default=None)
   args = ap.parse_args(argv)
-  robot = load_robot()
-  rows = [r for f in args.folders for r in measure(robot, pathlib.Path(f))]
+  rows = [r for f in args.folders for r in measure(pathlib.Path(f))]
   print("| folder | damage | image of | image | largest gap (m) | runs parted by > 1 mm (after s) "
         "| distance along +X, own / image's, mean of runs (m) |")
   print("| --- | --- | --- | --- | --- | --- | --- |")
