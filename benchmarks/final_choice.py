@@ -6,8 +6,9 @@ DIR is a ``recover``/``table2`` folder made with ``--recovery map-elites --final
 --final-starts N``: its ``recovery.npz`` holds each archive's K best elites
 (``final_genomes``) and their distance from the body's own start and N - 1 perturbed ones
 (``final_distance_x``; with ``--upright`` the distance as the search scored it, until the
-torso first turns over, less 100 m if it does). Per damage, as ratios over the folder's
-intact gait (mean over runs), three ways to choose among the K:
+torso first turns over, less 100 m if it does: the ranking below, while the ratios shown
+add the 100 m back and count the episodes that turned over). Per damage, as ratios over the
+folder's intact gait (mean over runs), three ways to choose among the K:
 
 * ``archive best``: the elite the search ranked first (its fitness, from the own start);
 * ``farthest from the own start``: the candidate that goes farthest in the final
@@ -67,7 +68,9 @@ def choices(summary: dict, rec: dict) -> dict:
   candidates, starts}} of one folder (:func:`record`), from its record alone (nothing simulated)."""
   per_start, damages = rec["final_distance_x"], rec["damages"]  # (S, R, K, N)
   intact, upright = summary["intact"]["distance_x"], summary["config"].get("upright", False)
-  own, mean = per_start[..., 0], per_start.mean(-1)  # (S, R, K)
+  own, mean = per_start[..., 0], per_start.mean(-1)  # (S, R, K): as the run ranked them
+  turned = per_start < -TURNED_OVER_M / 2 if upright else np.zeros(per_start.shape, bool)
+  travelled = np.where(turned, per_start + TURNED_OVER_M, per_start)  # until it first turned over
   filled = np.isfinite(mean)
   picks = {"archive best": np.zeros(own.shape[:2], int),
            "farthest from the own start": np.argmax(np.where(filled, own, -np.inf), -1),
@@ -76,10 +79,10 @@ def choices(summary: dict, rec: dict) -> dict:
   for i, d in enumerate(damages):
     row = {}
     for way, k in picks.items():
-      at = lambda a: np.take_along_axis(a[i], k[i][:, None], -1)[:, 0] / intact  # noqa: E731
-      chosen = np.take_along_axis(per_start[i], k[i][:, None, None], 1)[:, 0]  # (R, N)
-      row[way] = {"own_start": float(at(own).mean()), "mean_over_starts": float(at(mean).mean()),
-                  "turned_over": int((chosen < -TURNED_OVER_M / 2).sum()) if upright else None,
+      chosen = np.take_along_axis(travelled[i], k[i][:, None, None], 1)[:, 0]  # (R, N)
+      flipped = np.take_along_axis(turned[i], k[i][:, None, None], 1)[:, 0]
+      row[way] = {"own_start": float(chosen[:, 0].mean() / intact), "mean_over_starts": float(chosen.mean() / intact),
+                  "turned_over": int(flipped.sum()) if upright else None,
                   "episodes": int(chosen.size)}
     rho = [np.corrcoef(_ranks(own[i, r][filled[i, r]]), _ranks(mean[i, r][filled[i, r]]))[0, 1]
            for r in range(own.shape[1]) if filled[i, r].sum() > 2]
