@@ -45,6 +45,10 @@ class UpperBoundResult(NamedTuple):
     env_steps: its simulated environment steps.
     resumed_from: the generation a checkpoint resumed it from (0: none).
     compile_s: all compilation of this experiment.
+    final: MAP-Elites' final choice (``cfg.repertoire.final_elites`` or ``final_starts``
+      above 1), what it was made from: ``final_genomes`` (S, R, K, G) and
+      ``final_distance_x`` (S, R, K, N) as :func:`mjx_recover.evolution.search.reselect`
+      gives them; None otherwise.
   """
 
   damages: list
@@ -56,6 +60,7 @@ class UpperBoundResult(NamedTuple):
   env_steps: int
   resumed_from: int
   compile_s: float
+  final: dict | None = None
 
 
 def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluator=None,
@@ -85,7 +90,7 @@ def upper_bound(robot: Robot, cfg: Config, damages: list, progress=None, evaluat
       ev.close()
   return UpperBoundResult(damages, found, distance[:, :r], None if seeds is None else distance[:, r:],
                           np.asarray(res.history.best), res.run_s, res.env_steps, res.resumed_from,
-                          ev.compile_s - compile_before)
+                          ev.compile_s - compile_before, res.final)
 
 
 def upper_bound_rows(robot: Robot, ub: UpperBoundResult, intact_distance: float) -> list[dict]:
@@ -169,7 +174,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
                                                           search_text(cfg) + seeded))
   seeded_arrays = {} if ub.seed_distance_x is None else {"seed_distance_x": ub.seed_distance_x}
   ctx.write_npz("upper_bound.npz", genomes=ub.genomes, distance_x=ub.distance_x,
-                best_fitness=ub.best_fitness, damages=np.array([d.name for d in damages]), **seeded_arrays)
+                best_fitness=ub.best_fitness, damages=np.array([d.name for d in damages]), **seeded_arrays,
+                **(ub.final or {}))
   return {"upper_bound": rows,
           "upper_bound_timing": {"compile_s": ub.compile_s, "run_s": ub.run_s, "method": cfg.recovery_method,
                                  "init": cfg.recovery_init, "seed_rollouts_per_damage": tried,

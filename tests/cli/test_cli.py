@@ -201,6 +201,26 @@ def test_upper_bound_evolves_the_damaged_body_for_distance(intact_run, robot, tm
   assert "| 5 | knee_front_left | lower |" in (out / "upper_bound.md").read_text()
 
 
+def test_the_upper_bound_keeps_what_its_final_choice_was_made_from(intact_run, robot, tmp_path):
+  """upper-bound by MAP-Elites with --final-elites K --final-starts N: upper_bound.npz holds
+  the K candidates and their distance from every start, the bound's controller is the one
+  with the best mean, and its table distance is that candidate's from the own start."""
+  out = tmp_path / "ub"
+  assert cli.main(["--experiment", "upper-bound", "--intact", str(intact_run), "--damage", "5", "--out", str(out),
+                   *TINY_ARGS, "--recovery-runs", "2", "--recovery", "map-elites", "--repertoire-batch", "8",
+                   "--repertoire-iterations", "1", "--repertoire-bins", "2", "--final-elites", "3",
+                   "--final-starts", "2", "--backend", "mujoco", "--processes", "1"]) == 0
+  saved = np.load(out / "upper_bound.npz")
+  candidates, per_start = saved["final_genomes"], saved["final_distance_x"]
+  assert candidates.shape == (1, 2, 3, 32) and per_start.shape == (1, 2, 3, 2)  # S, R, K (, G or starts)
+  pick = np.argmax(per_start.mean(-1), -1)[..., None]  # (S, R, 1)
+  np.testing.assert_array_equal(saved["genomes"], np.take_along_axis(candidates, pick[..., None], -2)[..., 0, :])
+  (row,) = json.loads((out / "summary.json").read_text())["upper_bound"]
+  np.testing.assert_allclose(row["run_distances_x"], np.take_along_axis(per_start[..., 0], pick, -1)[0, :, 0],
+                             atol=1e-4)
+  np.testing.assert_allclose(row["run_distances_x"][1], c_distance(robot, "5", saved["genomes"][0, 1]), atol=1e-4)
+
+
 def test_upper_bound_starts_from_the_controllers_of_earlier_runs(intact_run, robot, tmp_path):
   """--seed-runs: the upper bound's GA starts from the controllers an earlier run holds for
   the body (here the intact gait, twice, in a folder of this robot), so the bound goes at
