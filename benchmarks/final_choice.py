@@ -2,8 +2,8 @@
 
     python benchmarks/final_choice.py DIR [DIR...] [--grid S] [--json OUT]
 
-DIR is a ``recover``/``table2`` folder made with ``--recovery map-elites --final-elites K
---final-starts N``: its ``recovery.npz`` holds each archive's K best elites
+DIR is a ``recover``/``table2`` or ``upper-bound`` folder made with ``--recovery map-elites
+--final-elites K --final-starts N``: its ``recovery.npz`` (``upper_bound.npz``) holds each archive's K best elites
 (``final_genomes``) and their distance from the body's own start and N - 1 perturbed ones
 (``final_distance_x``; with ``--upright`` the distance as the search scored it, until the
 torso first turns over, less 100 m if it does: the ranking below, while the ratios shown
@@ -51,13 +51,17 @@ def _ranks(x: np.ndarray) -> np.ndarray:
   return np.argsort(np.argsort(x, -1, kind="stable"), -1, kind="stable").astype(float)
 
 
+def _controllers(folder: pathlib.Path) -> str:
+  return "recovery.npz" if (folder / "recovery.npz").exists() else "upper_bound.npz"
+
+
 def record(folder: pathlib.Path) -> tuple[dict, dict]:
   """A folder's summary and its final choice's record: ``final_genomes`` (S, R, K, G),
   ``final_distance_x`` (S, R, K, N) and the ``damages`` (S,) names."""
-  with np.load(folder / "recovery.npz") as z:
+  with np.load(folder / _controllers(folder)) as z:
     if "final_distance_x" not in z.files:
       raise SystemExit(f"error: {folder} has no final choice (made without --final-elites/--final-starts, "
-                       "or before recovery.npz kept it)")
+                       "or before its .npz kept it)")
     rec = {"final_genomes": z["final_genomes"], "final_distance_x": z["final_distance_x"],
            "damages": [str(d) for d in z["damages"]]}
   return json.loads((folder / "summary.json").read_text()), rec
@@ -130,8 +134,9 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   result, records = {}, {}
   for folder in args.folders:
-    if not (folder / "recovery.npz").exists():
-      print(f"error: {folder}: no recovery.npz (not a recover or table2 folder)", file=sys.stderr)
+    if not (folder / _controllers(folder)).exists():
+      print(f"error: {folder}: no recovery.npz or upper_bound.npz (not a recover, table2 or upper-bound folder)",
+            file=sys.stderr)
       return 2
     records[folder] = record(folder)
     result[str(folder)] = {"choices": choices(*records[folder])}
