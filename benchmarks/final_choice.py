@@ -4,8 +4,8 @@
 
 DIR is a ``recover``/``table2`` or ``upper-bound`` folder made with ``--recovery map-elites
 --final-elites K --final-starts N``: its ``recovery.npz`` (``upper_bound.npz``) holds each
-archive's K best elites (``final_genomes``) and their distance from the body's own start and N - 1 perturbed ones
-(``final_distance_x``; with ``--upright`` the distance as the search scored it, until the
+archive's K best elites (``final_genomes``) and their distance from the body's own start
+and N - 1 perturbed ones (``final_distance_x``; with ``--upright`` the distance as the search scored it, until the
 torso first turns over, less 100 m if it does: the ranking below, while the ratios shown
 add the 100 m back and count the episodes that turned over). Per damage, as ratios over the
 folder's intact gait (mean over runs), three ways to choose among the K:
