@@ -91,8 +91,9 @@ def measure(folder: pathlib.Path, starts: int) -> dict:
                    "plant": amputated[:, 0].tolist(), "plant_starts": amputated[:, 1:].mean(1).tolist(),
                    "upside_down_exact": int(flipped[0].sum()), "upside_down_starts": int(flipped[1:].sum()),
                    "runs": len(runs)})
-  method = summary.get("recovery", {}).get("method") or summary.get("upper_bound_timing", {}).get("method", "ga")
-  return {"folder": str(folder), "method": method, "upright": cfg.upright, "intact_distance_x": intact,
+  search = summary.get("recovery") or summary.get("upper_bound_timing") or {}
+  return {"folder": str(folder), "method": search.get("method", "ga"), "init": search.get("init", "random"),
+          "upright": cfg.upright, "intact_distance_x": intact,
           "starts": starts, "rows": rows}
 
 
@@ -110,7 +111,8 @@ def main(argv=None) -> int:
     for r in res["rows"]:
       cells = [f"{100 * np.mean(r[k]) / res['intact_distance_x']:.1f} %" for k in ("exact", "starts", "plant",
                                                                                "plant_starts")]
-      print(f"| {res['folder']} | {res['method']}{' upright' if res['upright'] else ''} | {r['damage']} | "
+      init = "" if res.get("init", "random") == "random" else f" from {res['init']}"
+      print(f"| {res['folder']} | {res['method']}{init}{' upright' if res['upright'] else ''} | {r['damage']} | "
             + " | ".join(cells) + f" | {r['upside_down_exact']} of {r['runs']} / "
             f"{r['upside_down_starts']} of {r['runs'] * res['starts']} |")
   if args.json:
