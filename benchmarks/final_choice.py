@@ -44,21 +44,17 @@ from mjx_recover.evolution.starts import fresh_poses  # noqa: E402
 from mjx_recover.sim import damage as dmg  # noqa: E402
 from mjx_recover.sim.episode import TURNED_OVER_M  # noqa: E402
 from mjx_recover.sim.robot import load_robot  # noqa: E402
-from robustness import replay, replay_config  # noqa: E402  (benchmarks/, this script's folder)
+from robustness import controller_file, replay, replay_config  # noqa: E402  (benchmarks/, this script's folder)
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
   return np.argsort(np.argsort(x, -1, kind="stable"), -1, kind="stable").astype(float)
 
 
-def _controllers(folder: pathlib.Path) -> str:
-  return "recovery.npz" if (folder / "recovery.npz").exists() else "upper_bound.npz"
-
-
 def record(folder: pathlib.Path) -> tuple[dict, dict]:
   """A folder's summary and its final choice's record: ``final_genomes`` (S, R, K, G),
   ``final_distance_x`` (S, R, K, N) and the ``damages`` (S,) names."""
-  with np.load(folder / _controllers(folder)) as z:
+  with np.load(controller_file(folder)) as z:
     if "final_distance_x" not in z.files:
       raise SystemExit(f"error: {folder} has no final choice (made without --final-elites/--final-starts, "
                        "or before its .npz kept it)")
@@ -134,7 +130,7 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   result, records = {}, {}
   for folder in args.folders:
-    if not (folder / _controllers(folder)).exists():
+    if not controller_file(folder).exists():
       print(f"error: {folder}: no recovery.npz or upper_bound.npz (not a recover, table2 or upper-bound folder)",
             file=sys.stderr)
       return 2

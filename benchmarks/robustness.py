@@ -42,11 +42,15 @@ from mjx_recover.sim.robot import load_robot  # noqa: E402
 QUIET = SensorNoise(0.0, 0.0, 0.0, 0.0, 0.0)
 
 
+def controller_file(folder: pathlib.Path) -> pathlib.Path:
+  """The folder's file of controllers: a recovery's ``recovery.npz``, else an upper bound's."""
+  return folder / ("recovery.npz" if (folder / "recovery.npz").exists() else "upper_bound.npz")
+
+
 def folder_genomes(folder: pathlib.Path) -> tuple[dict, list[str], np.ndarray]:
   """The folder's summary, damage names (S,) and controllers (S, R, G)."""
   summary = json.loads((folder / "summary.json").read_text())
-  name = "recovery.npz" if (folder / "recovery.npz").exists() else "upper_bound.npz"
-  with np.load(folder / name) as a:
+  with np.load(controller_file(folder)) as a:
     return summary, [str(d) for d in a["damages"]], np.asarray(a["genomes"])
 
 
