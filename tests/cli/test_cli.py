@@ -180,6 +180,18 @@ def test_auto_puts_each_phase_on_the_engine_its_batch_runs_fastest_on():
   assert plan.seconds_left("intact gait", 1.0, 123.0) == pytest.approx(later)
 
 
+def assert_kept_the_best_mean(saved, run_distances):
+  """A folder made with --final-elites 3 --final-starts 2 (one damage, 2 runs): its saved
+  record holds each archive's 3 candidates and their distance from both starts, the kept
+  controller is the candidate with the best mean, and ``run_distances`` (the table's) are
+  that candidate's from the own start (the first)."""
+  candidates, per_start = saved["final_genomes"], saved["final_distance_x"]
+  assert candidates.shape == (1, 2, 3, 32) and per_start.shape == (1, 2, 3, 2)  # S, R, K (, G or starts)
+  pick = np.argmax(per_start.mean(-1), -1)[..., None]  # (S, R, 1)
+  np.testing.assert_array_equal(saved["genomes"], np.take_along_axis(candidates, pick[..., None], -2)[..., 0, :])
+  np.testing.assert_allclose(run_distances, np.take_along_axis(per_start[..., 0], pick, -1)[0, :, 0], atol=1e-4)
+
+
 @pytest.mark.parametrize("search", [[], ["--recovery", "map-elites", "--repertoire-batch", "8",
                                           "--repertoire-iterations", "1", "--repertoire-bins", "2"]],
                          ids=["ga", "map-elites"])
@@ -211,13 +223,8 @@ def test_the_upper_bound_keeps_what_its_final_choice_was_made_from(intact_run, r
                    "--repertoire-iterations", "1", "--repertoire-bins", "2", "--final-elites", "3",
                    "--final-starts", "2", "--backend", "mujoco", "--processes", "1"]) == 0
   saved = np.load(out / "upper_bound.npz")
-  candidates, per_start = saved["final_genomes"], saved["final_distance_x"]
-  assert candidates.shape == (1, 2, 3, 32) and per_start.shape == (1, 2, 3, 2)  # S, R, K (, G or starts)
-  pick = np.argmax(per_start.mean(-1), -1)[..., None]  # (S, R, 1)
-  np.testing.assert_array_equal(saved["genomes"], np.take_along_axis(candidates, pick[..., None], -2)[..., 0, :])
   (row,) = json.loads((out / "summary.json").read_text())["upper_bound"]
-  np.testing.assert_allclose(row["run_distances_x"], np.take_along_axis(per_start[..., 0], pick, -1)[0, :, 0],
-                             atol=1e-4)
+  assert_kept_the_best_mean(saved, row["run_distances_x"])
   np.testing.assert_allclose(row["run_distances_x"][1], c_distance(robot, "5", saved["genomes"][0, 1]), atol=1e-4)
 
 
@@ -283,13 +290,9 @@ def test_map_elites_keeps_what_its_final_choice_was_made_from(intact_run, tmp_pa
                    *TINY_ARGS, "--recovery", "map-elites", "--repertoire-batch", "8", "--repertoire-iterations", "1",
                    "--repertoire-bins", "2", "--final-elites", "3", "--final-starts", "2", "--processes", "1"]) == 0
   saved = np.load(out / "recovery.npz")
-  candidates, per_start = saved["final_genomes"], saved["final_distance_x"]
-  assert candidates.shape == (1, 2, 3, 32) and per_start.shape == (1, 2, 3, 2)  # S, R, K (, G or starts)
-  picked = np.take_along_axis(candidates, np.argmax(per_start.mean(-1), -1)[..., None, None], -2)[..., 0, :]
-  np.testing.assert_array_equal(saved["genomes"], picked)
   (row,) = json.loads((out / "summary.json").read_text())["table2"]
-  own = np.take_along_axis(per_start[..., 0], np.argmax(per_start.mean(-1), -1)[..., None], -1)[0, :, 0]
-  np.testing.assert_allclose(row["run_distances_x"], own, atol=1e-4)
+  assert_kept_the_best_mean(saved, row["run_distances_x"])
+  per_start = saved["final_distance_x"]
   assert len({round(float(d), 4) for d in per_start[0, :, :, 1].ravel()}) > 1  # the second start is simulated
 
 
