@@ -76,10 +76,11 @@ class RunContext:
     if cfg.starts == 1:  # the start noise is unused
       del config["starts"], config["start_noise_deg"]
     for key, off in (("resample_starts", False), ("lock_noise_deg", 0.0), ("recovery_method", "ga"), ("cmaes_restarts", 0),
-                     ("cmaes_restart_generations", 50)):
+                     ("cmaes_restart_generations", 50), ("islands", ())):
       if config[key] == off:
         del config[key]
-    return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, "robot": robot.fingerprint(), **meta},
+    meta = rs.plain({"phase": phase, "config": config, "robot": robot.fingerprint(), **meta})  # as it reads back
+    return ck.Checkpoints(self.out, phase, meta,
                           every=self.checkpoint_every or ck.DEFAULT_EVERY)
 
   def kept(self, name: str, key: dict) -> Optional[dict]:
