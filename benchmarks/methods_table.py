@@ -56,7 +56,8 @@ def _runs(path: str) -> tuple[float, dict]:
     runs, bound = np.asarray(r["run_distances_x"], float), r.get("bound_distance_x")  # a bound's: its seeds too
     out[name] = {"runs": runs, "farthest": float(runs.max() if bound is None else bound),
                  "upright": r.get("upright_fraction"),
-                 "upside_down": r.get("upside_down_runs"), "evaluations": evaluations, "wall_s": wall,
+                 "upside_down": r.get("upside_down_runs"), "wall_s": wall,
+                 "evaluations": evaluations * r.get("searches_per_run", 1),  # --islands: K searches a run
                  "ranking": ranking, "file": path}
   return intact, out
 

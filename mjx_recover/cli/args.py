@@ -27,7 +27,7 @@ FLAGS = {
     "episode_seconds": "config.episode_seconds", "chunk": "config.chunk",
     "recovery_init": "config.recovery_init", "recovery": "config.recovery_method",
     "cmaes_restarts": "config.cmaes_restarts", "cmaes_restart_generations": "config.cmaes_restart_generations",
-    "upright": "config.upright", "backend": "config.backend",
+    "upright": "config.upright", "islands": "config.islands", "backend": "config.backend",
     "processes": "config.processes", "starts": "config.starts", "start_noise": "config.start_noise_deg",
     "resample_starts": "config.resample_starts", "lock_noise": "config.lock_noise_deg",
     "model_spread": "config.model_spread",
@@ -116,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
   flag(exp, "--seed-runs", "for upper-bound: earlier results folders (comma separated; recoveries or bounds of "
                            "this robot) whose controllers for each damaged body lead its search, before the "
                            "--repertoire elites", metavar="DIR[,DIR...]")
+  flag(exp, "--islands", "recovery's budget split: each run of joint J's amputation (or damage) keeps the best of K "
+                         "independent searches, K times its evaluations, e.g. 1:2,2:2 (default none)",
+       metavar="J:K[,J:K...]")
   flag(exp, "--upright", "recovery fitness term (not the paper's): a sample with the torso upside down costs "
                          "at least what standing still would (with --recovery map-elites: the distance counts "
                          "until the torso first turns upside down, and a gait that turns over ranks below "
@@ -261,6 +264,9 @@ def check(spec: RunSpec, flags: dict) -> None:
   if spec.scenarios and name in CLOSED_LOOPS:
     raise ValueError("--scenarios goes with --experiment detect; closed-loop takes --damage, "
                      "closed-loop-table the 8 amputations")
+  if cfg.islands and name not in ("pipeline", "table2", "recover"):
+    raise ValueError(f"--islands splits a recovery's budget between its damages (pipeline, table2, recover); "
+                     f"--experiment {name} does not take it")
   if cfg.upright and name in ("intact", "repertoire", "upper-bound", "detect"):
     raise ValueError(f"--upright is a term of recovery's fitness (pipeline, table2, recover, the closed loops); "
                      f"--experiment {name} recovers nothing")
@@ -317,6 +323,11 @@ def resume_spec(args: argparse.Namespace) -> RunSpec:
   for dest, value in given(args).items():
     head, _, rest = FLAGS[dest].partition(".")
     saved = stored[head] if not rest else spec.config.at_path(rest)
+    if rest and value != saved:  # a setting as the config reads it (--islands 1:2 is ((1, 2),))
+      try:
+        value = spec.config.with_path(rest, value).at_path(rest)
+      except ValueError:
+        pass
     if value != saved:
       conflicts.append(f"--{dest.replace('_', '-')} {value} (the run has {saved!r})")
   if conflicts:

@@ -12,6 +12,7 @@ Every default is stated once, here or in the part's own dataclass.
 from __future__ import annotations
 
 import dataclasses
+import typing
 
 from mjx_recover import paper
 from mjx_recover.sim import controller as ctl
@@ -76,6 +77,10 @@ class Config:
   # generations, then continues the best (mjx_recover.evolution.search); 0: one try.
   cmaes_restarts: int = 0
   cmaes_restart_generations: int = 50
+  # Recovery's budget split: ((joint, k), ...) gives each run of the damage on that joint
+  # the best (by the search's own fitness) of k independent searches, k times its
+  # evaluations, all in the one program with every other damage's; () none.
+  islands: tuple = ()
   # recovery fitness: an upside-down sample costs at least what standing still would
   # (fitness.trajectory_error); off, as in the paper
   upright: bool = False
@@ -159,6 +164,7 @@ class Config:
     if self.cmaes_restarts and (self.cmaes_restarts + 1) * self.cmaes_restart_generations >= self.cmaes_generations:
       raise ValueError(f"{self.cmaes_restarts + 1} CMA-ES tries of {self.cmaes_restart_generations} generations "
                        f"leave none of the {self.cmaes_generations} to continue the best")
+    object.__setattr__(self, "islands", _islands(self.islands))
     if self.processes < 0:
       raise ValueError(f"processes must be 0 (one per core) or more, got {self.processes}")
     if self.backend not in BACKENDS:
@@ -178,6 +184,11 @@ class Config:
   def ga(self) -> GAConfig:
     return GAConfig(population=self.population, generations=self.generations,
                        genome_size=self.controller.genome_size, clip=self.clip)
+
+  def searches_per_run(self, joint: typing.Optional[int]) -> int:
+    """How many independent searches a recovery run of the damage on ``joint`` keeps the
+    best of (:attr:`islands`; 1 for any other joint, or a damage of several joints)."""
+    return dict(self.islands).get(joint, 1)
 
   @property
   def evaluations_per_run(self) -> int:
@@ -273,6 +284,23 @@ _PARTS = {"detection": DetectionConfig, "faults": FaultTrials, "repertoire": Rep
 def _with_path(node, path: str, value):
   head, _, rest = path.partition(".")
   return dataclasses.replace(node, **{head: value if not rest else _with_path(getattr(node, head), rest, value)})
+
+
+def _islands(value) -> tuple:
+  """``islands`` as sorted ``(joint, k)`` pairs of integers (from a JSON list of lists, or
+  the command line's ``"J:K,J:K"``), every joint once, k at least 2."""
+  try:
+    if isinstance(value, str):
+      value = [tuple(int(v) for v in part.split(":")) for part in value.split(",")]
+    pairs = tuple(sorted((j, k) for j, k in value))
+  except (TypeError, ValueError):
+    raise ValueError(f"islands must be J:K pairs of a joint number and a number of searches, got {value!r}") from None
+  for j, k in pairs:
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (j, k)) or j < 1 or k < 2:
+      raise ValueError(f"islands must pair a joint number (1 or more) with 2 or more searches, got {j!r}:{k!r}")
+  if len({j for j, _ in pairs}) < len(pairs):
+    raise ValueError(f"islands names a joint twice: {pairs}")
+  return pairs
 
 
 def _build(cls, raw: dict, where: str):

@@ -91,7 +91,14 @@ def search_evaluations(cfg: Config) -> int:
 
 
 def search_text(cfg: Config) -> str:
-  """A damaged body's search and budget in words, for tables."""
+  """A damaged body's search and budget in words, for tables (a recovery's budget split too)."""
+  split = "".join(f"; each run of joint {j} the best of {k} such searches ({k}x the evaluations)"
+                  for j, k in cfg.islands)
+  return _one_search_text(cfg) + split
+
+
+def _one_search_text(cfg: Config) -> str:
+  """One search of a damaged body and its budget in words."""
   if cfg.recovery_method == "cmaes":
     tries = (f", the best of {cfg.cmaes_restarts + 1} tries of {cfg.cmaes_restart_generations} generations "
              "continued" if cfg.cmaes_restarts else "")

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Callable, NamedTuple, Optional
 
 from mjx_recover.config.spec import RunSpec
+from mjx_recover.evolution import islands
 from mjx_recover.experiments import closed_loop, detect, intact, recovery, repertoire, upper_bound
 from mjx_recover.experiments.context import RunContext
 from mjx_recover.sim import damage as dmg
@@ -49,6 +50,7 @@ def _recovery_plan(spec: RunSpec, robot: Robot) -> Plan:
   damages = [dmg.parse(spec.damage, robot)] if spec.experiment == "recover" else dmg.amputations(robot, spec.joints)
   for d in damages:
     dmg.scenario(robot, d)  # refuses an out-of-range locked angle before any work
+  islands.check(robot, spec.config, damages)  # and islands for a joint the run does not recover
   det = spec.config.detection
   return Plan(recovery.label(damages, spec.experiment), tuple(damages), calibration=det.calibration + det.holdout)
 

@@ -15,6 +15,7 @@ import numpy as np
 from mjx_recover import paper
 from mjx_recover.config import Config
 from mjx_recover.evolution import fitness as fit
+from mjx_recover.evolution import islands
 from mjx_recover.evolution import repertoire as rp
 from mjx_recover.evolution.evaluators import make_evaluator
 from mjx_recover.evolution.evolve import EvolveResult
@@ -48,6 +49,11 @@ class RecoveryResult(NamedTuple):
     compile_s: all compilation of this experiment.
     start_distance_x: (S, R, starts) distance along +X of each recovered controller from
       every start pose the GA scored it from (:func:`mjx_recover.evolution.starts.start_poses`; the first is ``distance_x``).
+    island: (S, R) which of the run's searches it kept (``cfg.islands``; 0 the run's own,
+      and always 0 for a damage without islands).
+    searches: (S,) how many searches each run of a damage kept the best of.
+    islands: what that choice was made from (:func:`mjx_recover.evolution.islands.keep_best`;
+      empty without islands).
   """
 
   damages: list
@@ -58,6 +64,9 @@ class RecoveryResult(NamedTuple):
   evolve: EvolveResult
   compile_s: float
   start_distance_x: np.ndarray
+  island: Optional[np.ndarray] = None
+  searches: Optional[np.ndarray] = None
+  islands: Optional[dict] = None
 
   @property
   def distance_x(self) -> np.ndarray:
@@ -91,18 +100,22 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   """
   if cfg.recovery_init == "repertoire" and seeds is None:
     raise ValueError("--recovery-init repertoire needs a repertoire (--repertoire DIR)")
-  ev = evaluator or make_evaluator(robot, cfg, "recovery", search_batch(cfg, len(damages), cfg.recovery_runs))
+  islands.check(robot, cfg, damages)
+  stack = islands.slots(robot, cfg, damages)
+  searched = [damages[i] for i in stack.owner]  # every damage once, then the further islands
+  ev = evaluator or make_evaluator(robot, cfg, "recovery", recovery_batch(robot, cfg, damages))
   compile_before = ev.compile_s
   try:
-    sc = start_scenarios(robot, cfg, damages)
     s = len(damages)
-    baseline = np.broadcast_to(intact.baseline_xy, (s,) + intact.baseline_xy.shape)
-    seed = {"intact": intact.genome, "repertoire": seeds}.get(cfg.recovery_init)
-    keys = run_keys(cfg.seed, s, cfg.recovery_runs, stream=1)
-    genomes, res = search_damaged(ev, sc, keys, baseline=baseline, seed_genome=seed, progress=progress,
-                                  checkpoints=checkpoints, should_stop=should_stop,
-                                  restarts=generation_starts(robot, cfg, damages),
-                                  finals=final_scenarios(robot, cfg, damages))
+    baseline = np.broadcast_to(intact.baseline_xy, (len(searched),) + intact.baseline_xy.shape)
+    seed = {"intact": intact.genome, "repertoire": None if seeds is None else seeds[stack.owner]}.get(cfg.recovery_init)
+    keys = islands.keys(run_keys(cfg.seed, s, cfg.recovery_runs, stream=1), stack)
+    genomes, res = search_damaged(ev, start_scenarios(robot, cfg, searched), keys, baseline=baseline,
+                                  seed_genome=seed, progress=progress, checkpoints=checkpoints,
+                                  should_stop=should_stop, restarts=generation_starts(robot, cfg, searched),
+                                  finals=final_scenarios(robot, cfg, searched))
+    genomes, res, kept_island, searched = islands.keep_best(stack, genomes, res, cfg.recovery_method)
+    sc = start_scenarios(robot, cfg, damages)
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
     # ones as one more run: one program (one compilation) instead of two shapes. Every
     # start pose is re-simulated; the damage's own (the first) is the reported one.
@@ -124,7 +137,13 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   error = np.asarray(fit.trajectory_error(recovered, jnp.asarray(intact.baseline_xy)))
   return RecoveryResult(damages=list(damages), genomes=genomes, error=error, recovered=recovered,
                         unadapted=unadapted, evolve=res, compile_s=ev.compile_s - compile_before,
-                        start_distance_x=start_distance_x)
+                        start_distance_x=start_distance_x, island=kept_island,
+                        searches=np.bincount(stack.owner, minlength=s), islands=searched)
+
+
+def recovery_batch(robot: Robot, cfg: Config, damages: list) -> int:
+  """Rollouts a recovery of ``damages`` scores at a time: every search, islands too."""
+  return search_batch(cfg, len(islands.slots(robot, cfg, damages).owner), cfg.recovery_runs)
 
 
 def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]:
@@ -135,6 +154,9 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
     paired = joint.paper_joint if joint and damage.faults[0].kind == "lost" else None
     theirs = paper.TABLE2.get(paired)
     d = rec.distance_x[i]
+    split = {}
+    if rec.searches is not None and rec.searches.max() > 1:  # cfg.islands: how many searches, which one each run kept
+      split = {"searches_per_run": int(rec.searches[i]), "kept_islands": rec.island[i].tolist()}
     rows.append({
         **dmg.scenario_columns(robot, damage),
         "unadapted_distance_x": float(rec.unadapted_distance_x[i]),
@@ -152,6 +174,7 @@ def table2_rows(robot: Robot, rec: RecoveryResult, intact: Intact) -> list[dict]
         "paper_mean_distance": theirs[0] if theirs else None,
         "paper_std_distance": theirs[1] if theirs else None,
         "paper_recovery_ratio": theirs[2] if theirs else None,
+        **split,
     })
   return rows
 
@@ -223,7 +246,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
   videos); returns the summary's part."""
   plant, plant_s = on_the_plant(ctx, robot, cfg, intact, damages) if name == LABEL else (None, 0.0)
   ctx.check_stop("the paper's detector")
-  with make_evaluator(robot, cfg, "recovery", search_batch(cfg, len(damages), cfg.recovery_runs)) as ev:
+  with make_evaluator(robot, cfg, "recovery", recovery_batch(robot, cfg, damages)) as ev:
     seeds, tried = repertoire_seeds(ctx, robot, cfg, intact, repertoire, damages, ev) if repertoire else (None, 0)
     before = detect(robot, cfg, intact, damages, evaluator=ev)
     detection = {"scenarios": before.scenarios, "threshold": before.calibration.threshold,
@@ -255,7 +278,8 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
                 unadapted_xy=rec.unadapted.xy, unadapted_start_xy=rec.unadapted.start_xy,
                 unadapted_touch=rec.unadapted.touch, damages=np.array([d.name for d in damages]),
                 **({"best_distance_x": rec.evolve.history.best} if cfg.recovery_method == "map-elites"
-                   else {"best_error": -rec.evolve.history.best}), **(rec.evolve.final or {}))
+                   else {"best_error": -rec.evolve.history.best}), **(rec.evolve.final or {}),
+                **({"island": rec.island, **rec.islands} if cfg.islands else {}))
   _figures(ctx, robot, cfg, intact, rec, rows)
   if video and ctx.primary:
     videos.write(ctx, robot, cfg, intact, rec)
@@ -264,7 +288,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
       "table2": rows,
       "detection": detection,
       "recovery": {"runs": cfg.recovery_runs, "method": cfg.recovery_method, "init": cfg.recovery_init,
-                   "upright": cfg.upright, "seed_rollouts_per_damage": tried,
+                   "upright": cfg.upright, "seed_rollouts_per_damage": tried, "islands": [list(p) for p in cfg.islands],
                    "file": "recovery.npz", "resumed_from": ev_res.resumed_from,
                    "compile_s": compile_s, "run_s": ev_res.run_s, "env_steps": ev_res.env_steps,
                    "env_steps_per_s": ev_res.env_steps / ev_res.run_s, "plant_detection_s": plant_s},

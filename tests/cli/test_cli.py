@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import TINY, TINY_ARGS, c_distance
+from conftest import PIPELINE_ARGS, TINY, TINY_ARGS, c_distance
 
 from mjx_recover import cli
 from mjx_recover import config as configs
@@ -190,6 +190,36 @@ def assert_kept_the_best_mean(saved, run_distances):
   pick = np.argmax(per_start.mean(-1), -1)[..., None]  # (S, R, 1)
   np.testing.assert_array_equal(saved["genomes"], np.take_along_axis(candidates, pick[..., None], -2)[..., 0, :])
   np.testing.assert_allclose(run_distances, np.take_along_axis(per_start[..., 0], pick, -1)[0, :, 0], atol=1e-4)
+
+
+def test_islands_keep_each_runs_best_search_and_leave_the_other_damages_alone(intact_run, robot, tmp_path):
+  """--islands 1:2 on Table 2 of joints 1 and 2, against the shared main job's Table 2 of
+  all 8 (the same settings and seed, C MuJoCo): joint 2 searches exactly as it did there;
+  joint 1's first search is its search there, its second another, and each run keeps the
+  one its own fitness scores best; the recovery simulated 3 searches' rollouts where the main
+  job's simulated 8; the table's distances are the kept controllers', re-simulated in C MuJoCo."""
+  out = tmp_path / "islands"
+  assert cli.main(["--experiment", "table2", "--intact", str(intact_run), "--joints", "1,2", "--islands", "1:2",
+                   "--out", str(out), *PIPELINE_ARGS]) == 0
+  mine, main = np.load(out / "recovery.npz"), np.load(intact_run / "recovery.npz")
+  np.testing.assert_array_equal(mine["island_damage"], [0, 1, 0])
+  np.testing.assert_array_equal(mine["island_number"], [0, 0, 1])
+  np.testing.assert_array_equal(mine["genomes"][1], main["genomes"][1])  # joint 2: no islands
+  np.testing.assert_array_equal(mine["island_genomes"][:2], main["genomes"][:2])  # each damage's own search
+  assert not np.array_equal(mine["island_genomes"][2], mine["island_genomes"][0])  # the second: its own keys
+  # the same genomes; their fitness, summed in a program of another batch shape, within rounding
+  np.testing.assert_allclose(mine["island_score"][:2], -main["best_error"][-1, :2], rtol=1e-6)
+  kept = np.argmax(mine["island_score"][[0, 2]], 0)  # joint 1's two searches
+  np.testing.assert_array_equal(mine["island"], [kept, [0, 0]])
+  np.testing.assert_array_equal(mine["genomes"][0], mine["island_genomes"][[0, 2]][kept, [0, 1]])
+  np.testing.assert_array_equal(mine["best_error"][-1, 0], -mine["island_score"][[0, 2]].max(0))
+  summary, earlier = (json.loads((f / "summary.json").read_text()) for f in (out, intact_run))
+  assert 8 * summary["recovery"]["env_steps"] == 3 * earlier["recovery"]["env_steps"]
+  rows = summary["table2"]
+  assert [r["searches_per_run"] for r in rows] == [2, 1] and rows[0]["kept_islands"] == kept.tolist()
+  for r, damage in enumerate(("1", "2")):
+    np.testing.assert_allclose(rows[r]["run_distances_x"][1], c_distance(robot, damage, mine["genomes"][r, 1]),
+                               atol=1e-4)
 
 
 @pytest.mark.parametrize("search", [[], ["--recovery", "map-elites", "--repertoire-batch", "8",
