@@ -2,7 +2,7 @@
 # One device call: NVIDIA Warp built on the GPU machine (../shared/device/warp recipe, copied
 # to .whl/warp), the MJX-Warp tests, then the benchmark with both MJX implementations and the
 # C MuJoCo pool on every core. Usage on the device: bash benchmarks/gpu_warp.sh [STAGE...]
-# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup warm test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup cmaesw upper2 gaits repeat closed (default: setup test bench).
+# with STAGE in: set:NAME=VALUE (exports it for the stages after it) carried setup warm test bench lite levers e2e launch wait precision auto upper intact table2 table2c physics methods ab ga gaw mep mew mews rep reprec reprecw mewrep mewrepiso upperrep upperseeded meprep gaup gawup gawisl cmaesw upper2 gaits repeat closed (default: setup test bench).
 set -o pipefail
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 stages=${*:-setup test bench}
@@ -172,6 +172,12 @@ for stage in $stages; do
     gawup) # gaw with --upright (table2_ga_ga_wall_upright)
            OUT=$out RECOVERY=ga TAG=_ga_wall_upright METHODS_S=${GAW_S:-450} \
              METHODS_FLAGS="--population 1024 --generations 59 --upright" bash benchmarks/gpu_warp.sh methods ;;
+    gawisl) # gawup with recovery's budget split: each run of the joints in ISL (default 1:2, the whole
+            # front-left leg) the best of K searches, ISL_GENS generations (default 52: 45 searches'
+            # batch instead of 40, about gawup's wall), into table2_ga_ga_wall_upright_islands
+            OUT=$out RECOVERY=ga TAG=_ga_wall_upright_islands METHODS_S=${GAW_S:-450} \
+              METHODS_FLAGS="--population 1024 --generations ${ISL_GENS:-52} --upright --islands ${ISL:-1:2}" \
+              bash benchmarks/gpu_warp.sh methods ;;
     cmaesw) # CMA-ES at gaw's width with --upright (--population 1024 --generations 59: 512 samples a
             # generation, 61 generations, the same 31,232 evaluations a run), into table2_cmaes_ga_wall_upright
             OUT=$out RECOVERY=cmaes TAG=_ga_wall_upright METHODS_S=${CMAESW_S:-450} \
