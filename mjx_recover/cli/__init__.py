@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import pathlib
+import shutil
 import signal
 import sys
 import time
@@ -165,6 +166,8 @@ def _results_folder(args, spec: RunSpec) -> pathlib.Path:
     return pathlib.Path(args.out)
   out = rs.choose_folder(args.out, spec.experiment, args.overwrite)
   rs.write_json(out / rs.RUN, spec.to_json())
+  if args.overwrite:  # the earlier run's checkpoints go with it: this run starts afresh
+    shutil.rmtree(out / ck.FOLDER, ignore_errors=True)
   return out
 
 

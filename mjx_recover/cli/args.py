@@ -215,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
                               "--final-elites are simulated from", type=int, metavar="N")
 
   out = p.add_argument_group("output")
-  flag(out, "--overwrite", "allow --out to hold earlier results", action="store_true")
+  flag(out, "--overwrite", "replace the earlier results in --out (their checkpoints too: the run starts afresh)",
+       action="store_true")
   flag(out, "--checkpoint-every", f"save a checkpoint every N generations (default {ck.DEFAULT_EVERY}; the last "
                                   "one is always saved)", type=int, metavar="N")
   flag(out, "--debug", "show tracebacks", action="store_true")

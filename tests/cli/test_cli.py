@@ -192,6 +192,19 @@ def assert_kept_the_best_mean(saved, run_distances):
   np.testing.assert_allclose(run_distances, np.take_along_axis(per_start[..., 0], pick, -1)[0, :, 0], atol=1e-4)
 
 
+def test_overwrite_starts_afresh_instead_of_resuming_the_earlier_run(tmp_path):
+  """--overwrite on a folder of another seed's finished run: the earlier checkpoints go, and
+  the folder then holds this seed's gait (it used to refuse them as another experiment's,
+  or, with the same settings, to resume them and evolve nothing)."""
+  out = tmp_path / "o"
+  run = ["--experiment", "intact", "--out", str(out), *TINY_ARGS]
+  assert cli.main([*run, "--seed", "1"]) == 0
+  first = np.load(out / "intact.npz")["genome"]
+  assert cli.main([*run, "--seed", "2", "--overwrite"]) == 0
+  assert json.loads((out / "summary.json").read_text())["config"]["seed"] == 2
+  assert not np.array_equal(np.load(out / "intact.npz")["genome"], first)
+
+
 def test_islands_keep_each_runs_best_search_and_leave_the_other_damages_alone(intact_run, robot, tmp_path):
   """--islands 1:2 on Table 2 of joints 1 and 2, against the shared main job's Table 2 of
   all 8 (the same settings and seed, C MuJoCo): joint 2 searches exactly as it did there;
