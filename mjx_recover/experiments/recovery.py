@@ -52,7 +52,7 @@ class RecoveryResult(NamedTuple):
     island: (S, R) which of the run's searches it kept (``cfg.islands``; 0 the run's own,
       and always 0 for a damage without islands).
     searches: (S,) how many searches each run of a damage kept the best of.
-    islands: what that choice was made from (:func:`mjx_recover.evolution.islands.keep_best`;
+    island_record: what that choice was made from (:func:`mjx_recover.evolution.islands.keep_best`;
       empty without islands).
   """
 
@@ -66,7 +66,7 @@ class RecoveryResult(NamedTuple):
   start_distance_x: np.ndarray
   island: Optional[np.ndarray] = None
   searches: Optional[np.ndarray] = None
-  islands: Optional[dict] = None
+  island_record: Optional[dict] = None
 
   @property
   def distance_x(self) -> np.ndarray:
@@ -86,7 +86,8 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   ``cfg.recovery_method``: the paper's GA, or CMA-ES at its evaluations, with the fitness
   minus the paper's summed 100-point distance to the intact baseline; or MAP-Elites for
   distance along +X on the damaged body (not the paper's fitness), each run's controller
-  its archive's best elite.
+  its archive's best elite. With ``cfg.islands`` a run of those joints keeps the best of
+  several such searches (:mod:`mjx_recover.evolution.islands`), all in the same program.
 
   Args:
     evaluator: a "recovery" evaluator to reuse (default: :func:`make_evaluator`'s,
@@ -114,7 +115,7 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
                                   seed_genome=seed, progress=progress, checkpoints=checkpoints,
                                   should_stop=should_stop, restarts=generation_starts(robot, cfg, searched),
                                   finals=final_scenarios(robot, cfg, searched))
-    genomes, res, kept_island, searched = islands.keep_best(stack, genomes, res, cfg.recovery_method)
+    genomes, res, kept_island, record = islands.keep_best(stack, genomes, res, cfg.recovery_method)
     sc = start_scenarios(robot, cfg, damages)
     # Without ``unadapted``, the intact controller on each damaged body joins the recovered
     # ones as one more run: one program (one compilation) instead of two shapes. Every
@@ -138,7 +139,7 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   return RecoveryResult(damages=list(damages), genomes=genomes, error=error, recovered=recovered,
                         unadapted=unadapted, evolve=res, compile_s=ev.compile_s - compile_before,
                         start_distance_x=start_distance_x, island=kept_island,
-                        searches=np.bincount(stack.owner, minlength=s), islands=searched)
+                        searches=np.bincount(stack.owner, minlength=s), island_record=record)
 
 
 def recovery_batch(robot: Robot, cfg: Config, damages: list) -> int:
@@ -279,7 +280,7 @@ def run(ctx: RunContext, robot: Robot, cfg: Config, intact: Intact, damages: lis
                 unadapted_touch=rec.unadapted.touch, damages=np.array([d.name for d in damages]),
                 **({"best_distance_x": rec.evolve.history.best} if cfg.recovery_method == "map-elites"
                    else {"best_error": -rec.evolve.history.best}), **(rec.evolve.final or {}),
-                **({"island": rec.island, **rec.islands} if cfg.islands else {}))
+                **({"island": rec.island, **rec.island_record} if cfg.islands else {}))
   _figures(ctx, robot, cfg, intact, rec, rows)
   if video and ctx.primary:
     videos.write(ctx, robot, cfg, intact, rec)
