@@ -23,7 +23,7 @@ def test_slots_put_every_damage_first_then_the_further_searches(robot):
   assert len({tuple(k.ravel()) for k in data.reshape(-1, *data.shape[2:])}) == 12  # every search its own
 
 
-def test_map_elites_keeps_the_island_whose_final_choice_goes_farthest(robot):
+def test_map_elites_keeps_the_island_whose_final_choice_goes_farthest():
   """With a final choice, an island's score is its kept elite's mean over the final starts,
   not the archive's best as scored: run 0 keeps island 1 (mean 3.0 against 2.5, though its
   archive's best scored less), run 1 island 0."""
@@ -44,7 +44,7 @@ def test_map_elites_keeps_the_island_whose_final_choice_goes_farthest(robot):
   assert folded.env_steps == 7
 
 
-def test_the_ga_keeps_the_fitter_island_and_its_population(robot):
+def test_the_ga_keeps_the_fitter_island_and_its_population():
   s = islands.Slots(owner=np.array([0, 1, 0]), island=np.array([0, 0, 1]))
   fitness = np.array([[[-3.0, -1.0]], [[-2.0, -2.5]], [[-0.5, -4.0]]])  # (S', R 1, P 2)
   population = np.arange(3 * 1 * 2 * 4, dtype=np.float32).reshape(3, 1, 2, 4)
