@@ -79,8 +79,7 @@ class RunContext:
                      ("cmaes_restart_generations", 50), ("islands", ())):
       if config[key] == off:
         del config[key]
-    meta = rs.plain({"phase": phase, "config": config, "robot": robot.fingerprint(), **meta})  # as it reads back
-    return ck.Checkpoints(self.out, phase, meta,
+    return ck.Checkpoints(self.out, phase, {"phase": phase, "config": config, "robot": robot.fingerprint(), **meta},
                           every=self.checkpoint_every or ck.DEFAULT_EVERY)
 
   def kept(self, name: str, key: dict) -> Optional[dict]:

@@ -28,6 +28,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from mjx_recover.storage import results as rs
+
 FOLDER = "checkpoints"
 DEFAULT_EVERY = 10  # generations between checkpoints
 DEFAULT_KEEP = 3
@@ -153,7 +155,8 @@ class Checkpoints:
     results: the results folder.
     phase: "intact" or "recovery".
     meta: JSON-able description saved beside every step and checked on restore (the
-      config and the scenarios); a checkpoint whose meta differs is refused.
+      config and the scenarios), as it reads back from JSON (a tuple as a list); a
+      checkpoint whose meta differs is refused.
     every: generations between checkpoints (the final generation is always saved).
     keep: how many of the latest checkpoints to keep.
   """
@@ -166,7 +169,7 @@ class Checkpoints:
       raise ValueError(f"checkpoint interval must be at least 1 generation, got {every}")
     self.ocp = ocp
     self.path = (pathlib.Path(results) / FOLDER / phase).absolute()
-    self.phase, self.meta, self.every = phase, meta, every
+    self.phase, self.meta, self.every = phase, rs.plain(meta), every
     self.manager = ocp.CheckpointManager(
         self.path, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
                                                         enable_async_checkpointing=False))
