@@ -37,9 +37,14 @@ class Slots(NamedTuple):
     return bool(self.island.size and self.island.max() > 0)
 
 
+def _joints(robot, damages: list) -> list:
+  """The joint number of each damage (None for a damage of several joints)."""
+  return [getattr(dmg.joint_of(robot, d), "number", None) for d in damages]
+
+
 def slots(robot, cfg: Config, damages: list) -> Slots:
   """Every damage's search once, in order, then each damage's further islands."""
-  joints = [getattr(dmg.joint_of(robot, d), "number", None) for d in damages]
+  joints = _joints(robot, damages)
   extra = [(i, n) for i, j in enumerate(joints) for n in range(1, cfg.searches_per_run(j))]
   owner = np.array(list(range(len(damages))) + [i for i, _ in extra], np.int64)
   island = np.array([0] * len(damages) + [n for _, n in extra], np.int64)
@@ -48,8 +53,7 @@ def slots(robot, cfg: Config, damages: list) -> Slots:
 
 def check(robot, cfg: Config, damages: list) -> None:
   """Refuses islands for a joint none of ``damages`` is on (one line)."""
-  named = {getattr(dmg.joint_of(robot, d), "number", None) for d in damages}
-  missing = [j for j, _ in cfg.islands if j not in named]
+  missing = [j for j, _ in cfg.islands if j not in _joints(robot, damages)]
   if missing:
     raise ValueError(f"--islands names joint {', '.join(map(str, missing))}, which this run does not recover "
                      f"(it recovers {', '.join(d.name for d in damages)})")

@@ -104,7 +104,7 @@ def recover(robot: Robot, cfg: Config, intact: Intact, damages: list, progress=N
   islands.check(robot, cfg, damages)
   stack = islands.slots(robot, cfg, damages)
   searched = [damages[i] for i in stack.owner]  # every damage once, then the further islands
-  ev = evaluator or make_evaluator(robot, cfg, "recovery", recovery_batch(robot, cfg, damages))
+  ev = evaluator or make_evaluator(robot, cfg, "recovery", search_batch(cfg, len(stack.owner), cfg.recovery_runs))
   compile_before = ev.compile_s
   try:
     s = len(damages)
